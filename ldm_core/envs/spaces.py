@@ -1,0 +1,213 @@
+"""How any Gymnasium space maps onto the model's fixed-size transition: the *layout* and the flattening rule.
+
+Rule (documented in docs/dataset-format.md):
+
+* Observation → up to ``MAX_OBS_DIMS`` scalar dims plus at most one image.
+  - ``Box`` uint8 with shape HxW, HxWx1, HxWx3 or HxWx4 and H, W >= ``MIN_IMAGE_SIDE`` is an *image*: resized
+    to 64x64x3 uint8 (grey replicated to RGB, alpha dropped).
+  - any other ``Box`` → its values flattened in C order, each a *continuous* dim (size 0).
+  - ``Discrete(n, start)`` → one *categorical* dim of size n holding ``x - start``.
+  - ``MultiDiscrete(nvec, start)`` → one categorical dim per entry (size nvec[i]).
+  - ``MultiBinary(n)`` → n categorical dims of size 2.
+  - ``Tuple`` → its members in order; ``Dict`` → its members in the space's key order.
+  - ``Text`` and ``Graph`` members are dropped.
+* Action → up to ``MAX_ACT_DIMS`` dims by the same rule (no images); continuous dims keep their Box bounds.
+
+A layout lists per dim its size (0 continuous, n>0 categorical) and, for continuous action dims, bounds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+MAX_OBS_DIMS = 128
+MAX_ACT_DIMS = 28
+MAX_CATEGORIES = 1024
+IMAGE_SHAPE = (64, 64, 3)
+MIN_IMAGE_SIDE = 16
+
+
+class UnsupportedSpace(ValueError):
+    """A space the model cannot represent (too many dims, two images, too many categories, …)."""
+
+
+@dataclass
+class Layout:
+    """Per-dim description of a flattened space."""
+
+    sizes: list[int] = field(default_factory=list)
+    low: list[float] = field(default_factory=list)
+    high: list[float] = field(default_factory=list)
+    image: bool = False
+
+    @property
+    def dims(self) -> int:
+        """Number of scalar dims."""
+        return len(self.sizes)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able form (stored in manifests)."""
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> "Layout":
+        """Inverse of `to_json`."""
+        return cls(**obj)
+
+
+def _is_image(space: spaces.Space) -> bool:
+    if not isinstance(space, spaces.Box) or space.dtype != np.uint8:
+        return False
+    shape = space.shape
+    if len(shape) == 2 or (len(shape) == 3 and shape[2] in (1, 3, 4)):
+        return shape[0] >= MIN_IMAGE_SIDE and shape[1] >= MIN_IMAGE_SIDE
+    return False
+
+
+def _leaves(space: spaces.Space) -> list[spaces.Space]:
+    if isinstance(space, spaces.Dict):
+        return [leaf for sub in space.spaces.values() for leaf in _leaves(sub)]
+    if isinstance(space, spaces.Tuple):
+        return [leaf for sub in space.spaces for leaf in _leaves(sub)]
+    if isinstance(space, (spaces.Text, spaces.Graph)):
+        return []
+    return [space]
+
+
+def _values(space: spaces.Space, x: Any) -> list[Any]:
+    if isinstance(space, spaces.Dict):
+        return [v for k, sub in space.spaces.items() for v in _values(sub, x[k])]
+    if isinstance(space, spaces.Tuple):
+        return [v for sub, xi in zip(space.spaces, x) for v in _values(sub, xi)]
+    if isinstance(space, (spaces.Text, spaces.Graph)):
+        return []
+    return [x]
+
+
+def _layout(space: spaces.Space, max_dims: int, allow_image: bool, what: str) -> Layout:
+    out = Layout()
+    for leaf in _leaves(space):
+        if allow_image and _is_image(leaf):
+            if out.image:
+                raise UnsupportedSpace(f"{what} space has more than one image: {space}")
+            out.image = True
+        elif isinstance(leaf, spaces.Box):
+            n = int(np.prod(leaf.shape))
+            out.sizes += [0] * n
+            out.low += np.broadcast_to(leaf.low, leaf.shape).astype(np.float64).ravel().tolist()
+            out.high += np.broadcast_to(leaf.high, leaf.shape).astype(np.float64).ravel().tolist()
+        elif isinstance(leaf, spaces.Discrete):
+            out.sizes.append(int(leaf.n))
+        elif isinstance(leaf, spaces.MultiDiscrete):
+            out.sizes += [int(v) for v in np.asarray(leaf.nvec).ravel()]
+        elif isinstance(leaf, spaces.MultiBinary):
+            out.sizes += [2] * int(np.prod(leaf.shape))
+        else:
+            raise UnsupportedSpace(f"{what} space {leaf} is not supported")
+        if isinstance(leaf, (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)):
+            out.low += [0.0] * (len(out.sizes) - len(out.low))
+            out.high += [float(s - 1) for s in out.sizes[len(out.high):]]
+    if out.dims > max_dims:
+        raise UnsupportedSpace(f"{what} space has {out.dims} dims; the model takes at most {max_dims}: {space}")
+    if any(s > MAX_CATEGORIES for s in out.sizes):
+        raise UnsupportedSpace(f"{what} space has more than {MAX_CATEGORIES} categories in a dim: {space}")
+    if out.dims == 0 and not out.image:
+        raise UnsupportedSpace(f"{what} space has nothing the model can read: {space}")
+    return out
+
+
+def obs_layout(space: spaces.Space) -> Layout:
+    """Layout of an observation space (scalar dims + optional image)."""
+    return _layout(space, MAX_OBS_DIMS, True, "observation")
+
+
+def action_layout(space: spaces.Space) -> Layout:
+    """Layout of an action space (scalar dims only)."""
+    layout = _layout(space, MAX_ACT_DIMS, False, "action")
+    for i, s in enumerate(layout.sizes):
+        if s == 0 and not (np.isfinite(layout.low[i]) and np.isfinite(layout.high[i])):
+            raise UnsupportedSpace(f"continuous action dim {i} has unbounded limits: {space}")
+    return layout
+
+
+def resize_image(img: np.ndarray) -> np.ndarray:
+    """Any HxW / HxWxC uint8 image → 64x64x3 uint8 (bilinear; grey to RGB, alpha dropped)."""
+    from PIL import Image
+
+    arr = np.asarray(img, dtype=np.uint8)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim == 3 and arr.shape[2] == 4:
+        arr = arr[:, :, :3]
+    if arr.shape[:2] != IMAGE_SHAPE[:2]:
+        arr = np.asarray(Image.fromarray(arr).resize(IMAGE_SHAPE[1::-1], Image.BILINEAR))
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(arr)
+
+
+def _scalar_offsets(leaf: spaces.Space) -> np.ndarray | float:
+    if isinstance(leaf, spaces.Discrete):
+        return float(leaf.start)
+    if isinstance(leaf, spaces.MultiDiscrete):
+        return np.asarray(leaf.start, dtype=np.float64).ravel()
+    return 0.0
+
+
+def flatten_obs(space: spaces.Space, obs: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """One observation → (float32 vector of its scalar dims, 64x64x3 uint8 image or None)."""
+    parts: list[np.ndarray] = []
+    image = None
+    for leaf, x in zip(_leaves(space), _values(space, obs)):
+        if _is_image(leaf):
+            image = resize_image(x)
+        else:
+            parts.append(np.asarray(x, dtype=np.float64).ravel() - _scalar_offsets(leaf))
+    vec = np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32)
+    return vec, image
+
+
+def flatten_action(space: spaces.Space, action: Any) -> np.ndarray:
+    """One action → float32 vector of its dims (categories as their 0-based index)."""
+    parts = [np.asarray(x, dtype=np.float64).ravel() - _scalar_offsets(leaf)
+             for leaf, x in zip(_leaves(space), _values(space, action))]
+    return np.concatenate(parts).astype(np.float32)
+
+
+def unflatten_action(space: spaces.Space, vec: np.ndarray) -> Any:
+    """Inverse of `flatten_action`: a dims vector → an action of `space` (clipped into bounds)."""
+    vec = np.asarray(vec, dtype=np.float64).ravel()
+    pos = 0
+
+    def build(sp: spaces.Space) -> Any:
+        nonlocal pos
+        if isinstance(sp, spaces.Dict):
+            return {k: build(sub) for k, sub in sp.spaces.items()}
+        if isinstance(sp, spaces.Tuple):
+            return tuple(build(sub) for sub in sp.spaces)
+        if isinstance(sp, spaces.Box):
+            n = int(np.prod(sp.shape))
+            v = np.clip(vec[pos:pos + n].reshape(sp.shape), sp.low, sp.high).astype(sp.dtype)
+            pos += n
+            return v
+        if isinstance(sp, spaces.Discrete):
+            v = int(np.clip(round(vec[pos]), 0, sp.n - 1)) + int(sp.start)
+            pos += 1
+            return np.int64(v)
+        if isinstance(sp, spaces.MultiDiscrete):
+            n = int(np.prod(sp.shape))
+            v = np.clip(np.rint(vec[pos:pos + n]).reshape(sp.shape), 0, sp.nvec - 1) + sp.start
+            pos += n
+            return v.astype(sp.dtype)
+        if isinstance(sp, spaces.MultiBinary):
+            n = int(np.prod(sp.shape))
+            v = (vec[pos:pos + n] > 0.5).reshape(sp.shape).astype(sp.dtype)
+            pos += n
+            return v
+        raise UnsupportedSpace(f"action space {sp} is not supported")
+
+    return build(space)

@@ -1,0 +1,95 @@
+"""Pieces shared by every LDM custom resource: metadata, status, storage and scheduling blocks."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+API_GROUP = "ldm.dev"
+API_VERSION = "v1alpha1"
+GROUP_VERSION = f"{API_GROUP}/{API_VERSION}"
+
+DNS_LABEL = r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$"
+
+Phase = Literal["Pending", "Running", "Succeeded", "Failed"]
+
+
+class Strict(BaseModel):
+    """Base model that rejects unknown fields, so a typo in a spec is an error naming the field."""
+
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+
+
+class Metadata(BaseModel):
+    """Kubernetes object metadata; only `name` is required, the rest passes through."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str = Field(pattern=DNS_LABEL, max_length=63)
+    namespace: str | None = None
+    labels: dict[str, str] = Field(default_factory=dict)
+    annotations: dict[str, str] = Field(default_factory=dict)
+
+
+class Condition(BaseModel):
+    """One Kubernetes-style status condition."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: str
+    status: Literal["True", "False", "Unknown"]
+    reason: str = ""
+    message: str = ""
+    lastTransitionTime: str | None = None
+
+
+class Status(BaseModel):
+    """Observed state; written by the executors, never by users."""
+
+    model_config = ConfigDict(extra="allow")
+
+    phase: Phase = "Pending"
+    progress: str | None = None
+    conditions: list[Condition] = Field(default_factory=list)
+
+
+class StorageRef(Strict):
+    """Where results live: a local directory (`file://…` or a plain path) or `s3://bucket/prefix`.
+
+    S3 credentials come from the usual AWS variables, or on Kubernetes from the Secret named here.
+    """
+
+    uri: str = "./ldm-store"
+    endpoint: str | None = None
+    region: str | None = None
+    secretName: str | None = None
+
+
+class Toleration(BaseModel):
+    """A Kubernetes toleration, passed through unchanged."""
+
+    model_config = ConfigDict(extra="allow")
+
+    key: str | None = None
+    operator: Literal["Exists", "Equal"] | None = None
+    value: str | None = None
+    effect: Literal["NoSchedule", "PreferNoSchedule", "NoExecute"] | None = None
+
+
+class Resources(Strict):
+    """Container resource requests and limits (Kubernetes quantities)."""
+
+    requests: dict[str, str] = Field(default_factory=dict)
+    limits: dict[str, str] = Field(default_factory=dict)
+
+
+class Scheduling(Strict):
+    """Cluster conventions passed through to the Pods a resource creates (ignored by the local executor)."""
+
+    queueName: str | None = Field(default=None, description="Kueue queue (kueue.x-k8s.io/queue-name)")
+    nodeSelector: dict[str, str] = Field(default_factory=dict)
+    tolerations: list[Toleration] = Field(default_factory=list)
+    priorityClassName: str | None = None
+    imagePullSecrets: list[str] = Field(default_factory=list)
+    resources: Resources | None = None

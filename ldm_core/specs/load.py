@@ -1,0 +1,62 @@
+"""Turn YAML documents into typed resources, with errors that name the offending field path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from ldm_core.specs.common import GROUP_VERSION
+from ldm_core.specs.envlibrary import EnvLibrary
+from ldm_core.specs.pretrain import PretrainJob
+from ldm_core.specs.refpolicy import RefPolicyRun
+from ldm_core.specs.sweep import CandidateSweep
+
+Resource = Union[EnvLibrary, CandidateSweep, RefPolicyRun, PretrainJob]
+KINDS: dict[str, type[BaseModel]] = {
+    "EnvLibrary": EnvLibrary,
+    "CandidateSweep": CandidateSweep,
+    "RefPolicyRun": RefPolicyRun,
+    "PretrainJob": PretrainJob,
+}
+
+
+class SpecError(ValueError):
+    """An invalid document; the message names the source and every offending field path."""
+
+
+def _path(loc: tuple[Any, ...]) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(document)"
+
+
+def parse_document(doc: Any, source: str = "<document>") -> Resource:
+    """Validate one decoded YAML/JSON document into its resource model."""
+    if not isinstance(doc, dict):
+        raise SpecError(f"{source}: expected a mapping with apiVersion, kind, metadata, spec")
+    kind = doc.get("kind")
+    if kind not in KINDS:
+        raise SpecError(f"{source}: kind: unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
+    if doc.get("apiVersion") != GROUP_VERSION:
+        raise SpecError(f"{source}: apiVersion: expected {GROUP_VERSION!r}, got {doc.get('apiVersion')!r}")
+    try:
+        return KINDS[kind].model_validate(doc)  # type: ignore[return-value]
+    except ValidationError as exc:
+        lines = [f"{_path(e['loc'])}: {e['msg']}" for e in exc.errors()]
+        raise SpecError(f"{source}: invalid {kind}:\n  " + "\n  ".join(lines)) from None
+
+
+def load_documents(path: str | Path) -> list[Resource]:
+    """Load every document of a YAML file (`---` separated) as typed resources."""
+    text = Path(path).read_text()
+    try:
+        docs = [d for d in yaml.safe_load_all(text) if d is not None]
+    except yaml.YAMLError as exc:
+        raise SpecError(f"{path}: not valid YAML: {exc}") from None
+    if not docs:
+        raise SpecError(f"{path}: no documents")
+    return [parse_document(d, f"{path}#{i}" if len(docs) > 1 else str(path)) for i, d in enumerate(docs)]

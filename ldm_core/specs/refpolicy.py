@@ -1,0 +1,33 @@
+"""`RefPolicyRun`: train one candidate on one env, record every transition, relabel, write shards."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from ldm_core.specs.common import GROUP_VERSION, Metadata, Scheduling, Status, StorageRef, Strict
+
+
+class RefPolicyRunSpec(Strict):
+    """One reference-policy training run."""
+
+    library: str
+    envId: str
+    candidate: str = Field(pattern=r"^C([1-9]|1[0-9])$")
+    budget: int = Field(default=3_000_000, ge=1, description="transitions")
+    numEnvs: int = Field(default=4, ge=1, le=256)
+    seed: int = 0
+    sweep: str | None = Field(default=None, description="the CandidateSweep that planned this run")
+    storage: StorageRef = Field(default_factory=StorageRef)
+    scheduling: Scheduling = Field(default_factory=Scheduling)
+
+
+class RefPolicyRun(Strict):
+    """The `RefPolicyRun` custom resource."""
+
+    apiVersion: Literal[GROUP_VERSION] = GROUP_VERSION
+    kind: Literal["RefPolicyRun"] = "RefPolicyRun"
+    metadata: Metadata
+    spec: RefPolicyRunSpec
+    status: Status = Field(default_factory=Status)
