@@ -211,3 +211,13 @@ def unflatten_action(space: spaces.Space, vec: np.ndarray) -> Any:
         raise UnsupportedSpace(f"action space {sp} is not supported")
 
     return build(space)
+
+
+def is_image_space(space: spaces.Space) -> bool:
+    """Whether a (leaf) space is read as an image by the flattening rule."""
+    return _is_image(space)
+
+
+def leaf_spaces(space: spaces.Space) -> list[spaces.Space]:
+    """The leaves of a space in flattening order (Dict in key order, Tuple in order; Text/Graph dropped)."""
+    return _leaves(space)

@@ -26,6 +26,13 @@ class CandidateSweepSpec(Strict):
     refBudget: int | None = Field(default=None, ge=1, description="transitions per reference run (default: budget)")
     refEnvs: list[str] = Field(default_factory=list, description="reference-run envs; empty: all library envs")
     maxRefEnvs: int = Field(default=250, ge=1, description="cap on reference-run envs per library")
+    dataset: str | None = Field(
+        default=None, pattern=r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$",
+        description="curated dataset built from the sweep's reference runs (default: the sweep's name)",
+    )
+    parallelism: int | None = Field(
+        default=None, ge=1, description="work units running at once (local default: one per core)"
+    )
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
 

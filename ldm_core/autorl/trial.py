@@ -1,0 +1,89 @@
+"""Train one candidate on one env for a transition budget, with every transition going through the recorder.
+
+The env is reached through the Environments API (`ldm_core.envs.launch.make_sb3_vec_env`). The budget is
+SB3's `total_timesteps` (transitions summed over sub-envs); SB3 finishes its current rollout, so a run may
+record slightly more. Score of a trial = mean return of the last 10% of its training episodes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ldm_core.autorl.candidates import get_candidate, incompatibility, policy_class
+from ldm_core.autorl.ranking import last_fraction
+from ldm_core.autorl.recorder import TransitionRecorder
+
+
+class IncompatibleCandidate(ValueError):
+    """The candidate cannot run on the env's spaces."""
+
+
+def limit_torch_threads() -> None:
+    """SB3 on CPU with small networks is fastest single-threaded (and workers share the cores)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def train(candidate_id: str, library: str, env_id: str, budget: int, num_envs: int, seed: int,
+          *, keep: bool = False) -> tuple[Any, TransitionRecorder]:
+    """Train `candidate_id` on `env_id` of `library` → (the SB3 model, its recorder)."""
+    from ldm_core.envs.launch import make_sb3_vec_env
+
+    limit_torch_threads()
+    candidate = get_candidate(candidate_id)
+    venv = make_sb3_vec_env(library, env_id, num_envs, seed=seed)
+    try:
+        reason = incompatibility(candidate, venv.observation_space, venv.action_space)
+        if reason:
+            raise IncompatibleCandidate(f"{candidate_id} on {library}/{env_id}: {reason}")
+        recorder = TransitionRecorder(venv, keep=keep)
+        model = candidate.algorithm_class()(policy_class(venv.observation_space), recorder, seed=seed,
+                                            device="cpu", verbose=0, **candidate.kwargs)
+        model.learn(total_timesteps=budget)
+    except BaseException:
+        venv.close()
+        raise
+    return model, recorder
+
+
+@dataclass
+class TrialResult:
+    """What a trial stores: its per-episode returns, last-10% sample and score."""
+
+    id: str
+    library: str
+    env_id: str
+    candidate: str
+    seed: int
+    budget: int
+    num_envs: int
+    returns: list[float] = field(default_factory=list)
+    last10: list[float] = field(default_factory=list)
+    score: float | None = None
+    transitions: int = 0
+    wall_s: float = 0.0
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able form (`sweeps/<name>/trials/<id>.json`)."""
+        return asdict(self)
+
+
+def run_trial(trial_id: str, library: str, env_id: str, candidate: str, seed: int, budget: int,
+              num_envs: int) -> TrialResult:
+    """Train the candidate (recording returns only) and score it."""
+    start = time.perf_counter()
+    _, recorder = train(candidate, library, env_id, budget, num_envs, seed, keep=False)
+    recorder.close()
+    returns = recorder.episode_returns
+    last = last_fraction(returns)
+    score = float(np.mean(last)) if last else None
+    return TrialResult(id=trial_id, library=library, env_id=env_id, candidate=candidate, seed=seed,
+                       budget=budget, num_envs=num_envs, returns=returns, last10=last,
+                       score=None if score is None or math.isnan(score) else score,
+                       transitions=recorder.transitions, wall_s=time.perf_counter() - start)

@@ -1,0 +1,313 @@
+"""Training windows over a curated dataset: contiguous runs of `context` transitions from ONE recorded stream.
+
+A window is what the model sees at deployment: the context starts empty (`first` at its first step) and then
+runs across episode boundaries of the same stream (the previous step's `terminated`/`truncated` flags tell the
+model an episode ended). Targets are the reference actions. Padding (`valid=False`) only appears when a whole
+stream is shorter than the context.
+
+Data path (see docs/pretraining.md):
+
+* `WindowDataset.load` reads the dataset manifest, then every stream of every included run once through
+  `ldm_core.data.shards.read_stream` (local disk or S3, sha256-checked, a thread pool for the I/O), and decodes it
+  into contiguous numpy arrays held in memory. A window is then a handful of slice copies.
+* `WindowSampler` is a pure function of (seed, step): it draws the global batch of one optimiser step; rank r and
+  micro-batch m take their slice of it. So the loader's position *is* the step counter, a 2-process run sees the
+  same sequences as a 1-process run with gradient accumulation, and resuming at step s continues exactly.
+* `iterate_batches` yields `Batch`es in step order, in this process or in `workers` DataLoader processes
+  (forked after loading, so the arrays are shared copy-on-write).
+
+Sampling weights of runs (spec field `sampling`): `runs` uniform over runs; `transitions` proportional to a run's
+transitions; `temperature` proportional to transitions ** (1 / temperature) (1 → `transitions`, large → `runs`).
+Inside a run a stream is drawn proportionally to its length, and a window start uniformly over the stream.
+"""
+
+from __future__ import annotations
+
+import posixpath
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Iterator, Literal
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from ldm_core.data.batch import Batch
+from ldm_core.data.schema import DatasetManifest, RunManifest, StreamInfo
+from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
+from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, Layout
+from ldm_core.storage import StorageError, open_store
+
+Sampling = Literal["runs", "transitions", "temperature"]
+
+
+class DatasetError(RuntimeError):
+    """The dataset cannot be read (missing or corrupt object, inconsistent manifest); the message names it."""
+
+
+@dataclass
+class RunLayout:
+    """Per-run constants of every window drawn from it, padded to the model's fixed sizes."""
+
+    name: str  # "library/env_id" (the env this run trained on)
+    env_index: int
+    transitions: int
+    obs_sizes: np.ndarray  # int64 (MAX_OBS_DIMS,), -1 absent
+    act_sizes: np.ndarray  # int64 (MAX_ACT_DIMS,), -1 absent
+    act_low: np.ndarray  # float32 (MAX_ACT_DIMS,)
+    act_high: np.ndarray  # float32 (MAX_ACT_DIMS,)
+    image: bool
+
+
+def _padded(values: list[float], width: int, fill: float, dtype: type) -> np.ndarray:
+    out = np.full(width, fill, dtype=dtype)
+    out[: len(values)] = values
+    return out
+
+
+def run_layout(manifest: RunManifest, env_index: int) -> RunLayout:
+    """The padded obs/action layout of a run, from its manifest."""
+    obs = Layout.from_json(manifest.obs_layout)
+    act = Layout.from_json(manifest.action_layout)
+    return RunLayout(
+        name=f"{manifest.library}/{manifest.env_id}",
+        env_index=env_index,
+        transitions=manifest.transitions,
+        obs_sizes=_padded(obs.sizes, MAX_OBS_DIMS, -1, np.int64),
+        act_sizes=_padded(act.sizes, MAX_ACT_DIMS, -1, np.int64),
+        act_low=_padded(act.low, MAX_ACT_DIMS, 0.0, np.float32),
+        act_high=_padded(act.high, MAX_ACT_DIMS, 0.0, np.float32),
+        image=obs.image,
+    )
+
+
+def open_manifest(uri: str, *, endpoint: str | None = None, region: str | None = None) -> DatasetManifest:
+    """Read a dataset manifest from a URI (the `manifest.json` itself, or the dataset folder holding it)."""
+    if not uri.rstrip("/").endswith(".json"):
+        uri = uri.rstrip("/") + "/manifest.json"
+    folder, key = posixpath.split(uri)
+    try:
+        return DatasetManifest.model_validate(open_store(folder or ".", endpoint=endpoint, region=region).get_json(key))
+    except StorageError as exc:
+        raise DatasetError(f"dataset manifest {uri}: {exc}") from exc
+    except ValueError as exc:
+        raise DatasetError(f"dataset manifest {uri} is invalid: {exc}") from exc
+
+
+class WindowDataset:
+    """Every included stream of a dataset, decoded in memory, and the assembly of windows into a `Batch`."""
+
+    def __init__(self, runs: list[RunLayout], streams: list[StreamArrays], stream_run: list[int], context: int) -> None:
+        if not streams:
+            raise DatasetError("the dataset has no included runs with transitions")
+        self.runs = runs
+        self.streams = streams
+        self.context = context
+        self.envs = sorted({r.name for r in runs})
+        self._obs_sizes = np.stack([r.obs_sizes for r in runs])
+        self._act_sizes = np.stack([r.act_sizes for r in runs])
+        self._act_low = np.stack([r.act_low for r in runs])
+        self._act_high = np.stack([r.act_high for r in runs])
+        self._env_index = np.array([r.env_index for r in runs], dtype=np.int64)
+        self._has_image = np.array([r.image for r in runs], dtype=bool)
+        self.stream_run = np.array(stream_run, dtype=np.int64)
+        self.stream_len = np.array([len(s) for s in streams], dtype=np.int64)
+
+    @classmethod
+    def load(
+        cls,
+        manifest: DatasetManifest | str,
+        context: int,
+        *,
+        endpoint: str | None = None,
+        region: str | None = None,
+        threads: int = 8,
+    ) -> "WindowDataset":
+        """Read and decode every stream of the dataset's included runs (errors name the object)."""
+        if isinstance(manifest, str):
+            manifest = open_manifest(manifest, endpoint=endpoint, region=region)
+        store = open_store(manifest.store, endpoint=endpoint, region=region)
+        included = manifest.included
+        env_names = sorted({f"{r.library}/{r.env_id}" for r in included})
+        runs: list[RunLayout] = []
+        jobs: list[tuple[int, RunManifest, StreamInfo]] = []
+        for entry in included:
+            try:
+                rm = RunManifest.model_validate(store.get_json(entry.manifest_key))
+            except StorageError as exc:
+                raise DatasetError(f"run {entry.run_id}: {exc}") from exc
+            except ValueError as exc:
+                raise DatasetError(f"run manifest {store.url(entry.manifest_key)} is invalid: {exc}") from exc
+            layout = run_layout(rm, env_names.index(f"{rm.library}/{rm.env_id}"))
+            runs.append(layout)
+            jobs += [(len(runs) - 1, rm, s) for s in rm.streams if s.transitions > 0]
+
+        def read(job: tuple[int, RunManifest, StreamInfo]) -> StreamArrays:
+            _, rm, info = job
+            where = f"run {rm.run_id} stream {info.index}"
+            try:
+                table = read_stream(store, info, stream_schema(rm))
+            except (StorageError, pa.ArrowException, ValueError) as exc:
+                raise DatasetError(f"{where}: {exc}") from exc
+            if table.num_rows != info.transitions:
+                raise DatasetError(f"{where}: {table.num_rows} rows, manifest says {info.transitions}")
+            return to_arrays(table)
+
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+            streams = list(pool.map(read, jobs))
+        return cls(runs, streams, [run for run, _, _ in jobs], context)
+
+    @property
+    def transitions(self) -> int:
+        """Total transitions held."""
+        return int(self.stream_len.sum())
+
+    def stream_weights(self, sampling: Sampling, temperature: float = 1.0) -> np.ndarray:
+        """Probability of drawing each stream (see the module docstring)."""
+        run_trans = np.bincount(self.stream_run, weights=self.stream_len, minlength=len(self.runs))
+        if sampling == "runs":
+            run_w = (run_trans > 0).astype(np.float64)
+        elif sampling == "transitions":
+            run_w = run_trans
+        elif sampling == "temperature":
+            run_w = run_trans ** (1.0 / temperature)
+        else:
+            raise ValueError(f"sampling must be runs, transitions or temperature, not {sampling!r}")
+        run_w = run_w / run_w.sum()
+        share = self.stream_len / run_trans[self.stream_run]
+        w = run_w[self.stream_run] * share
+        return w / w.sum()
+
+    def assemble(self, stream_idx: np.ndarray, starts: np.ndarray) -> Batch:
+        """The windows [start, start + context) of the given streams, as one `Batch`."""
+        b, t = len(stream_idx), self.context
+        run = self.stream_run[stream_idx]
+        any_image = bool(self._has_image[run].any())
+        obs = np.zeros((b, t, MAX_OBS_DIMS), np.float32)
+        image = np.zeros((b, t, *IMAGE_SHAPE), np.uint8) if any_image else None
+        prev_action = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
+        target = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
+        prev_reward = np.zeros((b, t), np.float32)
+        prev_term = np.zeros((b, t), bool)
+        prev_trunc = np.zeros((b, t), bool)
+        valid = np.zeros((b, t), bool)
+        for i, (k, a) in enumerate(zip(stream_idx.tolist(), starts.tolist())):
+            s = self.streams[k]
+            e = min(a + t, len(s))
+            n = e - a
+            d = s.obs.shape[1]
+            na = s.action.shape[1]
+            obs[i, :n, :d] = s.obs[a:e]
+            if s.image is not None:
+                image[i, :n] = s.image[a:e]  # type: ignore[index]
+            target[i, :n, :na] = s.ref_action[a:e]
+            prev_action[i, 1:n, :na] = s.action[a : e - 1]
+            prev_reward[i, 1:n] = s.reward[a : e - 1]
+            prev_term[i, 1:n] = s.terminated[a : e - 1]
+            prev_trunc[i, 1:n] = s.truncated[a : e - 1]
+            valid[i, :n] = True
+        first = np.zeros((b, t), bool)
+        first[:, 0] = True
+        return Batch(
+            obs=torch.from_numpy(obs),
+            obs_sizes=torch.from_numpy(self._obs_sizes[run]),
+            image=torch.from_numpy(image) if image is not None else None,
+            has_image=torch.from_numpy(self._has_image[run]),
+            prev_action=torch.from_numpy(prev_action),
+            prev_reward=torch.from_numpy(prev_reward),
+            prev_terminated=torch.from_numpy(prev_term),
+            prev_truncated=torch.from_numpy(prev_trunc),
+            first=torch.from_numpy(first),
+            act_sizes=torch.from_numpy(self._act_sizes[run]),
+            act_low=torch.from_numpy(self._act_low[run]),
+            act_high=torch.from_numpy(self._act_high[run]),
+            target=torch.from_numpy(target),
+            valid=torch.from_numpy(valid),
+            env_index=torch.from_numpy(self._env_index[run]),
+        )
+
+
+class WindowSampler:
+    """Which windows make up each optimiser step: a pure function of (seed, step), sliced by rank and micro-batch.
+
+    The global batch of `batch_size` sequences of step s is drawn from a generator seeded by (seed, s). Rank r of
+    `world` gets sequences [r * per_rank, (r + 1) * per_rank), cut into `accum` micro-batches of `micro` each.
+    """
+
+    def __init__(
+        self,
+        dataset: WindowDataset,
+        *,
+        batch_size: int,
+        micro_batch: int,
+        seed: int,
+        rank: int = 0,
+        world: int = 1,
+        sampling: Sampling = "runs",
+        temperature: float = 1.0,
+    ) -> None:
+        if batch_size % (world * micro_batch):
+            raise ValueError(
+                f"batchSize {batch_size} must be a multiple of processes ({world}) × microBatchSize ({micro_batch})"
+            )
+        self.dataset = dataset
+        self.batch_size = batch_size
+        self.micro = micro_batch
+        self.accum = batch_size // (world * micro_batch)
+        self.seed = seed
+        self.rank = rank
+        self.world = world
+        self._cdf = np.cumsum(dataset.stream_weights(sampling, temperature))
+        self._cdf[-1] = 1.0
+
+    def global_windows(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stream index, start) of every sequence of step `step`'s global batch."""
+        rng = np.random.Generator(np.random.Philox(key=[self.seed & 0xFFFFFFFFFFFFFFFF, step]))
+        u = rng.random((2, self.batch_size))
+        k = np.searchsorted(self._cdf, u[0], side="right")
+        span = np.maximum(self.dataset.stream_len[k] - self.dataset.context + 1, 1)
+        starts = np.minimum((u[1] * span).astype(np.int64), span - 1)
+        return k, starts
+
+    def micro_windows(self, step: int, micro: int) -> tuple[np.ndarray, np.ndarray]:
+        """(stream index, start) of this rank's micro-batch `micro` of step `step`."""
+        k, starts = self.global_windows(step)
+        lo = self.rank * self.micro * self.accum + micro * self.micro
+        return k[lo : lo + self.micro], starts[lo : lo + self.micro]
+
+    def batch(self, step: int, micro: int) -> Batch:
+        """This rank's micro-batch `micro` of step `step`."""
+        return self.dataset.assemble(*self.micro_windows(step, micro))
+
+
+class _StepStream(torch.utils.data.IterableDataset):
+    """Micro-batches from `start_step` on, split round-robin over DataLoader workers (which keep the order)."""
+
+    def __init__(self, sampler: WindowSampler, start_step: int, stop_step: int | None) -> None:
+        self.sampler = sampler
+        self.start = start_step
+        self.stop = stop_step
+
+    def __iter__(self) -> Iterator[tuple[int, int, Batch]]:
+        info = torch.utils.data.get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        accum = self.sampler.accum
+        item = self.start * accum + wid
+        while self.stop is None or item < self.stop * accum:
+            step, micro = divmod(item, accum)
+            yield step, micro, self.sampler.batch(step, micro)
+            item += nw
+
+
+def iterate_batches(
+    sampler: WindowSampler, start_step: int = 0, stop_step: int | None = None, workers: int = 0
+) -> Iterator[tuple[int, int, Batch]]:
+    """(step, micro, batch) for every micro-batch of this rank from `start_step` (to `stop_step`), in order."""
+    source = _StepStream(sampler, start_step, stop_step)
+    if workers <= 0:
+        return iter(source)
+    loader = torch.utils.data.DataLoader(
+        source, batch_size=None, num_workers=workers, prefetch_factor=4, persistent_workers=False,
+        multiprocessing_context="fork",
+    )
+    return iter(loader)

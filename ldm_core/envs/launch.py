@@ -1,0 +1,177 @@
+"""Env factories: start (or reach) a library's env server under its isolation mode and return a client env.
+
+Isolation modes (``EnvLibrary.spec.isolation``, overridable per call or by ``$LDM_ENV_ISOLATION``):
+
+* ``inprocess`` — the server's session runs in this process; every request is still framed (tests, debugging).
+* ``subprocess`` — ``server.py`` in a child process of this interpreter, over a socketpair.
+* ``venv`` — ``server.py`` in a child process of the library's own virtualenv (see `ldm_core.envs.venvs`).
+
+If ``$LDM_ENV_SERVER=tcp://host:port`` is set (the Kubernetes sidecar), factories connect there instead,
+unless ``isolation`` is passed explicitly.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from ldm_core.envs import client, server
+from ldm_core.envs.client import Connection, EnvServerError, LoopbackConnection, RemoteEnv, RemoteVectorEnv
+from ldm_core.envs.libraries import get_library
+from ldm_core.specs import EnvLibrary
+
+SERVER_FILE = Path(server.__file__).resolve()
+ISOLATION_MODES = ("inprocess", "subprocess", "venv")
+# Runs server.py as a file without putting its directory on sys.path (whose module names would shadow others).
+_BOOTSTRAP = "import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
+
+
+class ServerProcess:
+    """A child env server: its process and a log of its stderr (quoted in errors when it dies)."""
+
+    def __init__(self, python: str, lib: EnvLibrary) -> None:
+        self.name = lib.metadata.name
+        parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        self.log = tempfile.TemporaryFile(mode="w+b")
+        spec = lib.spec
+        cmd = [python, "-c", _BOOTSTRAP, str(SERVER_FILE), "--fd", str(child.fileno()), "--api", spec.api,
+               "--imports", ",".join(spec.imports)]
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.pop("LDM_ENV_SERVER", None)
+        try:
+            self.proc = subprocess.Popen(cmd, pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL,
+                                         stdout=self.log, stderr=self.log, env=env, close_fds=True)
+        except OSError as exc:
+            parent.close()
+            raise EnvServerError(f"cannot start the env server of {self.name} with {python}: {exc}") from None
+        finally:
+            child.close()
+        self.sock = parent
+
+    def describe(self) -> str:
+        """Exit status and the tail of the server's stderr, for error messages."""
+        code = self.proc.poll()
+        self.log.seek(0)
+        tail = self.log.read().decode("utf-8", "replace").strip().splitlines()[-10:]
+        state = "still running" if code is None else f"exit code {code}"
+        return f" [server pid {self.proc.pid}, {state}" + ("; stderr: " + " | ".join(tail) if tail else "") + "]"
+
+    def stop(self) -> None:
+        """Wait briefly for the server to exit after its socket closed, then kill it."""
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        self.log.close()
+
+
+def resolve_isolation(lib: EnvLibrary, isolation: str | None) -> str:
+    """The isolation mode to use: the argument, else $LDM_ENV_ISOLATION, else the library's own."""
+    mode = isolation or os.environ.get("LDM_ENV_ISOLATION") or lib.spec.isolation
+    if mode not in ISOLATION_MODES:
+        raise ValueError(f"isolation must be one of {', '.join(ISOLATION_MODES)}, got {mode!r}")
+    return mode
+
+
+def open_connection(library: str | EnvLibrary, isolation: str | None = None,
+                    timeout: float | None = None) -> Connection:
+    """A checked (hello'd) connection to a fresh server session of `library`."""
+    lib = get_library(library)
+    address = os.environ.get("LDM_ENV_SERVER")
+    if address and isolation is None:
+        conn: Connection = _tcp_connection(address, lib.metadata.name, timeout)
+    else:
+        mode = resolve_isolation(lib, isolation)
+        if mode == "inprocess":
+            conn = LoopbackConnection(server.Session({"api": lib.spec.api, "imports": lib.spec.imports}),
+                                      lib.metadata.name)
+        else:
+            python = sys.executable
+            if mode == "venv":
+                from ldm_core.envs.venvs import ensure_venv
+
+                python = str(ensure_venv(lib))
+            proc = ServerProcess(python, lib)
+            conn = client.SocketConnection(proc.sock, lib.metadata.name, timeout, on_close=proc.stop,
+                                           describe=proc.describe)
+    try:
+        conn.hello()
+    except BaseException:
+        conn.abort()
+        raise
+    return conn
+
+
+def _tcp_connection(address: str, name: str, timeout: float | None) -> Connection:
+    if not address.startswith("tcp://"):
+        raise ValueError(f"LDM_ENV_SERVER must look like tcp://host:port, got {address!r}")
+    host, _, port = address[len("tcp://"):].rpartition(":")
+    try:
+        sock = socket.create_connection((host.strip("[]"), int(port)), timeout=client.STARTUP_TIMEOUT_S)
+    except OSError as exc:
+        raise EnvServerError(f"cannot reach the env server of {name} at {address}: {exc}") from None
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return client.SocketConnection(sock, f"{name}@{address}", timeout)
+
+
+def make_options(lib: EnvLibrary, **make_kwargs: Any) -> dict[str, Any]:
+    """The library-level part of a 'make' request (API, imports, kwargs, wrappers, time limit)."""
+    spec = lib.spec
+    return {"api": spec.api, "imports": spec.imports, "kwargs": dict(spec.makeKwargs, **make_kwargs),
+            "wrappers": spec.wrappers, "max_episode_steps": spec.maxEpisodeSteps}
+
+
+def _closing_on_error(conn: Connection, build: Any) -> Any:
+    try:
+        return build()
+    except BaseException:
+        conn.close()
+        raise
+
+
+def make_env(library: str | EnvLibrary, env_id: str, seed: int | None = None, isolation: str | None = None,
+             timeout: float | None = None, **make_kwargs: Any) -> RemoteEnv:
+    """One env of `library` behind its own server session; `seed` seeds the first reset and the action space.
+
+    Extra keyword arguments (e.g. ``render_mode="rgb_array"``) go to the library's ``make``.
+    """
+    lib = get_library(library)
+    conn = open_connection(lib, isolation, timeout)
+    factory = functools.partial(make_env, lib, env_id, None, isolation, timeout)
+    return _closing_on_error(conn, lambda: RemoteEnv(conn, env_id, make_options(lib, **make_kwargs), seed,
+                                                     factory=factory))
+
+
+def make_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
+                 isolation: str | None = None, timeout: float | None = None, **make_kwargs: Any) -> RemoteVectorEnv:
+    """`num_envs` sub-envs in one server; SAME_STEP autoreset; one round trip per batched step."""
+    lib = get_library(library)
+    conn = open_connection(lib, isolation, timeout)
+    return _closing_on_error(conn, lambda: RemoteVectorEnv(conn, env_id, num_envs, make_options(lib, **make_kwargs),
+                                                           seed))
+
+
+def make_sb3_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
+                     isolation: str | None = None, monitor: bool = True, timeout: float | None = None,
+                     **make_kwargs: Any) -> Any:
+    """An SB3 `VecEnv` over `make_vec_env` (one round trip per step for all sub-envs).
+
+    With `monitor` (default) it is wrapped in SB3's `VecMonitor`, so `info["episode"]` and the ep_rew_mean logs work.
+    """
+    from ldm_core.envs.sb3 import RemoteSB3VecEnv
+
+    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, **make_kwargs))
+    if seed is not None:
+        venv.seed(seed)
+    if monitor:
+        from stable_baselines3.common.vec_env import VecMonitor
+
+        return VecMonitor(venv)
+    return venv

@@ -1,0 +1,151 @@
+"""Probe a library: enumerate its envs through its own server, run Gymnasium's `check_env` on each through the
+remote client, record spaces, modality and model layouts, and write the catalog JSON to storage.
+
+The catalog lives at ``catalogs/<library>.json`` in the library's store (``spec.storage.uri``, a local directory
+by default). A library that cannot even start (its venv fails to install, its server dies) gets a catalog with
+``error`` set, so the failure is reported and recorded while other libraries carry on.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+import warnings
+from typing import Any
+
+from gymnasium import spaces
+from gymnasium.utils.env_checker import check_env
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from ldm_core.envs import protocol
+from ldm_core.envs.launch import make_env, open_connection
+from ldm_core.envs.libraries import get_library
+from ldm_core.envs.spaces import UnsupportedSpace, action_layout, is_image_space, leaf_spaces, obs_layout
+from ldm_core.specs import EnvLibrary
+from ldm_core.storage import open_store
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def catalog_key(name: str) -> str:
+    """Storage key of a library's catalog."""
+    return f"catalogs/{name}.json"
+
+
+def modality(space: spaces.Space) -> str:
+    """One word for a space: image, vector, discrete, multi-discrete, multi-binary, or mixed (Dict/Tuple)."""
+    kinds = set()
+    for leaf in leaf_spaces(space):
+        if is_image_space(leaf):
+            kinds.add("image")
+        elif isinstance(leaf, spaces.Box):
+            kinds.add("vector")
+        elif isinstance(leaf, spaces.Discrete):
+            kinds.add("discrete")
+        elif isinstance(leaf, spaces.MultiDiscrete):
+            kinds.add("multi-discrete")
+        elif isinstance(leaf, spaces.MultiBinary):
+            kinds.add("multi-binary")
+    if len(kinds) == 1:
+        return kinds.pop()
+    return "mixed:" + "+".join(sorted(kinds)) if kinds else "none"
+
+
+def action_kind(space: spaces.Space) -> str:
+    """Kind of an action space: discrete, continuous, multi-discrete, multi-binary or mixed."""
+    word = modality(space)
+    return "continuous" if word == "vector" else word
+
+
+def check_one(library: str | EnvLibrary, env_id: str, isolation: str | None = None) -> dict[str, Any]:
+    """Check one env through the remote client; returns its catalog record (``ok`` false with ``error``)."""
+    lib = get_library(library)
+    record: dict[str, Any] = {"id": env_id, "ok": False}
+    start = time.perf_counter()
+    try:
+        env = make_env(lib, env_id, seed=0, isolation=isolation)
+    except Exception as exc:
+        record["error"] = f"{type(exc).__name__}: {exc}"
+        return record
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            check_env(env, skip_render_check=True)
+        record["warnings"] = sorted({_ANSI.sub("", str(w.message)).strip() for w in caught})
+        record.update(_describe(env))
+        record["ok"] = True
+    except Exception as exc:
+        record["error"] = f"{type(exc).__name__}: {exc}"
+    finally:
+        env.close()
+        record["seconds"] = round(time.perf_counter() - start, 2)
+    return record
+
+
+def _describe(env: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "observation_space": protocol.space_to_json(env.observation_space),
+        "action_space": protocol.space_to_json(env.action_space),
+        "modality": modality(env.observation_space),
+        "action_kind": action_kind(env.action_space),
+        "max_episode_steps": env.spec.max_episode_steps if env.spec else None,
+        "usable": True,
+    }
+    try:
+        out["obs_layout"] = obs_layout(env.observation_space).to_json()
+        out["action_layout"] = action_layout(env.action_space).to_json()
+    except UnsupportedSpace as exc:  # a valid env the model cannot represent: recorded, marked unusable
+        out["usable"] = False
+        out["unusable_reason"] = str(exc)
+    return out
+
+
+def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_envs: int | None = None,
+                  isolation: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Enumerate and check every env of `library`; write and return its catalog."""
+    lib = get_library(library)
+    name = lib.metadata.name
+    catalog: dict[str, Any] = {"library": name, "spec": lib.spec.model_dump(mode="json"), "envs": [],
+                               "error": None, "probed_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    console = Console(stderr=True)
+    try:
+        conn = open_connection(lib, isolation)
+        try:
+            catalog["server"] = conn.server_info
+            spec = lib.spec
+            ids = conn.call("list", {"api": spec.api, "imports": spec.imports, "ids": spec.envIds,
+                                     "prefix": spec.envPrefix, "regex": spec.envRegex, "exclude": spec.exclude,
+                                     "max": min(spec.maxEnvs, max_envs or spec.maxEnvs)})
+        finally:
+            conn.close()
+    except Exception as exc:  # install failure, server death, bad selection: reported in the catalog
+        catalog["error"] = f"{type(exc).__name__}: {exc}"
+        ids = []
+    with Progress(TextColumn(f"[bold]probe {name}[/]"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
+                  disable=not progress or not ids) as bar:
+        task = bar.add_task("", total=len(ids))
+        for env_id in ids:
+            bar.update(task, description=env_id)
+            catalog["envs"].append(check_one(lib, env_id, isolation))
+            bar.advance(task)
+    catalog["ok"] = sum(r["ok"] for r in catalog["envs"])
+    catalog["failed"] = len(catalog["envs"]) - catalog["ok"]
+    store = open_store(store_uri or lib.spec.storage.uri, endpoint=lib.spec.storage.endpoint,
+                       region=lib.spec.storage.region)
+    store.put_json(catalog_key(name), catalog)
+    catalog["catalog_url"] = store.url(catalog_key(name))
+    return catalog
+
+
+def summarize(catalog: dict[str, Any]) -> dict[str, Any]:
+    """The short form of a catalog (what `apply` and the CLI print)."""
+    return {"library": catalog["library"], "envs": len(catalog["envs"]), "ok": catalog["ok"],
+            "failed": catalog["failed"], "error": catalog["error"], "catalog": catalog.get("catalog_url"),
+            "failures": {r["id"]: r["error"] for r in catalog["envs"] if not r["ok"]}}
+
+
+def apply_library(resource: EnvLibrary) -> dict[str, Any]:
+    """`ldmctl apply -f lib.yaml --local` for an EnvLibrary: probe it and write its catalog."""
+    return summarize(probe_library(resource))

@@ -1,0 +1,81 @@
+"""Stable-Baselines3 adapter: a `VecEnv` over a `RemoteVectorEnv` (one round trip per step for all sub-envs)."""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvObs, VecEnvStepReturn
+
+from ldm_core.envs.client import RemoteVectorEnv
+
+
+class RemoteSB3VecEnv(VecEnv):
+    """SB3's VecEnv contract on top of the SAME_STEP autoreset of `RemoteVectorEnv`.
+
+    As in SB3's DummyVecEnv, an ended sub-env's info carries ``terminal_observation`` and
+    ``TimeLimit.truncated`` (truncated and not terminated), and the returned observation is the reset one.
+    """
+
+    def __init__(self, venv: RemoteVectorEnv) -> None:
+        self.venv = venv
+        self.render_mode = venv.render_mode
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+        self._actions: Any = None
+
+    def reset(self) -> VecEnvObs:
+        """Reset every sub-env with the seeds/options set by `seed()` / `set_options()` (then cleared)."""
+        seeds = [None if s is None else int(s) for s in self._seeds]
+        options = self._options[0] if all(o == self._options[0] for o in self._options) else None
+        obs, infos = self.venv.connection.call("reset", {"seed": seeds, "options": options or None})
+        self.reset_infos = list(infos)
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        """Remember the actions; `step_wait` sends them."""
+        self._actions = actions
+
+    def step_wait(self) -> VecEnvStepReturn:
+        """One batched step through the env server."""
+        obs, rewards, terminated, truncated, infos = self.venv.step_raw(self._actions)
+        dones = terminated | truncated
+        out_infos = []
+        for i, info in enumerate(infos):
+            if dones[i]:
+                step_info = dict(info.get("final_info") or {})
+                step_info["terminal_observation"] = info["final_obs"]
+                step_info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+                self.reset_infos[i] = {k: v for k, v in info.items() if k not in ("final_obs", "final_info")}
+                info = step_info
+            out_infos.append(info)
+        return obs, rewards.astype(np.float32), dones, out_infos
+
+    def close(self) -> None:
+        """Close the sub-envs and their server."""
+        self.venv.close()
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        """RGB frames of every sub-env (needs render_mode='rgb_array')."""
+        return list(self.venv.render())
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        """Only attributes known on the client side (render_mode, spec, spaces) are available remotely."""
+        known = {"render_mode": self.render_mode, "spec": self.venv.spec,
+                 "observation_space": self.observation_space, "action_space": self.action_space}
+        if attr_name not in known:
+            raise AttributeError(f"remote sub-envs do not expose {attr_name!r}")
+        return [known[attr_name]] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        """Remote sub-envs cannot be mutated attribute by attribute."""
+        raise AttributeError(f"cannot set {attr_name!r} on remote sub-envs")
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        """Arbitrary remote method calls are not part of the wire protocol."""
+        raise AttributeError(f"cannot call {method_name!r} on remote sub-envs")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        """Remote sub-envs are never wrapped by client-side wrappers."""
+        return [False] * len(self._get_indices(indices))

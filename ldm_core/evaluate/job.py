@@ -1,0 +1,130 @@
+"""Evaluate a pretrained LDM against its dataset's reference runs, store the record and write the report.
+
+`evaluate_model` is the work: load the checkpoint, take each env's anchors from the dataset manifest
+(`scores.choose_anchors` over the env's *included* runs), run the protocol (`rollout.run_rollouts`, every env
+and rollout in one batch), and write `eval/<name>/evaluation.json` then the report beside it, in the store of the
+PretrainJob's output. A finished evaluation (its record exists) is reused, not re-run, unless `force`.
+"""
+
+from __future__ import annotations
+
+import posixpath
+import time
+from collections import defaultdict
+from datetime import datetime, timezone
+from typing import Any
+
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from ldm_core.data.schema import DatasetManifest, DatasetRun
+from ldm_core.data.windows import open_manifest
+from ldm_core.evaluate.report import write_report
+from ldm_core.evaluate.result import EnvResult, EvaluationResult, evaluation_key
+from ldm_core.evaluate.rollout import run_rollouts
+from ldm_core.evaluate.scores import AnchorRun, choose_anchors
+from ldm_core.specs.pretrain import EvaluationSpec, PretrainJob
+from ldm_core.storage import Store, open_store
+
+MODEL_DIR = "model"  # where the trainer saves the final model inside a PretrainJob's output
+
+
+class EvaluationError(ValueError):
+    """The evaluation cannot start (no model, env without a reference run, …); the message names it."""
+
+
+def included_runs_by_env(dataset: DatasetManifest) -> dict[str, list[DatasetRun]]:
+    """'library/env_id' → the dataset's included runs on that env."""
+    out: dict[str, list[DatasetRun]] = defaultdict(list)
+    for run in dataset.included:
+        out[f"{run.library}/{run.env_id}"].append(run)
+    return dict(out)
+
+
+def select_envs(dataset: DatasetManifest, requested: list[str]) -> list[tuple[str, str]]:
+    """The ('library', 'env_id') pairs to evaluate: `requested` ('library/env_id'), or every env of the dataset."""
+    runs = included_runs_by_env(dataset)
+    keys = requested or sorted(runs)
+    missing = [k for k in keys if k not in runs]
+    if missing:
+        raise EvaluationError(f"evaluation.envs: {missing} have no included reference run in dataset "
+                              f"{dataset.name!r} (it has: {', '.join(sorted(runs)) or 'none'})")
+    return [tuple(k.split("/", 1)) for k in keys]  # type: ignore[misc]
+
+
+def evaluate_model(model_uri: str, dataset_uri: str, spec: EvaluationSpec, store: Store, name: str,
+                   device: str = "cpu", force: bool = False, progress: bool = True) -> EvaluationResult:
+    """Evaluate the model at `model_uri` by `spec`; record and report go to `store` under `eval/<name>/`."""
+    key = evaluation_key(name)
+    if store.exists(key) and not force:
+        result = EvaluationResult.model_validate(store.get_json(key))
+        write_report(store, result)
+        return result
+    from ldm_core.model.checkpoint import load_model
+    from ldm_core.model.policy import Policy
+
+    dataset = open_manifest(dataset_uri)
+    envs = select_envs(dataset, spec.envs)
+    runs = included_runs_by_env(dataset)
+    policy = Policy(load_model(model_uri, device=device), device=device)
+    t0 = time.perf_counter()
+    with Progress(TextColumn("[bold]evaluation"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.description}"), disable=not progress) as bar:
+        task = bar.add_task("", total=len(envs) * spec.rollouts * spec.episodes)
+
+        def on_episode(env_key: str, rollout: int, episode: int, ret: float) -> None:
+            bar.update(task, advance=1, description=f"{env_key} r{rollout} ep{episode}: {ret:.4g}")
+
+        returns = run_rollouts(policy, envs, spec.rollouts, spec.episodes, spec.seed, spec.maxStepsPerEpisode,
+                               on_episode=on_episode)
+    env_results = []
+    for r in returns:
+        env_runs = runs[f"{r.library}/{r.env_id}"]
+        anchors = choose_anchors(AnchorRun(x.run_id, x.candidate, x.first10_mean, x.last10_mean) for x in env_runs)
+        env_results.append(EnvResult(
+            library=r.library, env_id=r.env_id, episode_returns=r.returns, episode_lengths=r.lengths,
+            poor=anchors.poor, reference=anchors.reference, anchor_run=anchors.run_id,
+            anchor_candidate=anchors.candidate, runs_on_env=len(env_runs), error=r.error))
+    result = EvaluationResult(
+        name=name, model=model_uri, dataset=dataset_uri, rollouts=spec.rollouts, episodes=spec.episodes,
+        seed=spec.seed, max_steps_per_episode=spec.maxStepsPerEpisode, envs=env_results,
+        wall_s=time.perf_counter() - t0, created=datetime.now(timezone.utc).isoformat(timespec="seconds"))
+    store.put_json(key, result.model_dump(mode="json"))
+    write_report(store, result)
+    return result
+
+
+def resolve_model(model: str) -> tuple[str, Store]:
+    """A model argument → (checkpoint URI, the store of its PretrainJob output where evaluations live).
+
+    Accepts a PretrainJob output (holding ``model/config.json``), the checkpoint folder itself, or a bare name
+    looked up as ``./ldm-store/models/<name>`` (the PretrainJob default output).
+    """
+    candidates = [model] if ("/" in model or model.startswith(".")) else [model, f"./ldm-store/models/{model}"]
+    for uri in candidates:
+        out = open_store(uri)
+        if out.exists(f"{MODEL_DIR}/config.json") or out.list("eval/"):
+            return out.url(MODEL_DIR), out
+        if out.exists("config.json"):
+            parent = posixpath.dirname(uri.rstrip("/")) or "."
+            return uri, open_store(parent)
+    raise EvaluationError(f"no model at {' or '.join(candidates)}: expected a PretrainJob output (with "
+                          f"{MODEL_DIR}/config.json) or a checkpoint folder (with config.json)")
+
+
+def run_evaluation(resource: PretrainJob, device: str = "cpu", force: bool = False,
+                   progress: bool = True) -> dict[str, Any]:
+    """Evaluate a trained PretrainJob by its `spec.evaluation` (defaults when absent); returns the summary."""
+    spec = resource.spec
+    model_uri, store = resolve_model(spec.output)
+    result = evaluate_model(model_uri, spec.dataset, spec.evaluation or EvaluationSpec(), store,
+                            resource.metadata.name, device=device, force=force, progress=progress)
+    return report_summary(store, result)
+
+
+def report_summary(store: Store, result: EvaluationResult) -> dict[str, Any]:
+    """The report's summary.json content plus where the report files are."""
+    from ldm_core.evaluate.result import report_prefix
+
+    prefix = report_prefix(result.name)
+    return {**store.get_json(prefix + "summary.json"), "report": store.url(prefix + "report.md"),
+            "html": store.url(prefix + "report.html"), "png": store.url(prefix + "threshold.png")}

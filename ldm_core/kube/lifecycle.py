@@ -1,0 +1,115 @@
+"""Pure decisions about children: what state a Job/PyTorchJob is in, whether to create, wait, retry or fail.
+
+A unit's attempts are its children carrying the same unit label; attempt n+1 is created only after
+attempt n failed and its backoff (`backoff_s · 2^(n)`) has elapsed, up to `max_retries` retries.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from ldm_core.kube.manifests import LABEL_ATTEMPT
+
+ChildState = Literal["Pending", "Running", "Succeeded", "Failed"]
+
+
+def _true_conditions(obj: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    conds = (obj.get("status") or {}).get("conditions") or []
+    return {c.get("type", ""): c for c in conds if c.get("status") == "True"}
+
+
+def child_state(obj: dict[str, Any]) -> ChildState:
+    """The phase of a batch/v1 Job or a Kubeflow PyTorchJob from its status conditions."""
+    conds = _true_conditions(obj)
+    if "Complete" in conds or "Succeeded" in conds:
+        return "Succeeded"
+    if "Failed" in conds:
+        return "Failed"
+    status = obj.get("status") or {}
+    if status.get("active") or "Running" in conds or "Restarting" in conds:
+        return "Running"
+    return "Pending"
+
+
+def failure_reason(obj: dict[str, Any]) -> str:
+    """`reason: message` of a failed child's Failed condition."""
+    cond = _true_conditions(obj).get("Failed", {})
+    reason, message = cond.get("reason", "Failed"), cond.get("message", "")
+    return f"{reason}: {message}" if message else reason
+
+
+def _time(obj: dict[str, Any]) -> dt.datetime | None:
+    cond = _true_conditions(obj).get("Failed", {})
+    raw = cond.get("lastTransitionTime") or (obj.get("status") or {}).get("completionTime")
+    if not raw:
+        return None
+    return dt.datetime.fromisoformat(raw.replace("Z", "+00:00"))
+
+
+def attempt_of(obj: dict[str, Any]) -> int:
+    """The attempt number recorded in a child's labels."""
+    return int(obj.get("metadata", {}).get("labels", {}).get(LABEL_ATTEMPT, "0"))
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What to do about one unit: create `attempt`, wait, or report the unit done / failed (with `reason`)."""
+
+    action: Literal["create", "wait", "succeeded", "failed"]
+    attempt: int = 0
+    reason: str = ""
+    state: ChildState = "Pending"
+
+
+def decide(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
+           now: dt.datetime | None = None) -> Decision:
+    """Decide the next step of a unit from its existing attempts (any order)."""
+    if not attempts:
+        return Decision("create", 0)
+    latest = max(attempts, key=attempt_of)
+    n = attempt_of(latest)
+    state = child_state(latest)
+    if state == "Succeeded":
+        return Decision("succeeded", n, state=state)
+    if state != "Failed":
+        return Decision("wait", n, state=state)
+    reason = failure_reason(latest)
+    if n >= max_retries:
+        return Decision("failed", n, f"failed {n + 1} times; last: {reason}", state=state)
+    failed_at = _time(latest)
+    now = now or dt.datetime.now(dt.timezone.utc)
+    if failed_at is not None and (now - failed_at).total_seconds() < backoff_s * 2 ** n:
+        return Decision("wait", n, f"retrying after backoff; last: {reason}", state="Running")
+    return Decision("create", n + 1, reason, state="Running")
+
+
+def set_condition(conditions: list[dict[str, Any]], type_: str, status: bool, reason: str = "",
+                  message: str = "", now: str | None = None) -> list[dict[str, Any]]:
+    """Return `conditions` with `type_` set; lastTransitionTime changes only when the status flips."""
+    now = now or dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")
+    value = "True" if status else "False"
+    out, found = [], False
+    for cond in conditions:
+        if cond.get("type") == type_:
+            found = True
+            changed = cond.get("status") != value
+            cond = {**cond, "status": value, "reason": reason, "message": message,
+                    "lastTransitionTime": now if changed else cond.get("lastTransitionTime", now)}
+        out.append(cond)
+    if not found:
+        out.append({"type": type_, "status": value, "reason": reason, "message": message, "lastTransitionTime": now})
+    return out
+
+
+PHASE_CONDITIONS = ("Running", "Succeeded", "Failed")
+
+
+def phase_conditions(conditions: list[dict[str, Any]], phase: str, reason: str,
+                     message: str = "") -> list[dict[str, Any]]:
+    """Conditions for a phase: the phase's own condition True (with reason), the other phase conditions False."""
+    for type_ in PHASE_CONDITIONS:
+        active = type_ == phase
+        conditions = set_condition(conditions, type_, active, reason if active else "", message if active else "")
+    return conditions

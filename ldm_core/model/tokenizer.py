@@ -1,0 +1,109 @@
+"""Value tokenization: raw per-dim values → integer bins / categories, and back.
+
+* Continuous observation dims and rewards: μ-law companding (Gato's ``F(x) = sgn(x)·log(1+μ|x|)/log(1+μM)``,
+  μ=100, M=256 by default; |x| > M saturates at ±1) followed by ``n_bins`` uniform bins over [-1, 1].
+  `decode_continuous` maps a bin to its centre and inverts the μ-law.
+* Continuous **actions** are bounded by their Box, so they are *not* μ-law companded: the value is clipped to
+  [low, high], mapped linearly onto [-1, 1] and binned uniformly. Every bin then covers ``(high-low)/n_bins`` of
+  the Box — μ-law would spend half the bins of a [-2, 2] Box on |a| < 0.1 and leave the outer bins unused. The
+  same class index is the decoder's target and the previous-action input, so input and output share one
+  action code. `decode_action` maps a class to its bin centre in the Box (always inside the bounds).
+* Categorical dims keep their 0-based category index (< `MAX_CATEGORIES`).
+
+Non-finite values are rejected here, where every path into the model (training batches and deployment) passes,
+with an error naming the field: a NaN in a shard fails the first batch that holds it instead of silently
+landing in an edge bin.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from ldm_core.envs.spaces import MAX_CATEGORIES
+
+
+class TokenizationError(ValueError):
+    """A value the model cannot tokenize (NaN, ±inf, category out of range); the message names the field."""
+
+
+@dataclass(frozen=True)
+class TokenizerConfig:
+    """Settings of the value tokenizer (saved with every checkpoint)."""
+
+    mu: float = 100.0
+    M: float = 256.0
+    n_bins: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.mu <= 0 or self.M <= 0:
+            raise ValueError(f"tokenizer mu and M must be > 0, got mu={self.mu}, M={self.M}")
+        if self.n_bins < 2 or self.n_bins < MAX_CATEGORIES:
+            raise ValueError(f"tokenizer n_bins must be >= {MAX_CATEGORIES} (the category limit), got {self.n_bins}")
+
+
+def check_finite(name: str, x: torch.Tensor, where: torch.Tensor | None = None) -> None:
+    """Raise `TokenizationError` naming `name` if `x` (restricted to `where`) holds NaN or ±inf."""
+    bad = ~torch.isfinite(x)
+    if where is not None:
+        bad &= where
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise TokenizationError(f"{name} holds a non-finite value ({float(x[idx])}) at index {idx}")
+
+
+def mu_law(x: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """μ-law companding into [-1, 1] (saturating beyond ±M)."""
+    y = torch.sign(x) * torch.log1p(cfg.mu * x.abs()) / math.log1p(cfg.mu * cfg.M)
+    return y.clamp(-1.0, 1.0)
+
+
+def inverse_mu_law(y: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """Inverse of `mu_law` on [-1, 1]."""
+    return torch.sign(y) * torch.expm1(y.abs() * math.log1p(cfg.mu * cfg.M)) / cfg.mu
+
+
+def uniform_bin(y: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """[-1, 1] → bin index in [0, n_bins) (int64); values outside are clamped to the edge bins."""
+    return ((y + 1.0) * (n_bins / 2.0)).floor().clamp(0, n_bins - 1).long()
+
+
+def bin_centre(idx: torch.Tensor, n_bins: int) -> torch.Tensor:
+    """Bin index → the centre of its interval in [-1, 1] (float32)."""
+    return (idx.float() + 0.5) * (2.0 / n_bins) - 1.0
+
+
+def encode_continuous(x: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """Unbounded continuous value (obs dim, reward) → bin index."""
+    return uniform_bin(mu_law(x.float(), cfg), cfg.n_bins)
+
+
+def decode_continuous(idx: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """Bin index → value (bin centre, μ-law inverted)."""
+    return inverse_mu_law(bin_centre(idx, cfg.n_bins), cfg)
+
+
+def encode_action(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """Bounded continuous action → class index (clipped to the Box, linear onto [-1, 1], uniform bins)."""
+    span = (high - low).clamp_min(1e-12)
+    y = (x.float().clamp(min=low, max=high) - low) / span * 2.0 - 1.0
+    return uniform_bin(y, cfg.n_bins)
+
+
+def decode_action(idx: torch.Tensor, low: torch.Tensor, high: torch.Tensor, cfg: TokenizerConfig) -> torch.Tensor:
+    """Class index → continuous action at the bin centre, inside [low, high]."""
+    y = bin_centre(idx, cfg.n_bins)
+    return (low + (y + 1.0) * 0.5 * (high - low)).clamp(min=low, max=high)
+
+
+def encode_category(name: str, x: torch.Tensor, sizes: torch.Tensor, where: torch.Tensor) -> torch.Tensor:
+    """Categorical values (float indices) → int64 indices; raises if a value at `where` is not in [0, size)."""
+    idx = torch.round(x).long()
+    bad = where & ((idx < 0) | (idx >= sizes) | (idx.float() != x))
+    if bool(bad.any()):
+        pos = tuple(int(i) for i in bad.nonzero()[0])
+        raise TokenizationError(
+            f"{name} at index {pos} holds {float(x[pos])}, not a category index in [0, {int(sizes[pos])})")
+    return idx.clamp(0, MAX_CATEGORIES - 1)

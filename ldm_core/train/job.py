@@ -1,0 +1,74 @@
+"""`PretrainJob` on one machine (`ldmctl apply -f pretrain.yaml --local`) and inside a torchrun worker.
+
+Locally the job runs as `processes(spec)` processes: `nodes × gpusPerNode` on GPUs, `nodes` CPU processes when
+gpusPerNode is 0 (each one a gloo rank, as the nodes of a cluster would be). One process runs in this
+interpreter; several are spawned with the torchrun variables set (`distributed.spawn_local`). On a cluster
+the operator turns the resource into a PyTorchJob whose workers run `jobs/pretrain.py`, i.e. `main()` here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from ldm_core.specs.load import parse_document
+from ldm_core.specs.pretrain import PretrainJob, PretrainJobSpec
+from ldm_core.storage import LocalStore
+from ldm_core.train.distributed import spawn_local
+from ldm_core.train.trainer import output_store, train
+
+
+def processes(spec: PretrainJobSpec) -> int:
+    """How many training processes the job runs as."""
+    return spec.nodes * max(spec.gpusPerNode, 1)
+
+
+def tensorboard_dir(resource: PretrainJob) -> Path:
+    """Where TensorBoard events go: `tensorboard/` beside the checkpoints on local disk, else ./runs/<name>."""
+    store = output_store(resource.spec)
+    if isinstance(store, LocalStore):
+        return store.local_path("tensorboard")
+    return Path("runs") / resource.metadata.name
+
+
+def _train(resource: PretrainJob, progress: bool | None) -> dict[str, Any]:
+    summary = train(resource.spec, tensorboard_dir=tensorboard_dir(resource), progress=progress)
+    summary["job"] = resource.metadata.name
+    return summary
+
+
+def run_pretrain_job(resource: PretrainJob, progress: bool | None = None) -> dict[str, Any]:
+    """Run (or resume) a PretrainJob on this machine; returns the summary (final loss, accuracy, model URI)."""
+    n = processes(resource.spec)
+    if n == 1 or "WORLD_SIZE" in os.environ:
+        return _train(resource, progress)
+    return spawn_local(_train, (resource, False), n)
+
+
+def load_resource(text_or_path: str) -> PretrainJob:
+    """A PretrainJob from a JSON string or a YAML/JSON file (as `--resource` passes it)."""
+    import yaml
+
+    path = Path(text_or_path)
+    doc = yaml.safe_load(path.read_text()) if not text_or_path.lstrip().startswith("{") and path.is_file() \
+        else json.loads(text_or_path)
+    resource = parse_document(doc, source=str(text_or_path)[:80])
+    if not isinstance(resource, PretrainJob):
+        raise ValueError(f"--resource must be a PretrainJob, got {resource.kind}")
+    return resource
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of one training worker (`python jobs/pretrain.py --resource …`, under torchrun or alone)."""
+    parser = argparse.ArgumentParser(description="Run one PretrainJob worker (joins DDP from torchrun variables).")
+    parser.add_argument("--resource", required=True, help="the PretrainJob as a YAML/JSON file or a JSON string")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    resource = load_resource(args.resource)
+    summary = _train(resource, progress=False if args.no_progress else None)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(summary, default=str), flush=True)
+    return 0

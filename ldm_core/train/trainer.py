@@ -1,0 +1,246 @@
+"""The pretraining loop: one LDM on one dataset, one process or a DDP group, resumable exactly from storage.
+
+Step s (0-based) consumes the global batch the `WindowSampler` draws for (seed, s): each rank takes its slice
+and runs it as `accum` micro-batches (gradients summed under `no_sync`, then averaged across ranks by DDP), so
+the update does not depend on how the batch is split over processes. The loss of a step is the mean of its
+micro-batch losses. A checkpoint after step s holds the model, the optimiser, the step, the RNG states and the
+loader position (= s, the sampler being a pure function of the step), so a resumed run replays the same curve.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from ldm_core.data.batch import Batch
+from ldm_core.data.windows import WindowDataset, WindowSampler, iterate_batches
+from ldm_core.model.ldm import LDM
+from ldm_core.model.presets import get_preset
+from ldm_core.specs.pretrain import PretrainJobSpec
+from ldm_core.storage import Store, open_store
+from ldm_core.train.checkpoint import load_latest, save_checkpoint
+from ldm_core.train.distributed import DistContext, init_distributed, shutdown
+from ldm_core.train.metrics import MetricsLogger
+
+MODEL_PREFIX = "model"
+SUMMARY_KEY = "summary.json"
+# Spec fields a checkpoint must agree on to be resumed (others, like steps or checkpointEvery, may change).
+RESUME_FIELDS = ("dataset", "preset", "context", "batchSize", "seed", "sampling", "temperature")
+
+
+class ResumeMismatch(RuntimeError):
+    """The output already holds a checkpoint of a different job; the message names the differing fields."""
+
+
+class _LossModule(nn.Module):
+    """`forward(batch) = model.loss(batch)`, so DDP's hooks (gradient all-reduce) see the training call."""
+
+    def __init__(self, model: LDM) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return self.model.loss(batch)
+
+
+def _rng_state(ctx: DistContext) -> dict[str, torch.Tensor]:
+    state = {"cpu": torch.get_rng_state()}
+    if ctx.device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(ctx.device)
+    return state
+
+
+def _set_rng_state(ctx: DistContext, state: dict[str, torch.Tensor]) -> None:
+    torch.set_rng_state(state["cpu"])
+    if ctx.device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], ctx.device)
+
+
+def output_store(spec: PretrainJobSpec) -> Store:
+    """The store the job writes checkpoints, metrics and the final model to."""
+    return open_store(spec.output, endpoint=spec.storage.endpoint, region=spec.storage.region)
+
+
+def save_final_model(model: LDM, store: Store) -> str:
+    """Save with the model area's `save_model` under `model/` of the store; returns the model's URI."""
+    from ldm_core.model.checkpoint import save_model
+
+    save_model(model, store.sub(MODEL_PREFIX))
+    return store.url(MODEL_PREFIX)
+
+
+class Trainer:
+    """State of one training process: data, model, optimiser, and the step counter."""
+
+    def __init__(self, spec: PretrainJobSpec, ctx: DistContext, *, dataset: WindowDataset | None = None,
+                 tensorboard_dir: str | Path | None = None, progress: bool | None = None) -> None:
+        self.spec, self.ctx = spec, ctx
+        self.store = output_store(spec)
+        torch.manual_seed(spec.seed)  # identical initial weights on every rank
+        overrides = {"context": spec.context} if spec.context else {}
+        self.config = get_preset(spec.preset, **overrides)
+        self.dataset = dataset or WindowDataset.load(spec.dataset, self.config.context,
+                                                     endpoint=spec.storage.endpoint, region=spec.storage.region)
+        micro = spec.microBatchSize or max(1, spec.batchSize // ctx.world)
+        self.sampler = WindowSampler(
+            self.dataset, batch_size=spec.batchSize, micro_batch=micro, seed=spec.seed, rank=ctx.rank,
+            world=ctx.world, sampling=spec.sampling, temperature=spec.temperature)
+        self.model = LDM(self.config).to(ctx.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=spec.lr, betas=spec.betas, eps=spec.eps,
+                                           weight_decay=spec.weightDecay)
+        self.step = 0
+        self._resume()
+        module: nn.Module = _LossModule(self.model)
+        if ctx.distributed:
+            module = nn.parallel.DistributedDataParallel(
+                module, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                find_unused_parameters=True)  # the image encoder idles on vector-only batches
+        self.module = torch.compile(module) if spec.compile else module
+        self.metrics = MetricsLogger(self.store, start_step=self.step, total_steps=spec.steps,
+                                     tensorboard_dir=tensorboard_dir, progress=progress) if ctx.is_main else None
+
+    # ----------------------------------------------------------------------------------------- resume
+    def _fingerprint(self) -> dict[str, Any]:
+        return {k: getattr(self.spec, k) for k in RESUME_FIELDS} | {"world_batch": self.spec.batchSize}
+
+    def _resume(self) -> None:
+        state = load_latest(self.store)
+        if state is None:
+            return
+        saved = state["fingerprint"]
+        diff = [k for k, v in self._fingerprint().items() if saved.get(k) != (list(v) if isinstance(v, tuple) else v)]
+        if diff:
+            raise ResumeMismatch(
+                f"{self.store.url('checkpoints')} holds a checkpoint of a different job "
+                f"(differs in {', '.join(diff)}); use another output or delete it")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state["step"])
+        _set_rng_state(self.ctx, state["rng"])
+
+    def checkpoint(self) -> None:
+        """Rank 0 writes the checkpoint of the current step (atomic; `latest` moves last)."""
+        if not self.ctx.is_main:
+            return
+        fp = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._fingerprint().items()}
+        state = {"step": self.step, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "rng": _rng_state(self.ctx), "loader": {"step": self.step}, "fingerprint": fp}
+        save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
+        if self.metrics:
+            self.metrics.flush()
+
+    # ------------------------------------------------------------------------------------------- steps
+    def _lr(self, step: int) -> float:
+        warm = self.spec.warmupSteps
+        return self.spec.lr * min(1.0, (step + 1) / warm) if warm else self.spec.lr
+
+    def _reduce(self, values: torch.Tensor) -> torch.Tensor:
+        if self.ctx.distributed:
+            dist.all_reduce(values)
+        return values
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.ctx.device.type == "cuda":
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def train_step(self, micro_batches: list[Batch]) -> dict[str, Any]:
+        """One optimiser step over this rank's micro-batches; returns the step's (all-rank) metrics."""
+        for g in self.optimizer.param_groups:
+            g["lr"] = self._lr(self.step)
+        n_env = len(self.dataset.envs)
+        # loss, correct dims, target dims, valid transitions, then correct / target dims per env
+        stats = torch.zeros(4 + 2 * n_env, dtype=torch.float64, device=self.ctx.device)
+        accum = len(micro_batches)
+        for i, batch in enumerate(micro_batches):
+            batch = batch.to(self.ctx.device, non_blocking=True)
+            sync = i == accum - 1 or not isinstance(self.module, nn.parallel.DistributedDataParallel)
+            with (contextlib.nullcontext() if sync else self.module.no_sync()), self._autocast():
+                loss, m = self.module(batch)
+            (loss / accum).backward()
+            stats[0] += m["loss"].double() / accum
+            stats[1] += m["acc"].double() * m["targets"].double()
+            stats[2] += m["targets"].double()
+            stats[3] += batch.valid.sum().double()
+            stats[4:4 + n_env].index_add_(0, batch.env_index, m["seq_correct"].double())
+            stats[4 + n_env:].index_add_(0, batch.env_index, m["seq_targets"].double())
+        grad_norm = None
+        if self.spec.gradClip is not None:
+            grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), self.spec.gradClip))
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.step += 1
+        stats = self._reduce(stats).cpu()
+        per_env = {name: float(stats[4 + e] / stats[4 + n_env + e])
+                   for e, name in enumerate(self.dataset.envs) if stats[4 + n_env + e] > 0}
+        out = {"step": self.step, "loss": float(stats[0] / self.ctx.world),
+               "accuracy": float(stats[1] / stats[2].clamp_min(1)), "accuracy_per_env": per_env,
+               "lr": self._lr(self.step - 1), "transitions": int(stats[3])}
+        if grad_norm is not None:
+            out["grad_norm"] = grad_norm
+        return out
+
+    def run(self, stop_after: int | None = None) -> dict[str, Any]:
+        """Train to `spec.steps` (or for `stop_after` more steps, as if stopped there); returns the summary."""
+        spec, accum = self.spec, self.sampler.accum
+        end = spec.steps if stop_after is None else min(spec.steps, self.step + stop_after)
+        source = iterate_batches(self.sampler, self.step, end, workers=spec.loaderWorkers)
+        last: dict[str, Any] = {}
+        t0 = time.perf_counter()
+        while self.step < end:
+            micro = []
+            for _ in range(accum):
+                step, _m, batch = next(source)
+                assert step == self.step, f"loader at step {step}, trainer at {self.step}"
+                micro.append(batch)
+            last = self.train_step(micro)
+            now = time.perf_counter()
+            last["transitions_per_s"] = last["transitions"] / max(now - t0, 1e-9)
+            t0 = now
+            if self.metrics:
+                self.metrics.log(last)
+            if self.step % spec.checkpointEvery == 0 or self.step == spec.steps:
+                self.checkpoint()
+        return last
+
+    def finish(self) -> dict[str, Any]:
+        """Rank 0 saves the final model and the summary; returns the summary (on every rank)."""
+        summary: dict[str, Any] = {"step": self.step, "output": self.store.uri}
+        if self.ctx.is_main:
+            summary["model"] = save_final_model(self.model, self.store)
+            summary["metrics"] = self.store.url("metrics.jsonl")
+            self.metrics.close()  # type: ignore[union-attr]
+            self.store.put_json(SUMMARY_KEY, summary)
+        return summary
+
+
+def train(spec: PretrainJobSpec, *, tensorboard_dir: str | Path | None = None, progress: bool | None = None,
+          stop_after: int | None = None) -> dict[str, Any]:
+    """Run (or resume) the job `spec` in this process, joining a DDP group if torchrun variables are set.
+
+    Returns a summary: final step, loss, accuracy (overall and per env), throughput, model and metrics URIs.
+    `stop_after` stops after that many steps without saving a final model (the resumable state is the last
+    checkpoint), as a killed job would.
+    """
+    ctx = init_distributed(use_cuda=spec.gpusPerNode > 0 and torch.cuda.is_available())
+    try:
+        trainer = Trainer(spec, ctx, tensorboard_dir=tensorboard_dir, progress=progress)
+        last = trainer.run(stop_after=stop_after)
+        if not last and trainer.metrics and trainer.metrics.lines:  # already complete: report the last step
+            last = json.loads(trainer.metrics.lines[-1])
+        if trainer.step < spec.steps:
+            if trainer.metrics:
+                trainer.metrics.progress.stop()
+            return {"step": trainer.step, "stopped": True, **last}
+        return {**last, **trainer.finish()}
+    finally:
+        shutdown(ctx)
+
+

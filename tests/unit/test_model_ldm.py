@@ -1,0 +1,157 @@
+"""The LDM on mixed real-env batches: shapes, masks, causality, chunked loss, presets, masked argmax, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from ldm_core.envs.spaces import MAX_ACT_DIMS
+from ldm_core.model.checkpoint import CheckpointError, load_model, save_model
+from ldm_core.model.ldm import LDM, STACK, masked_argmax
+from ldm_core.model.presets import PRESETS, get_preset
+from ldm_core.storage import open_store
+from test_model_rollouts import ENVS, make_batch, rollout
+
+
+@pytest.fixture(scope="module")
+def mixed_batch():
+    """Vector, discrete, multi-discrete, tuple, Dict+image envs in one batch (different lengths)."""
+    return make_batch([rollout(name, 12 - i, seed=i) for i, name in enumerate(ENVS)])
+
+
+@pytest.fixture()
+def model() -> LDM:
+    torch.manual_seed(0)
+    return LDM(get_preset("tiny"))
+
+
+def test_shapes_on_a_mixed_batch(model: LDM, mixed_batch) -> None:
+    b, t = mixed_batch.shape
+    idx = model.transition_indices(mixed_batch)
+    assert idx.shape == (b, t, STACK)
+    hidden = model(mixed_batch)
+    assert hidden.shape == (b, t, model.cfg.dim)
+    assert model.logits(hidden).shape == (b, t, MAX_ACT_DIMS, model.cfg.tokenizer.n_bins)
+    loss, metrics = model.loss(mixed_batch)
+    assert torch.isfinite(loss)
+    loss.backward()
+    assert model.image.out.weight.grad.abs().sum() > 0  # the image env reached the CNN
+    # every real action dim of every valid step is a target, nothing else
+    expected = sum(int((mixed_batch.act_sizes[i] >= 0).sum()) * int(mixed_batch.valid[i].sum()) for i in range(b))
+    assert int(metrics["targets"]) == expected == int(metrics["seq_targets"].sum())
+
+
+def test_absent_dims_padding_and_first_step_use_the_padding_rows(model: LDM, mixed_batch) -> None:
+    idx = model.transition_indices(mixed_batch)
+    pad, rows = model.rows.pad, model.rows
+    cart = list(ENVS).index("CartPole-v1")
+    assert (idx[cart, :, 4:128] == pad).all()  # obs dims beyond CartPole's 4
+    assert (idx[cart, :, 128 + 1:128 + 28] == pad).all()  # action dims beyond its 1
+    assert (idx[cart, 0, 128:128 + 28] == pad).all() and idx[cart, 0, -2] == rows.no_prev and idx[cart, 0, -1] == pad
+    assert (idx[cart, 1:, 128] != pad).all()
+    assert float(model.table.weight[pad].detach().abs().sum()) == 0.0
+    # values in absent dims never change the token
+    other = dataclasses.replace(mixed_batch, obs=mixed_batch.obs.clone())
+    other.obs[cart, :, 4:] = 123.0
+    torch.testing.assert_close(model.embed(other), model.embed(mixed_batch), rtol=0, atol=0)
+
+
+def test_categorical_and_continuous_inputs_use_separate_tables(model: LDM, mixed_batch) -> None:
+    idx = model.transition_indices(mixed_batch)
+    lake = list(ENVS).index("FrozenLake-v1")
+    state = mixed_batch.obs[lake, :, 0].long()
+    assert torch.equal(idx[lake, :mixed_batch.valid[lake].sum(), 0],
+                       (model.cfg.tokenizer.n_bins + state)[:mixed_batch.valid[lake].sum()])
+
+
+def test_causality(model: LDM) -> None:
+    batch = make_batch([rollout("Pendulum-v1", 20, seed=3), rollout("MiniGrid-Dict-Image", 20, seed=4)])
+    model.eval()
+    base = model(batch)
+    t0 = 11
+    changed = make_batch([rollout("Pendulum-v1", 20, seed=3), rollout("MiniGrid-Dict-Image", 20, seed=4)])
+    changed.obs[0, t0:, :3] += 0.7
+    changed.obs[1, t0:, 0] = (changed.obs[1, t0:, 0] + 1) % 4  # MiniGrid direction
+    changed.prev_action[0, t0:, 0] = -changed.prev_action[0, t0:, 0]
+    changed.prev_reward[:, t0:] += 5.0
+    changed.image[1, t0:] = 255 - changed.image[1, t0:]
+    out = model(changed)
+    torch.testing.assert_close(out[:, :t0], base[:, :t0], rtol=0, atol=0)
+    assert (out[:, t0:] - base[:, t0:]).abs().amax(-1).min() > 1e-4
+
+
+def test_chunked_loss_equals_unchunked(mixed_batch) -> None:
+    torch.manual_seed(1)
+    big = LDM(get_preset("tiny"))
+    small = LDM(dataclasses.replace(big.cfg, loss_chunk_logits=3000))  # ~1 token per chunk
+    small.load_state_dict(big.state_dict())
+    l1, m1 = big.loss(mixed_batch)
+    l2, m2 = small.loss(mixed_batch)
+    torch.testing.assert_close(l1, l2)
+    assert torch.equal(m1["seq_correct"], m2["seq_correct"])
+    l1.backward()
+    l2.backward()
+    for (name, p1), p2 in zip(big.named_parameters(), small.parameters()):
+        torch.testing.assert_close(p1.grad, p2.grad, msg=name)
+
+
+def test_loss_masks_categories_beyond_the_space(model: LDM) -> None:
+    """A categorical target's loss only normalises over the env's n classes."""
+    batch = make_batch([rollout("CartPole-v1", 8)])
+    with torch.no_grad():
+        model.decoder.weight.view(MAX_ACT_DIMS, -1, model.cfg.dim)[0, 2:] = 0.0
+        model.decoder.weight.view(MAX_ACT_DIMS, -1, model.cfg.dim)[0, :2] = 0.0
+    loss, _ = model.loss(batch)  # uniform over 2 classes, not 1024
+    torch.testing.assert_close(loss, torch.log(torch.tensor(2.0)))
+
+
+def test_masked_argmax_never_returns_an_invalid_action() -> None:
+    torch.manual_seed(0)
+    n_bins = 1024
+    for _ in range(20):
+        sizes = torch.randint(-1, 9, (64, MAX_ACT_DIMS))
+        logits = torch.randn(64, MAX_ACT_DIMS, n_bins) * 10
+        logits[..., 8:] += 100.0  # invalid classes look best
+        logits[torch.rand(logits.shape) < 0.05] = float("nan")
+        logits[torch.rand(logits.shape) < 0.05] = float("inf")
+        logits[:3] = float("nan")  # all-NaN rows
+        cls = masked_argmax(logits, sizes)
+        limit = torch.where(sizes > 0, sizes, torch.where(sizes == 0, n_bins, 1))
+        assert ((cls >= 0) & (cls < limit)).all()
+
+
+def test_presets_match_their_names() -> None:
+    for name in PRESETS:
+        with torch.device("meta"):
+            m = LDM(get_preset(name))
+        total = m.param_breakdown()["total"]
+        if name != "tiny":
+            target = float(name.rstrip("M")) * 1e6
+            assert abs(total - target) <= 0.15 * target, (name, total)
+        assert m.flops_per_transition() > 6 * m.matmul_params()
+    cfg = get_preset("308M")
+    assert (cfg.n_layer, cfg.n_head, cfg.dim, cfg.context) == (12, 12, 768, 2048)
+    assert get_preset("tiny", context=64).context == 64
+    with pytest.raises(KeyError, match="unknown model preset"):
+        get_preset("1B")
+    with pytest.raises(TypeError, match="n_layers"):
+        get_preset("tiny", n_layers=3)
+
+
+def test_checkpoint_round_trip(model: LDM, mixed_batch, tmp_path) -> None:
+    model.eval()
+    save_model(model, tmp_path / "ckpt")
+    loaded = load_model(tmp_path / "ckpt")
+    assert loaded.cfg == model.cfg
+    torch.testing.assert_close(loaded(mixed_batch), model(mixed_batch), rtol=0, atol=0)
+    store = open_store(str(tmp_path / "store")).sub("models/m1")
+    save_model(model, store)
+    assert store.get_json("config.json")["config"]["tokenizer"] == {"mu": 100.0, "M": 256.0, "n_bins": 1024}
+    torch.testing.assert_close(load_model(store)(mixed_batch), model(mixed_batch), rtol=0, atol=0)
+    with pytest.raises(CheckpointError, match="missing config.json"):
+        load_model(tmp_path / "nothing-here")
+    (tmp_path / "ckpt" / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="model.safetensors is missing"):
+        load_model(tmp_path / "ckpt")

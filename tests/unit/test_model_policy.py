@@ -1,0 +1,135 @@
+"""Deployment: the KV-cached Policy equals full forwards over its context (across slides), on mixed envs."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ldm_core.model.ldm import LDM
+from ldm_core.model.policy import Policy
+from ldm_core.model.presets import get_preset
+from test_model_rollouts import ENVS, Rollout, make_batch, rollout
+
+CONTEXT, SLIDE = 10, 3
+
+
+def _window_starts(steps: int) -> list[int]:
+    """Start (stream index) of the context window at each step, by the Policy's documented slide rule."""
+    starts, start, length = [], 0, 0
+    for _ in range(steps):
+        if length == CONTEXT:
+            start, length = start + SLIDE, length - SLIDE
+        length += 1
+        starts.append(start)
+    return starts
+
+
+def _replay(policy: Policy, rollouts: list[Rollout], steps: int, skip: set[tuple[int, int]] = frozenset()):
+    """Feed the recorded streams to the policy; yield (step, logits of the envs that acted, their rows)."""
+    n = len(rollouts)
+    cursor = [0] * n
+    for _ in range(steps):
+        rows = [i for i in range(n) if (i, cursor[i]) not in skip]
+        obs = [r.obs[cursor[i]] if i in rows else None for i, r in enumerate(rollouts)]
+        prev = [r.action[cursor[i] - 1] if cursor[i] else None for i, r in enumerate(rollouts)]
+        reward = [r.reward[cursor[i] - 1] if cursor[i] else 0.0 for i, r in enumerate(rollouts)]
+        term = [r.terminated[cursor[i] - 1] if cursor[i] else False for i, r in enumerate(rollouts)]
+        trunc = [r.truncated[cursor[i] - 1] if cursor[i] else False for i, r in enumerate(rollouts)]
+        actions = policy.act(obs, prev, reward, term, trunc)
+        for i in range(n):
+            if i in rows:
+                assert rollouts[i].act_space.contains(actions[i]), (rollouts[i].name, actions[i])
+            else:
+                assert actions[i] is None
+        yield [cursor[i] for i in rows], policy.last_logits, rows
+        for i in rows:
+            cursor[i] += 1
+
+
+@pytest.fixture(scope="module")
+def setup():
+    torch.manual_seed(0)
+    model = LDM(get_preset("tiny", context=CONTEXT)).eval()
+    steps = 3 * CONTEXT + 2
+    rollouts = [rollout(name, steps, seed=i, eps=0.5) for i, name in enumerate(ENVS)]
+    return model, rollouts, steps
+
+
+def test_kv_cache_equals_full_forward_across_slides(setup) -> None:
+    model, rollouts, steps = setup
+    policy = Policy(model, slide=SLIDE)
+    policy.reset([(r.obs_space, r.act_space) for r in rollouts])
+    starts = _window_starts(steps)
+    worst = 0.0
+    for cursors, logits, rows in _replay(policy, rollouts, steps):
+        step = cursors[0]
+        with torch.no_grad():
+            full = model.logits(model(make_batch(rollouts, starts[step], step + 1))[:, -1])
+        worst = max(worst, float((full[rows] - logits).abs().max()))
+    assert worst < 1e-4, worst
+    assert starts[-1] > 2 * SLIDE  # the test went through several slides
+
+
+def test_envs_step_independently(setup) -> None:
+    """Skipping envs (obs None) changes nothing for the others, and each env's result is its own stream's."""
+    model, rollouts, steps = setup
+    solo = {}
+    for i, r in enumerate(rollouts):
+        policy = Policy(model, slide=SLIDE)
+        policy.reset([(r.obs_space, r.act_space)])
+        solo[i] = [lg[0] for _, lg, _ in _replay(policy, [r], 14)]
+    policy = Policy(model, slide=SLIDE)
+    policy.reset([(r.obs_space, r.act_space) for r in rollouts])
+    skip = {(i, c) for i in range(len(rollouts)) for c in range(14) if (i + c) % 3 == 0}
+    seen = {i: [] for i in solo}
+    for cursors, logits, rows in _replay(policy, rollouts, 20, skip):
+        for c, lg, i in zip(cursors, logits, rows):
+            if c < 14:
+                seen[i].append((c, lg))
+    for i, items in seen.items():
+        for c, lg in items:
+            torch.testing.assert_close(lg, solo[i][c], atol=1e-4, rtol=0)
+
+
+def test_reset_env_empties_one_context(setup) -> None:
+    model, rollouts, _ = setup
+    policy = Policy(model, slide=SLIDE)
+    policy.reset([(r.obs_space, r.act_space) for r in rollouts[:2]])
+    list(_replay(policy, rollouts[:2], 4))
+    policy.reset_env(1)
+    obs = [rollouts[0].obs[4], rollouts[1].obs[0]]
+    policy.act(obs, [rollouts[0].action[3], None], [rollouts[0].reward[3], 0.0],
+               [rollouts[0].terminated[3], False], [rollouts[0].truncated[3], False])
+    with torch.no_grad():
+        fresh = model.logits(model(make_batch([rollouts[1]], 0, 1))[:, -1])
+    torch.testing.assert_close(policy.last_logits[1:], fresh, atol=1e-4, rtol=0)
+    assert policy.length.tolist() == [5, 1]
+
+
+def test_continuous_actions_decode_inside_the_box() -> None:
+    torch.manual_seed(0)
+    model = LDM(get_preset("tiny"))
+    with torch.no_grad():  # push the argmax to the outermost bins
+        model.decoder.weight.view(28, 1024, -1)[0, -1] = 50.0 * model.decoder.weight.view(28, 1024, -1)[0, -1]
+    env = gym.make("Pendulum-v1")
+    policy = Policy(model)
+    policy.reset([(env.observation_space, env.action_space)])
+    o, _ = env.reset(seed=0)
+    a, r, term, trunc = None, 0.0, False, False
+    for _ in range(20):
+        (a,) = policy.act([o], [a], [r], [term], [trunc])
+        assert env.action_space.contains(a) and a.dtype == np.float32
+        o, r, term, trunc, _ = env.step(a)
+
+
+def test_act_validates_its_inputs(setup) -> None:
+    model, rollouts, _ = setup
+    policy = Policy(model)
+    policy.reset([(rollouts[0].obs_space, rollouts[0].act_space)])
+    with pytest.raises(ValueError, match="1 envs"):
+        policy.act([None, None], None, [0.0, 0.0], [False] * 2, [False] * 2)
+    policy.act([rollouts[0].obs[0]], None, [0.0], [False], [False])
+    with pytest.raises(ValueError, match="prev_action is required"):
+        policy.act([rollouts[0].obs[1]], [None], [0.0], [False], [False])
