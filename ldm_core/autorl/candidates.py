@@ -32,7 +32,7 @@ class Candidate:
 
     id: str
     algorithm: str
-    cls: str = field(metadata={"doc": "'module:Class' of the SB3 / SB3-Contrib algorithm"})
+    cls: str  # 'module:Class' of the SB3 / SB3-Contrib algorithm
     kwargs: dict[str, Any] = field(default_factory=dict)
     actions: tuple[type, ...] = ALL_ACTIONS
     images: bool = True

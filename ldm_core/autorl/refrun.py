@@ -13,8 +13,6 @@ from datetime import datetime, timezone
 import numpy as np
 
 from ldm_core.autorl.ranking import first_fraction, last_fraction, welch_one_tailed
-from ldm_core.autorl.relabel import reference_of
-from ldm_core.autorl.trial import train
 from ldm_core.data.schema import RunManifest, RunStats
 from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_prefix
 from ldm_core.envs.spaces import action_layout, obs_layout
@@ -29,7 +27,7 @@ class RunFailed(RuntimeError):
 def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int) -> str:
     """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget)."""
     digest = hashlib.sha256(f"{library}|{env_id}|{candidate}|{seed}|{budget}".encode()).hexdigest()[:10]
-    slug = re.sub(r"[^a-z0-9]+", "-", f"{library}-{env_id}".lower()).strip("-")[:36].strip("-")
+    slug = re.sub(r"[^a-z0-9]+", "-", f"{library}-{env_id}".lower()).strip("-")[:30].strip("-")
     return f"{slug}-{candidate.lower()}-s{seed}-{digest}"
 
 
@@ -45,6 +43,8 @@ def run_stats(returns: list[float]) -> RunStats:
 
 def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int | None = None) -> RunManifest:
     """Execute a RefPolicyRun into `store` (skipped when its manifest already exists) → its manifest."""
+    from ldm_core.autorl.relabel import reference_of  # SB3 / torch: only where a run really trains
+    from ldm_core.autorl.trial import train
     from ldm_core.envs.protocol import space_to_json
 
     run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget)

@@ -3,8 +3,8 @@
 * loader: windows × context per second assembled by `WindowSampler` from in-memory decoded streams, one
   process, on vector-observation (and, separately, image) shards written to a temporary local directory; the
   baseline, run in the same process, is a streaming reader decoding the window's Parquet shard on every draw.
-* train: transitions per second of the tiny preset on CPU (1 process), of 2 gloo processes on the same global
-  batch (`ddp_scaling_2proc` = 2-process ÷ 1-process), and on CUDA the 308M preset with its MFU against a bf16
+* train: transitions per second of the tiny preset on CPU (1 process, 1 thread; and with all threads), of 2 gloo
+  processes of 1 thread each on the same global batch (`ddp_scaling_2proc` = 2-process ÷ 1-process), and on CUDA the 308M preset with its MFU against a bf16
   matmul measured in the same run (`null` where no GPU).
 """
 
@@ -134,10 +134,16 @@ def bench_train(steps: int = 8, warmup: int = 2) -> dict[str, Any]:
                         checkpointEvery=10**6, seed=0)
             return PretrainJobSpec(**{**base, **kw})
 
+        # One intra-op thread per process on both sides: the ratio is what the second process (core) adds.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
         one = _throughput(spec("one"), warmup)["transitions_per_s"]
+        torch.set_num_threads(threads)
+        all_threads = _throughput(spec("all"), warmup)["transitions_per_s"]
         two = spawn_local(_throughput, (spec("two", nodes=2), warmup), 2)["transitions_per_s"]
         out: dict[str, Any] = {
             "train_transitions_per_s": round(one),
+            f"train_transitions_per_s_{threads}threads": round(all_threads),
             "train_2proc_transitions_per_s": round(two),
             "ddp_scaling_2proc": round(two / one, 3),
             "gpu": None, "gpu_308m_transitions_per_s": None, "gpu_308m_mfu": None,

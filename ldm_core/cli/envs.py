@@ -1,7 +1,105 @@
-"""CLI commands of the 'envs' area."""
+"""CLI commands of the 'envs' area: `ldmctl library list|probe`, `ldmctl env check`, `ldmctl bench env-api`."""
+
+from __future__ import annotations
+
+from typing import Optional
 
 import typer
+from rich.table import Table
+
+from ldm_core.cli.bench import bench_app
+from ldm_core.cli.common import console, fail, out, print_json_line
+
+library_app = typer.Typer(help="Environment libraries: list the catalog, probe a library.", no_args_is_help=True)
+env_app = typer.Typer(help="Single environments: check one through the Environments API.", no_args_is_help=True)
+ISOLATION_HELP = "override the library's isolation: inprocess, subprocess or venv"
+
+
+@library_app.command("list")
+def list_cmd() -> None:
+    """Show the built-in libraries (name, isolation, API, Python, packages, env selection)."""
+    from ldm_core.envs.libraries import builtin_libraries
+
+    table = Table(title="environment libraries")
+    table.add_column("name", no_wrap=True)
+    for col in ("isolation", "api", "python"):
+        table.add_column(col, no_wrap=True)
+    table.add_column("packages", overflow="fold")
+    table.add_column("envs", overflow="fold")
+    for name, lib in sorted(builtin_libraries().items()):
+        s = lib.spec
+        envs = ", ".join(s.envIds) if s.envIds else f"{s.envPrefix or ''}{s.envRegex or ''} (max {s.maxEnvs})"
+        table.add_row(name, s.isolation, s.api, s.python, " ".join(s.packages), envs)
+    out.print(table)
+
+
+@library_app.command("probe")
+def probe_cmd(
+    name: str = typer.Argument(..., help="built-in library name or an EnvLibrary YAML path"),
+    store: Optional[str] = typer.Option(None, "--store", help="storage URI (default: the library's spec.storage)"),
+    max_envs: Optional[int] = typer.Option(None, "--max", min=1, help="check at most this many envs"),
+    isolation: Optional[str] = typer.Option(None, "--isolation", help=ISOLATION_HELP),
+) -> None:
+    """Enumerate the library's envs through its server, `check_env` each remotely, write catalogs/<name>.json."""
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.envs.probe import probe_library, summarize
+
+    try:
+        lib = get_library(name)
+    except (KeyError, ValueError) as exc:
+        fail(str(exc))
+    summary = summarize(probe_library(lib, store, max_envs, isolation))
+    if summary["error"]:
+        console.print(f"[bold red]library {lib.metadata.name} failed:[/] {summary['error']}", highlight=False)
+    for env_id, error in summary["failures"].items():
+        console.print(f"[red]✗ {env_id}[/]: {error}", highlight=False)
+    console.print(f"{summary['ok']}/{summary['envs']} envs passed; catalog: {summary['catalog']}")
+    print_json_line(summary)
+    if summary["error"]:
+        raise typer.Exit(1)
+
+
+@env_app.command("check")
+def check_cmd(
+    library: str = typer.Argument(..., help="built-in library name or an EnvLibrary YAML path"),
+    env_id: str = typer.Argument(..., help="the env id, e.g. CartPole-v1"),
+    isolation: Optional[str] = typer.Option(None, "--isolation", help=ISOLATION_HELP),
+) -> None:
+    """Run Gymnasium's check_env on one env through the remote client and print the verdict."""
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.envs.probe import check_one
+
+    try:
+        lib = get_library(library)
+    except (KeyError, ValueError) as exc:
+        fail(str(exc))
+    record = check_one(lib, env_id, isolation)
+    if record["ok"]:
+        console.print(f"[bold green]PASS[/] {library}/{env_id}: {record['modality']} observations, "
+                      f"{record['action_kind']} actions", highlight=False)
+    else:
+        console.print(f"[bold red]FAIL[/] {library}/{env_id}: {record['error']}", highlight=False)
+    print_json_line(record)
+    if not record["ok"]:
+        raise typer.Exit(1)
+
+
+@bench_app.command("env-api")
+def bench_env_api(
+    rtt_steps: int = typer.Option(5000, help="single-env steps timed for the round-trip median"),
+    batch_steps: int = typer.Option(300, help="batched steps of the 64-env vector (each side)"),
+    ppo_steps: int = typer.Option(20_000, help="PPO timesteps (each side); e.g. 4096 for a quick run"),
+    quick: bool = typer.Option(False, "--quick", help="small budgets: 2000 RTT steps, 100 batches, 4096 PPO steps"),
+) -> None:
+    """CartPole-v1 through the Environments API vs in-process, side by side: RTT, 64-env batch, SB3 PPO."""
+    from ldm_core.bench.env_api import run_env_api_bench
+
+    if quick:
+        rtt_steps, batch_steps, ppo_steps = 2000, 100, 4096
+    print_json_line(run_env_api_bench(rtt_steps, batch_steps, ppo_steps, log=console.print))
 
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands (and its `bench` commands) to the CLI."""
+    app.add_typer(library_app, name="library")
+    app.add_typer(env_app, name="env")

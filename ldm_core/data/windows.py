@@ -127,20 +127,17 @@ class WindowDataset:
         if isinstance(manifest, str):
             manifest = open_manifest(manifest, endpoint=endpoint, region=region)
         store = open_store(manifest.store, endpoint=endpoint, region=region)
-        included = manifest.included
-        env_names = sorted({f"{r.library}/{r.env_id}" for r in included})
-        runs: list[RunLayout] = []
-        jobs: list[tuple[int, RunManifest, StreamInfo]] = []
-        for entry in included:
+        manifests: list[RunManifest] = []
+        for entry in manifest.included:
             try:
-                rm = RunManifest.model_validate(store.get_json(entry.manifest_key))
+                manifests.append(RunManifest.model_validate(store.get_json(entry.manifest_key)))
             except StorageError as exc:
                 raise DatasetError(f"run {entry.run_id}: {exc}") from exc
             except ValueError as exc:
                 raise DatasetError(f"run manifest {store.url(entry.manifest_key)} is invalid: {exc}") from exc
-            layout = run_layout(rm, env_names.index(f"{rm.library}/{rm.env_id}"))
-            runs.append(layout)
-            jobs += [(len(runs) - 1, rm, s) for s in rm.streams if s.transitions > 0]
+        env_names = sorted({f"{rm.library}/{rm.env_id}" for rm in manifests})
+        runs = [run_layout(rm, env_names.index(f"{rm.library}/{rm.env_id}")) for rm in manifests]
+        jobs = [(i, rm, s) for i, rm in enumerate(manifests) for s in rm.streams if s.transitions > 0]
 
         def read(job: tuple[int, RunManifest, StreamInfo]) -> StreamArrays:
             _, rm, info = job
@@ -184,7 +181,8 @@ class WindowDataset:
         run = self.stream_run[stream_idx]
         any_image = bool(self._has_image[run].any())
         obs = np.zeros((b, t, MAX_OBS_DIMS), np.float32)
-        image = np.zeros((b, t, *IMAGE_SHAPE), np.uint8) if any_image else None
+        # uninitialised: every image row is either copied or zeroed below (saves a pass over the largest array)
+        image = np.empty((b, t, *IMAGE_SHAPE), np.uint8) if any_image else None
         prev_action = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
         target = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
         prev_reward = np.zeros((b, t), np.float32)
@@ -198,8 +196,12 @@ class WindowDataset:
             d = s.obs.shape[1]
             na = s.action.shape[1]
             obs[i, :n, :d] = s.obs[a:e]
-            if s.image is not None:
-                image[i, :n] = s.image[a:e]  # type: ignore[index]
+            if image is not None:
+                if s.image is not None:
+                    image[i, :n] = s.image[a:e]
+                    image[i, n:] = 0
+                else:
+                    image[i] = 0
             target[i, :n, :na] = s.ref_action[a:e]
             prev_action[i, 1:n, :na] = s.action[a : e - 1]
             prev_reward[i, 1:n] = s.reward[a : e - 1]

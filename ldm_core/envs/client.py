@@ -61,6 +61,9 @@ class Connection:
         except protocol.ProtocolError as exc:
             self.abort()
             raise EnvServerError(f"env server {self.name} failed during {op!r}: {exc}{self.describe()}") from None
+        except OSError as exc:  # a send on a dead socket
+            self.abort()
+            raise EnvServerError(f"env server {self.name} is gone ({exc}){self.describe()}") from None
         if reply_op == "error":
             raise RemoteEnvError(op, reply)
         return reply
@@ -78,8 +81,8 @@ class Connection:
     def _roundtrip(self, op: str, value: Any, timeout: float | None) -> tuple[str, Any]:
         raise NotImplementedError
 
-    def abort(self) -> None:
-        """Drop the connection without a goodbye (after a timeout or a broken frame)."""
+    def abort(self, graceful: bool = False) -> None:
+        """Drop the connection (after a timeout or a broken frame: without waiting for the server)."""
         self.closed = True
 
     def close(self) -> None:
@@ -89,14 +92,14 @@ class Connection:
                 self._roundtrip("close", None, 5.0)
             except (protocol.ProtocolError, OSError):
                 pass
-        self.abort()
+        self.abort(graceful=True)
 
 
 class SocketConnection(Connection):
     """A connection over a stream socket (socketpair to a child process, or TCP to a sidecar)."""
 
     def __init__(self, sock: Any, name: str, timeout: float | None = None,
-                 on_close: Callable[[], None] | None = None, describe: Callable[[], str] | None = None) -> None:
+                 on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None) -> None:
         super().__init__(name, timeout)
         self.framed = protocol.FramedSocket(sock, self.timeout)
         self._on_close = on_close
@@ -114,21 +117,13 @@ class SocketConnection(Connection):
         self.framed.send(op, value)
         return self.framed.recv()
 
-    def call(self, op: str, value: Any = None, timeout: float | None = None) -> Any:
-        """See `Connection.call`; a send on a dead socket is reported like a dead server."""
-        try:
-            return super().call(op, value, timeout)
-        except (BrokenPipeError, ConnectionResetError) as exc:
-            self.abort()
-            raise EnvServerError(f"env server {self.name} is gone ({exc}){self.describe()}") from None
-
-    def abort(self) -> None:
-        """Close the socket and stop the server process, if we own one."""
+    def abort(self, graceful: bool = False) -> None:
+        """Close the socket and stop the server process, if we own one (killed at once unless `graceful`)."""
         if not self.closed:
             self.closed = True
             self.framed.close()
             if self._on_close is not None:
-                self._on_close()
+                self._on_close(graceful)
 
 
 class LoopbackConnection(Connection):
@@ -321,15 +316,14 @@ class RemoteVectorEnv(_Remote, VectorEnv):
         obs, rewards, terminated, truncated, infos = self.step_raw(actions)
         return obs, rewards, terminated, truncated, self._merge_infos(infos)
 
-    def step_raw(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
-        """Like `step`, but the infos stay one dict per sub-env (what the SB3 adapter needs)."""
+    def step_raw(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, list[list[Any]]]:
+        """Like `step`, but the infos stay as sent: ``[sub-env index, info]`` pairs for the non-empty ones."""
         return tuple(self.connection.call("step", _batch_actions(self.single_action_space, actions)))  # type: ignore
 
-    def _merge_infos(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
+    def _merge_infos(self, infos: list[list[Any]]) -> dict[str, Any]:
         merged: dict[str, Any] = {}
-        for i, info in enumerate(infos):
-            if info:
-                merged = self._add_info(merged, info, i)
+        for i, info in infos:
+            merged = self._add_info(merged, info, i)
         return merged
 
     def render(self) -> Any:

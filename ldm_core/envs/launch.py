@@ -62,14 +62,13 @@ class ServerProcess:
         state = "still running" if code is None else f"exit code {code}"
         return f" [server pid {self.proc.pid}, {state}" + ("; stderr: " + " | ".join(tail) if tail else "") + "]"
 
-    def stop(self) -> None:
-        """Wait briefly for the server to exit after its socket closed, then kill it."""
+    def stop(self, graceful: bool) -> None:
+        """After the socket closed: give a `graceful` server a few seconds to exit, else kill it now."""
         try:
-            self.proc.wait(timeout=5)
+            self.proc.wait(timeout=5 if graceful else 0.05)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-        self.log.close()
 
 
 def resolve_isolation(lib: EnvLibrary, isolation: str | None) -> str:

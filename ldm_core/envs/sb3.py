@@ -28,7 +28,9 @@ class RemoteSB3VecEnv(VecEnv):
         seeds = [None if s is None else int(s) for s in self._seeds]
         options = self._options[0] if all(o == self._options[0] for o in self._options) else None
         obs, infos = self.venv.connection.call("reset", {"seed": seeds, "options": options or None})
-        self.reset_infos = list(infos)
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        for i, info in infos:
+            self.reset_infos[i] = info
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -39,18 +41,18 @@ class RemoteSB3VecEnv(VecEnv):
 
     def step_wait(self) -> VecEnvStepReturn:
         """One batched step through the env server."""
-        obs, rewards, terminated, truncated, infos = self.venv.step_raw(self._actions)
+        obs, rewards, terminated, truncated, sparse = self.venv.step_raw(self._actions)
         dones = terminated | truncated
-        out_infos = []
-        for i, info in enumerate(infos):
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for i, info in sparse:
             if dones[i]:
                 step_info = dict(info.get("final_info") or {})
                 step_info["terminal_observation"] = info["final_obs"]
                 step_info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
                 self.reset_infos[i] = {k: v for k, v in info.items() if k not in ("final_obs", "final_info")}
                 info = step_info
-            out_infos.append(info)
-        return obs, rewards.astype(np.float32), dones, out_infos
+            infos[i] = info
+        return obs, rewards.astype(np.float32), dones, infos
 
     def close(self) -> None:
         """Close the sub-envs and their server."""

@@ -191,7 +191,8 @@ class Session:
                 env = wrapper(env)
             self.envs.append(SubEnv(env, self.api))
         env = self.envs[0].env
-        self._step0 = self.envs[0].step if self.api == "gym21" else env.step
+        self._steps = [sub.step if self.api == "gym21" else sub.env.step for sub in self.envs]
+        self._step0 = self._steps[0]
         self.act_space = env.action_space
         self.act_kind = _space_kind(self.act_space)
         self._discrete = (int(getattr(self.act_space, "start", 0)), int(self.act_space.n)) \
@@ -233,11 +234,11 @@ class Session:
         for i, sub in enumerate(self.envs):
             if mask is not None and not mask[i]:
                 obs.append(self._last_obs[i])
-                infos.append({})
                 continue
             o, info = sub.reset(seed=seeds[i], options=options or None)
             obs.append(o)
-            infos.append(info)
+            if info:
+                infos.append([i, info])
         self._last_obs = obs
         return _stack(obs), infos
 
@@ -246,30 +247,53 @@ class Session:
         self._need_envs()
         if not self.vector:
             return list(self._step0(self._check_action(value, None)))
-        n = len(self.envs)
-        actions = [self._check_action(_unstack(value, i), i) for i in range(n)]
-        obs, infos, errors = [None] * n, [None] * n, []
-        rewards = np.zeros(n, dtype=np.float64)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        for i, sub in enumerate(self.envs):
+        actions = self._split_actions(value)
+        obs, infos, errors = [], [], []
+        rewards, terminated, truncated = [], [], []
+        autoreset = self.autoreset
+        for i, step in enumerate(self._steps):
             try:
-                o, r, te, tr, info = sub.step(actions[i])
-                if self.autoreset and (te or tr):
+                o, r, te, tr, info = step(actions[i])
+                if autoreset and (te or tr):
                     final_obs, final_info = o, info
-                    o, info = sub.reset()
+                    o, info = self.envs[i].reset()
                     info = dict(info)
                     info["final_obs"] = final_obs
                     info["final_info"] = final_info
             except Exception as exc:  # the env's own failure: report it, keep serving the other sub-envs
                 errors.append("sub-env %d: %s: %s" % (i, type(exc).__name__, exc))
                 continue
-            obs[i], infos[i] = o, info
-            rewards[i], terminated[i], truncated[i] = r, te, tr
+            obs.append(o)
+            rewards.append(r)
+            terminated.append(te)
+            truncated.append(tr)
+            if info:
+                infos.append([i, info])
         if errors:
             raise EnvCallError("; ".join(errors))
         self._last_obs = obs
-        return _stack(obs), rewards, terminated, truncated, infos
+        return [_stack(obs), np.array(rewards, dtype=np.float64), np.array(terminated, dtype=bool),
+                np.array(truncated, dtype=bool), infos]
+
+    def _split_actions(self, value):
+        """A batch of actions → one action per sub-env, validated (vectorised for Discrete and Box batches)."""
+        n = len(self.envs)
+        space = self.act_space
+        if self.act_kind in ("Discrete", "Box") and isinstance(value, np.ndarray):
+            expected = (n,) + tuple(space.shape)
+            if value.shape != expected:
+                raise EnvCallError("invalid actions: shape %s, expected %s for %d sub-envs of %s"
+                                   % (value.shape, expected, n, space))
+            if self.act_kind == "Box":
+                return list(value)
+            start, count = self._discrete
+            bad = np.nonzero((value < start) | (value >= start + count))[0] if value.dtype.kind in "iu" \
+                else np.arange(n)
+            if len(bad):
+                i = int(bad[0])
+                raise EnvCallError("invalid action (sub-env %d): %r is not in %s" % (i, value[i].tolist(), space), i)
+            return value.tolist()
+        return [self._check_action(_unstack(value, i), i) for i in range(n)]
 
     def op_render(self, value):
         """Render the first sub-env (or all, for a vector)."""

@@ -153,6 +153,9 @@ def library_image(library: EnvLibrary, settings: ClusterSettings) -> str:
 def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict[str, Any]:
     """The library's env server as a native sidecar (init container, restartPolicy Always) on localhost.
 
+    The trainer container starts once the sidecar's startup probe accepts TCP connections, and the Job
+    completes when the trainer exits (Kubernetes ≥ 1.29 sidecar semantics).
+
     It runs third-party code: non-root, no token, read-only root unless the library's annotation
     `ldm.dev/read-only-root-filesystem: "false"` says it needs to write outside /tmp.
     """
@@ -164,11 +167,10 @@ def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict
         "image": library_image(library, settings),
         "imagePullPolicy": settings.image_pull_policy,
         "restartPolicy": "Always",
-        "env": [
-            {"name": "LDM_ENV_LISTEN", "value": f"tcp://127.0.0.1:{port}"},
-            {"name": "LDM_LIBRARY", "value": resource_arg(library)},
-            {"name": "HOME", "value": "/tmp"},
-        ],
+        # The image's entrypoint is the env server (ldm_core/envs/server.py); these are its arguments.
+        "args": ["--listen", f"tcp://127.0.0.1:{port}", "--api", library.spec.api,
+                 "--imports", ",".join(library.spec.imports)],
+        "env": [{"name": "HOME", "value": "/tmp"}, {"name": "PYTHONUNBUFFERED", "value": "1"}],
         "ports": [{"name": "env-server", "containerPort": port, "protocol": "TCP"}],
         "startupProbe": {"tcpSocket": {"port": port}, "periodSeconds": 2, "failureThreshold": 150},
         "resources": _resources(library.spec.scheduling, settings.envlib_resources),

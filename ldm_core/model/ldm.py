@@ -131,17 +131,20 @@ class ImageEncoder(nn.Module):
         return total + 2 * self.out.in_features * self.out.out_features
 
 
-def rope_tables(cfg: LDMConfig) -> tuple[Tensor, Tensor]:
-    """cos/sin tables (context, head_dim/2) of the rotary embedding."""
+def rope_tables(cfg: LDMConfig) -> Tensor:
+    """Rotary embedding rotations (context, head_dim/2, 2) as (cos, sin) pairs.
+
+    Kept real so that ``module.to(dtype)`` cannot drop the imaginary part; train in fp32 weights + autocast.
+    """
     inv = 1.0 / cfg.rope_theta ** (torch.arange(0, cfg.head_dim, 2, dtype=torch.float64) / cfg.head_dim)
     angles = torch.outer(torch.arange(cfg.context, dtype=torch.float64), inv)
-    return angles.cos().float(), angles.sin().float()
+    return torch.stack([angles.cos(), angles.sin()], dim=-1).float()
 
 
-def apply_rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate (…, T, head_dim) by position; cos/sin broadcast as (…, T, head_dim/2) (rotate-half convention)."""
-    x1, x2 = x.float().chunk(2, dim=-1)
-    return torch.cat((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1).type_as(x)
+def apply_rope(x: Tensor, rot: Tensor) -> Tensor:
+    """Rotate consecutive pairs of the last dim (…, T, head_dim) by `rot` broadcast as (…, T, head_dim/2)."""
+    pairs = torch.view_as_complex(x.float().reshape(*x.shape[:-1], -1, 2))
+    return torch.view_as_real(pairs * rot).flatten(-2).type_as(x)
 
 
 class KVCache:
@@ -199,11 +202,12 @@ class Attention(nn.Module):
         self.wqkv = nn.Linear(cfg.dim, 3 * cfg.dim, bias=False)
         self.wo = nn.Linear(cfg.dim, cfg.dim, bias=False)
 
-    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, cache: StepView | PrefillView | None) -> Tensor:
+    def forward(self, x: Tensor, rot: Tensor, cache: StepView | PrefillView | None) -> Tensor:
         """(B, T, dim) → (B, T, dim)."""
         b, t, d = x.shape
-        q, k, v = self.wqkv(x).view(b, t, 3, self.n_head, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        qkv = self.wqkv(x).view(b, t, 3, self.n_head, self.head_dim).permute(2, 0, 3, 1, 4)
+        q, k = apply_rope(qkv[:2], rot).unbind(0)
+        v = qkv[2]
         mask = None
         if cache is not None:
             k, v, mask = cache.update(self.layer, k, v)
@@ -235,9 +239,9 @@ class Block(nn.Module):
         self.mlp_norm = nn.RMSNorm(cfg.dim, eps=cfg.norm_eps)
         self.mlp = SwiGLU(cfg)
 
-    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, cache: StepView | PrefillView | None) -> Tensor:
+    def forward(self, x: Tensor, rot: Tensor, cache: StepView | PrefillView | None) -> Tensor:
         """(B, T, dim) → (B, T, dim)."""
-        x = x + self.attn(self.attn_norm(x), cos, sin, cache)
+        x = x + self.attn(self.attn_norm(x), rot, cache)
         return x + self.mlp(self.mlp_norm(x))
 
 
@@ -256,9 +260,7 @@ class LDM(nn.Module):
         self.layers = nn.ModuleList(Block(cfg, i) for i in range(cfg.n_layer))
         self.norm = nn.RMSNorm(cfg.dim, eps=cfg.norm_eps)
         self.decoder = nn.Linear(cfg.dim, MAX_ACT_DIMS * cfg.tokenizer.n_bins, bias=False)
-        cos, sin = rope_tables(cfg)
-        self.register_buffer("rope_cos", cos, persistent=False)
-        self.register_buffer("rope_sin", sin, persistent=False)
+        self.register_buffer("rope", rope_tables(cfg), persistent=False)
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
@@ -297,7 +299,8 @@ class LDM(nn.Module):
         reward = torch.where(batch.first, rows.no_prev, reward)
         flags = rows.flags + 2 * batch.prev_terminated.long() + batch.prev_truncated.long()
         flags = torch.where(batch.first, pad, flags)
-        return torch.cat([obs, act, reward[..., None], flags[..., None]], dim=-1)
+        prev_scalars = torch.where(valid, torch.stack([reward, flags], dim=-1), pad)  # padding steps: bias only
+        return torch.cat([obs, act, prev_scalars], dim=-1)
 
     def encode_actions(self, name: str, actions: Tensor, batch: Batch, present: Tensor) -> Tensor:
         """(B, T, 28) raw actions → class indices (bin for continuous, category for discrete); -1 where absent.
@@ -319,7 +322,9 @@ class LDM(nn.Module):
         if self.proj is not None:
             x = self.proj(x)
         x = x.view(b, t, self.cfg.dim) + self.token_bias
-        if batch.image is not None and bool(batch.has_image.any()):
+        if bool(batch.has_image.any()):
+            if batch.image is None:
+                raise ValueError("batch.has_image marks sequences with images but batch.image is None")
             seqs = batch.has_image.nonzero().squeeze(1)
             img = self.image(batch.image[seqs].reshape(-1, *IMAGE_SHAPE)).view(len(seqs), t, -1)
             x = x.index_add(0, seqs, img.to(x.dtype))
@@ -332,20 +337,24 @@ class LDM(nn.Module):
             t = x.shape[1]
             if t > self.cfg.context:
                 raise ValueError(f"sequence of {t} transitions exceeds the model context {self.cfg.context}")
-            cos, sin = self.rope_cos[:t], self.rope_sin[:t]
+            rot = torch.view_as_complex(self.rope[:t].float())
         else:
-            cos, sin = self.rope_cos[pos][:, None, None], self.rope_sin[pos][:, None, None]
+            rot = torch.view_as_complex(self.rope[pos].float())[:, None, None]
         for layer in self.layers:
-            x = layer(x, cos, sin, cache)
+            x = layer(x, rot, cache)
         return self.norm(x)
 
     def forward(self, batch: Batch) -> Tensor:
         """Hidden states (B, T, dim) of every step (full causal forward)."""
         return self.backbone(self.embed(batch))
 
-    def logits(self, hidden: Tensor) -> Tensor:
-        """(…, dim) → (…, MAX_ACT_DIMS, n_bins) raw logits (small inputs only: deployment, tests)."""
-        return self.decoder(hidden).view(*hidden.shape[:-1], MAX_ACT_DIMS, self.cfg.tokenizer.n_bins)
+    def logits(self, hidden: Tensor, dims: Tensor | None = None) -> Tensor:
+        """(…, dim) → (…, A, n_bins) raw logits of action dims `dims` (default: all 28), for small inputs."""
+        n_bins = self.cfg.tokenizer.n_bins
+        if dims is None:
+            return self.decoder(hidden).view(*hidden.shape[:-1], MAX_ACT_DIMS, n_bins)
+        weight = self.decoder.weight.view(MAX_ACT_DIMS, n_bins, -1)[dims].reshape(len(dims) * n_bins, -1)
+        return (hidden @ weight.t()).view(*hidden.shape[:-1], len(dims), n_bins)
 
     # ----------------------------------------------------------------------------------------------- loss
     def loss(self, batch: Batch) -> tuple[Tensor, dict[str, Tensor]]:
@@ -365,7 +374,9 @@ class LDM(nn.Module):
         target = target.reshape(b * t, MAX_ACT_DIMS)[sel][:, active]
         sizes = batch.act_sizes[:, active]
         n_cls = torch.where(sizes > 0, sizes, n_bins)[seq]  # absent dims keep all classes (ignored anyway)
-        weight = self.decoder.weight.view(MAX_ACT_DIMS, n_bins, -1)[active].reshape(len(active) * n_bins, -1)
+        weight = self.decoder.weight
+        if len(active) < MAX_ACT_DIMS:
+            weight = weight.view(MAX_ACT_DIMS, n_bins, -1)[active].reshape(len(active) * n_bins, -1)
 
         chunk = max(1, self.cfg.loss_chunk_logits // max(1, len(active) * n_bins))
         total = hidden.new_zeros((), dtype=torch.float32)

@@ -11,7 +11,8 @@ Usage::
     policy.reset_env(1)   # empty env 1's context (e.g. a fresh rollout); its next token has no previous step
 
 * ``act`` takes one entry per env, native Gymnasium values (flattened with ``ldm_core.envs.spaces``), and
-  returns native actions (``unflatten_action``). ``obs[i] = None`` skips env i this call (its action is None),
+  returns native actions (``unflatten_action``). ``policy.last_logits`` holds the last call's logits
+  (acting envs × the widest action among them × n_bins). ``obs[i] = None`` skips env i this call (its action is None),
   so rollouts of different lengths can share one Policy. ``first[i] = True`` (optional) also empties env i's
   context; a token is "first" (its previous action/reward/flags ignored) whenever its env's context is empty.
 * Actions are deterministic: argmax of the decoder's logits under the action-space mask (categorical dims
@@ -104,7 +105,8 @@ class Policy:
         self.tokens[idx, pos] = x[:, 0]
         hidden = self.model.backbone(x, pos=pos, cache=StepView(self.cache, pos, idx))
         self.length[rows] += 1
-        logits = self.model.logits(hidden[:, 0])
+        width = max(self.act_dims[i] for i in rows)  # decode only the action dims some env here has
+        logits = self.model.logits(hidden[:, 0], dims=torch.arange(width, device=self.device))
         self.last_logits = logits
         return self._decode(rows, logits, len(obs))
 
@@ -147,10 +149,11 @@ class Policy:
         return batch.to(self.device)
 
     def _decode(self, rows: list[int], logits: torch.Tensor, n_envs: int) -> list[Any]:
-        sizes = self.act_sizes[rows].to(self.device)
+        width = logits.shape[1]
+        sizes = self.act_sizes[rows, :width].to(self.device)
         classes = masked_argmax(logits, sizes)
-        cont = tok.decode_action(classes, self.act_low[rows].to(self.device), self.act_high[rows].to(self.device),
-                                 self.model.cfg.tokenizer)
+        cont = tok.decode_action(classes, self.act_low[rows, :width].to(self.device),
+                                 self.act_high[rows, :width].to(self.device), self.model.cfg.tokenizer)
         vec = torch.where(sizes == 0, cont, classes.float()).cpu().numpy().astype(np.float64)
         out: list[Any] = [None] * n_envs
         for j, i in enumerate(rows):

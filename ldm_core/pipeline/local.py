@@ -7,27 +7,29 @@ and the rest goes on. Every unit writes its result to storage itself; re-running
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
 import time
 import traceback
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence, TypeVar
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ldm_core.autorl.curate import build_dataset, dataset_key, sweep_runs_key
-from ldm_core.autorl.refrun import run_reference
 from ldm_core.data.shards import manifest_key, run_prefix
-from ldm_core.autorl.trial import run_trial
 from ldm_core.pipeline import plan
+from ldm_core.specs import SpecError, load_documents, parse_document
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun
 from ldm_core.specs.sweep import CandidateSweep
 from ldm_core.storage import Store, open_store
 
 console = Console(stderr=True)
+R = TypeVar("R")
 
 
 def store_of(ref: StorageRef) -> Store:
@@ -49,9 +51,34 @@ def env_spaces(library: str, env_ids: Sequence[str]) -> dict[str, tuple[Any, Any
     return out
 
 
+class LibrarySpaces:
+    """The envs of a library and their spaces: from its probe catalog in the store when there is one
+    (`ldmctl apply -f library.yaml` writes it), else enumerated and opened through the Environments API."""
+
+    def __init__(self, library: str, store: Store) -> None:
+        from ldm_core.envs.probe import catalog_key
+
+        self.library = library
+        self.known: dict[str, tuple[Any, Any]] = {}
+        if store.exists(catalog_key(library)):
+            self.known = plan.catalog_spaces(store.get_json(catalog_key(library)))
+            self.envs = list(self.known)
+        else:
+            from ldm_core.envs.libraries import enumerate_envs
+
+            self.envs = enumerate_envs(library)
+
+    def of(self, env_ids: Sequence[str]) -> dict[str, tuple[Any, Any]]:
+        """Spaces of `env_ids`, in that order."""
+        self.known.update(env_spaces(self.library, [e for e in env_ids if e not in self.known]))
+        return {e: self.known[e] for e in env_ids}
+
+
 # --- work units (run in child processes) ------------------------------------------------------------------
 def trial_unit(unit: dict[str, Any], storage: dict[str, Any]) -> None:
     """Run one trial and store its result (the body of `jobs/trial.py` and of a local worker)."""
+    from ldm_core.autorl.trial import run_trial
+
     store = store_of(StorageRef.model_validate(storage))
     u = plan.TrialUnit(**{k: unit[k] for k in ("sweep", "library", "env_id", "candidate", "seed", "budget",
                                                 "num_envs")})
@@ -62,21 +89,34 @@ def trial_unit(unit: dict[str, Any], storage: dict[str, Any]) -> None:
 
 def ref_unit(resource: dict[str, Any]) -> None:
     """Run one reference-policy run (the body of `jobs/refpolicy.py` and of a local worker)."""
+    from ldm_core.autorl.refrun import run_reference
+
     run = RefPolicyRun.model_validate(resource)
     run_reference(run.spec, store_of(run.spec.storage))
 
 
-def _child(target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None) -> None:
-    from ldm_core.autorl.trial import limit_torch_threads
+def load_resource(value: str, kind: type[R]) -> R:
+    """The one resource of type `kind` in a YAML file path or an inline JSON document (for `jobs/`)."""
+    docs = load_documents(value) if Path(value).is_file() else [parse_document(json.loads(value), "--resource")]
+    found = [d for d in docs if isinstance(d, kind)]
+    if len(found) != 1:
+        raise SpecError(f"--resource: expected one {kind.__name__}, found {len(found)}")
+    return found[0]
 
-    limit_torch_threads()
+
+def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> None:
+    """Write why a unit failed (error line and traceback) at `key`."""
+    record = {"error": f"{type(exc).__name__}: {exc}",
+              "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
+    store_of(StorageRef.model_validate(storage)).put_json(key, record)
+
+
+def _child(target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None) -> None:
     try:
         target(*args)
     except BaseException as exc:
         if failure is not None:
-            storage, key = failure
-            record = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()}
-            store_of(StorageRef.model_validate(storage)).put_json(key, record)
+            record_failure(*failure, exc)
         raise SystemExit(1) from exc
 
 
@@ -128,17 +168,14 @@ def _failure_reason(job: Job, exitcode: int | None) -> str:
 # --- resources ---------------------------------------------------------------------------------------------
 def run_sweep(resource: CandidateSweep) -> dict[str, Any]:
     """`ldmctl apply -f sweep.yaml --local`: trials → ranking → reference runs → curated dataset."""
-    from ldm_core.envs.libraries import enumerate_envs
-
     s, name = resource.spec, resource.metadata.name
     store = store_of(s.storage)
     storage = s.storage.model_dump()
-    library_envs = enumerate_envs(s.library)
-    sweep_envs = plan.pick_envs(s.envs, library_envs, s.maxEnvs, s.library)
-    spaces = env_spaces(s.library, sweep_envs)
+    library = LibrarySpaces(s.library, store)
+    spaces = library.of(plan.pick_envs(s.envs, library.envs, s.maxEnvs, s.library))
     units = plan.plan_trials(resource, spaces)
     todo = plan.pending(units, store)
-    console.print(f"sweep {name}: {len(sweep_envs)} envs, {len(units)} trials, {len(todo)} to run")
+    console.print(f"sweep {name}: {len(spaces)} envs, {len(units)} trials, {len(todo)} to run")
     failed_trials = run_jobs([Job(u.id, trial_unit, (u.to_json(), storage), (storage, u.failure_key))
                               for u in todo], s.parallelism, "trials")
     result = plan.aggregate(resource, units, store, plan.incompatible_pairs(resource, spaces))
@@ -146,10 +183,8 @@ def run_sweep(resource: CandidateSweep) -> dict[str, Any]:
     if not result["selection"]:
         raise RuntimeError(f"sweep {name}: no trial produced a score; failures: {result['failed']}")
 
-    ref_envs = plan.pick_envs(s.refEnvs, library_envs, s.maxRefEnvs, s.library)
-    missing = [e for e in ref_envs if e not in spaces]
-    spaces.update(env_spaces(s.library, missing))
-    runs = plan.plan_ref_runs(resource, result, {e: spaces[e] for e in ref_envs})
+    ref_envs = plan.pick_envs(s.refEnvs, library.envs, s.maxRefEnvs, s.library)
+    runs = plan.plan_ref_runs(resource, result, library.of(ref_envs))
     store.put_json(sweep_runs_key(name), [r.metadata.name for r in runs])
     todo_runs = plan.pending_runs(runs, store)
     console.print(f"sweep {name}: selected {result['selection']}; {len(runs)} reference runs, "
@@ -168,9 +203,8 @@ def run_sweep(resource: CandidateSweep) -> dict[str, Any]:
 
 def run_refpolicy(resource: RefPolicyRun) -> dict[str, Any]:
     """`ldmctl apply -f run.yaml --local` for one RefPolicyRun (runs in this process)."""
-    from ldm_core.autorl.trial import limit_torch_threads
+    from ldm_core.autorl.refrun import run_reference
 
-    limit_torch_threads()
     store = store_of(resource.spec.storage)
     manifest = run_reference(resource.spec, store)
     return {"run_id": manifest.run_id, "transitions": manifest.transitions,

@@ -56,8 +56,9 @@ class TrialUnit:
 
     @property
     def id(self) -> str:
-        """Deterministic, DNS-label-safe id, unique within the sweep."""
-        digest = hashlib.sha256(f"{self.env_id}|{self.candidate}|{self.seed}".encode()).hexdigest()[:8]
+        """Deterministic, DNS-label-safe id, unique within the sweep (a changed budget is a new trial)."""
+        ident = f"{self.env_id}|{self.candidate}|{self.seed}|{self.budget}|{self.num_envs}"
+        digest = hashlib.sha256(ident.encode()).hexdigest()[:8]
         slug = re.sub(r"[^a-z0-9]+", "-", self.env_id.lower()).strip("-")[:30].strip("-")
         return f"{slug}-{self.candidate.lower()}-s{self.seed}-{digest}"
 
@@ -74,6 +75,15 @@ class TrialUnit:
     def to_json(self) -> dict[str, Any]:
         """Arguments of the unit (what a container entrypoint receives)."""
         return {**asdict(self), "id": self.id}
+
+
+def catalog_spaces(catalog: Mapping[str, Any]) -> dict[str, tuple[spaces.Space, spaces.Space]]:
+    """env id → (observation space, action space) of the usable envs of a probe catalog
+    (`ldm_core.envs.probe`, `catalogs/<library>.json`)."""
+    from ldm_core.envs.client import space_from_json
+
+    return {r["id"]: (space_from_json(r["observation_space"]), space_from_json(r["action_space"]))
+            for r in catalog["envs"] if r.get("ok") and r.get("usable", True)}
 
 
 def pick_envs(requested: Sequence[str], available: Sequence[str], limit: int, salt: str) -> list[str]:

@@ -35,12 +35,13 @@ class PretrainJobSpec(Strict):
     weightDecay: float = Field(default=0.0, ge=0)
     warmupSteps: int = Field(default=0, ge=0)
     gradClip: float | None = Field(default=1.0, gt=0)
-    sampling: Literal["runs", "transitions", "temperature"] = "runs"
-    temperature: float = Field(default=1.0, gt=0)
+    sampling: Literal["runs", "transitions", "temperature"] = Field(
+        default="runs", description="run weights: uniform over runs, ∝ transitions, or ∝ transitions^(1/temperature)")
+    temperature: float = Field(default=1.0, gt=0, description="with sampling=temperature: 1 = transitions, ∞ = runs")
     seed: int = 0
-    checkpointEvery: int = Field(default=1000, ge=1)
-    keepCheckpoints: int = Field(default=3, ge=1)
-    loaderWorkers: int = Field(default=0, ge=0)
+    checkpointEvery: int = Field(default=1000, ge=1, description="optimiser steps between checkpoints")
+    keepCheckpoints: int = Field(default=3, ge=1, description="checkpoints kept (the newest)")
+    loaderWorkers: int = Field(default=0, ge=0, description="window-assembly worker processes per rank (0: inline)")
     compile: bool = False
     nodes: int = Field(default=1, ge=1)
     gpusPerNode: int = Field(default=0, ge=0, description="0: CPU (gloo)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -27,11 +28,12 @@ def processes(spec: PretrainJobSpec) -> int:
 
 
 def tensorboard_dir(resource: PretrainJob) -> Path:
-    """Where TensorBoard events go: `tensorboard/` beside the checkpoints on local disk, else ./runs/<name>."""
+    """Where TensorBoard events are written: `tensorboard/` of a local output store; for S3 a temporary
+    directory, mirrored to the store's `tensorboard/` at each flush."""
     store = output_store(resource.spec)
     if isinstance(store, LocalStore):
         return store.local_path("tensorboard")
-    return Path("runs") / resource.metadata.name
+    return Path(tempfile.gettempdir()) / "ldm-tensorboard" / resource.metadata.name
 
 
 def _train(resource: PretrainJob, progress: bool | None) -> dict[str, Any]:
@@ -45,7 +47,7 @@ def run_pretrain_job(resource: PretrainJob, progress: bool | None = None) -> dic
     n = processes(resource.spec)
     if n == 1 or "WORLD_SIZE" in os.environ:
         return _train(resource, progress)
-    return spawn_local(_train, (resource, False), n)
+    return spawn_local(_train, (resource, progress), n)
 
 
 def load_resource(text_or_path: str) -> PretrainJob:

@@ -3,7 +3,8 @@
 `metrics.jsonl` (one JSON object per optimiser step) is rewritten whole at every flush (each checkpoint and at
 the end), so it is always a complete object; on resume, lines past the checkpoint's step are dropped, so the
 file shows one continuous curve. TensorBoard events go to a local directory (TensorBoard cannot write to S3
-itself); rank 0 alone logs.
+itself); when the store is not that directory's, each flush mirrors the event files to `tensorboard/` in the
+store. Rank 0 alone logs.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from ldm_core.storage import ObjectNotFound, Store
+from ldm_core.storage import LocalStore, ObjectNotFound, Store
 
 METRICS_KEY = "metrics.jsonl"
+TENSORBOARD_PREFIX = "tensorboard/"
 
 
 class MetricsLogger:
@@ -33,11 +35,17 @@ class MetricsLogger:
         except ObjectNotFound:
             pass
         self.tb = None
-        if tensorboard_dir is not None:
+        self.tb_dir = None if tensorboard_dir is None else Path(tensorboard_dir).resolve()
+        self.mirror_tb = self.tb_dir is not None and not (
+            isinstance(store, LocalStore) and self.tb_dir == store.local_path(TENSORBOARD_PREFIX.rstrip("/")))
+        if self.tb_dir is not None:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(log_dir=str(tensorboard_dir), purge_step=start_step + 1)
+            self.tb = SummaryWriter(log_dir=str(self.tb_dir), purge_step=start_step + 1)
         show = sys.stderr.isatty() if progress is None else progress
+        # without a bar (container logs, progress=None off a terminal) a plain line every ~1% of the run
+        self.log_every = 0 if show or progress is False else max(1, total_steps // 100)
+        self.total = total_steps
         self.progress = Progress(
             TextColumn("[bold]pretrain"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
             TimeRemainingColumn(), disable=not show, transient=False,
@@ -57,12 +65,17 @@ class MetricsLogger:
                 self.tb.add_scalar(f"accuracy/{env}", acc, step)
         info = f"loss {record['loss']:.4f} acc {record['accuracy']:.3f} {record['transitions_per_s']:,.0f} tr/s"
         self.progress.update(self.task, completed=step, info=info)
+        if self.log_every and (step % self.log_every == 0 or step == self.total):
+            print(f"step {step}/{self.total} {info}", file=sys.stderr, flush=True)
 
     def flush(self) -> None:
         """Write the JSONL object (whole) and the TensorBoard events."""
         self.store.put_bytes(METRICS_KEY, ("\n".join(self.lines) + "\n").encode() if self.lines else b"")
         if self.tb is not None:
             self.tb.flush()
+            if self.mirror_tb:
+                for f in sorted(self.tb_dir.glob("events.out.tfevents.*")):  # type: ignore[union-attr]
+                    self.store.put_bytes(TENSORBOARD_PREFIX + f.name, f.read_bytes())
 
     def close(self) -> None:
         """Flush and stop the progress bar."""

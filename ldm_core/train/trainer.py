@@ -108,14 +108,14 @@ class Trainer:
 
     # ----------------------------------------------------------------------------------------- resume
     def _fingerprint(self) -> dict[str, Any]:
-        return {k: getattr(self.spec, k) for k in RESUME_FIELDS} | {"world_batch": self.spec.batchSize}
+        return {k: getattr(self.spec, k) for k in RESUME_FIELDS}
 
     def _resume(self) -> None:
         state = load_latest(self.store)
         if state is None:
             return
         saved = state["fingerprint"]
-        diff = [k for k, v in self._fingerprint().items() if saved.get(k) != (list(v) if isinstance(v, tuple) else v)]
+        diff = [k for k, v in self._fingerprint().items() if saved.get(k) != v]
         if diff:
             raise ResumeMismatch(
                 f"{self.store.url('checkpoints')} holds a checkpoint of a different job "
@@ -126,15 +126,18 @@ class Trainer:
         _set_rng_state(self.ctx, state["rng"])
 
     def checkpoint(self) -> None:
-        """Rank 0 writes the checkpoint of the current step (atomic; `latest` moves last)."""
+        """Rank 0 writes the metrics so far, then the checkpoint of the current step (atomic; `latest` last).
+
+        Metrics first: a kill between the two leaves lines past the checkpoint, which resume drops, never a gap.
+        """
         if not self.ctx.is_main:
             return
-        fp = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self._fingerprint().items()}
-        state = {"step": self.step, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                 "rng": _rng_state(self.ctx), "loader": {"step": self.step}, "fingerprint": fp}
-        save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
         if self.metrics:
             self.metrics.flush()
+        state = {"step": self.step, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                 "rng": _rng_state(self.ctx), "loader": {"step": self.step},
+                 "fingerprint": self._fingerprint()}
+        save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
 
     # ------------------------------------------------------------------------------------------- steps
     def _lr(self, step: int) -> float:

@@ -11,6 +11,7 @@ import ldm_operator  # noqa: F401  (registers the handlers)
 
 def main() -> None:
     """Run Kopf in standalone mode (one replica; the Deployment uses the Recreate strategy)."""
+    kopf.configure(verbose=os.environ.get("LDM_VERBOSE", "") == "1")
     namespace = os.environ.get("LDM_NAMESPACE", "")
     kopf.run(
         standalone=True,

@@ -60,4 +60,4 @@ def _reconcile(body: kopf.Body, patch: kopf.Patch, logger: logging.Logger, **_: 
 
 
 for _kind, _info in KIND_INFO.items():
-    kopf.timer(API_GROUP, API_VERSION, _info.plural, interval=INTERVAL_S, id=f"reconcile-{_info.singular}")(_reconcile)
+    kopf.timer(API_GROUP, API_VERSION, _info.plural, interval=INTERVAL_S, backoff=INTERVAL_S * 3, id=f"reconcile-{_info.singular}")(_reconcile)

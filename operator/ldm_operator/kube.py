@@ -53,7 +53,8 @@ def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
             created = kubernetes.client.BatchV1Api(api_client()).create_namespaced_job(ns, obj)
             return api_client().sanitize_for_serialization(created), True
         group, version, plural = PLURALS[kind]
-        return _objects().create_namespaced_custom_object(group, version, ns, plural, obj), True
+        created = _objects().create_namespaced_custom_object(group, version, ns, plural, obj)
+        return created or obj, True
     except kubernetes.client.ApiException as exc:
         if exc.status != 409:
             raise

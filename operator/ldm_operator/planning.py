@@ -6,6 +6,7 @@ come from the library's probe catalog in storage (written by `jobs/probe.py` ins
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,19 +45,29 @@ def resolve_library(name: str, applied: dict[str, Any] | None) -> EnvLibrary:
 
 
 def catalog_spaces(library: EnvLibrary, store: Store) -> dict[str, tuple[Any, Any]] | None:
-    """env id → (observation space, action space) from the library's probe catalog; None before the probe ran."""
-    from ldm_core.envs.probe import read_catalog_spaces
+    """env id → (observation space, action space) of the usable envs in the library's probe catalog.
+
+    None while no catalog exists (the probe has not run yet).
+    """
+    from ldm_core.envs.client import space_from_json
+    from ldm_core.envs.probe import catalog_key
 
     try:
-        return read_catalog_spaces(store, library.metadata.name)
+        catalog = store.get_json(catalog_key(library.metadata.name))
     except ObjectNotFound:
         return None
+    return {r["id"]: (space_from_json(r["observation_space"]), space_from_json(r["action_space"]))
+            for r in catalog["envs"] if r.get("ok") and r.get("usable", True)}
 
 
 def catalog_summary(library: EnvLibrary, store: Store) -> dict[str, Any]:
-    """Counts of the probe catalog for the EnvLibrary's status."""
-    spaces = catalog_spaces(library, store) or {}
-    return {"envs": len(spaces), "envIds": sorted(spaces)[:20]}
+    """The probe catalog's short form for the EnvLibrary's status (`ldm_core.envs.probe.summarize`)."""
+    from ldm_core.envs.probe import catalog_key, summarize
+
+    try:
+        return summarize(store.get_json(catalog_key(library.metadata.name)))
+    except ObjectNotFound:
+        return {"error": "the probe finished but wrote no catalog"}
 
 
 def sweep_envs(sweep: CandidateSweep, spaces: dict[str, tuple[Any, Any]]) -> dict[str, tuple[Any, Any]]:
@@ -66,9 +77,9 @@ def sweep_envs(sweep: CandidateSweep, spaces: dict[str, tuple[Any, Any]]) -> dic
 
 
 def trial_units(sweep: CandidateSweep, spaces: dict[str, tuple[Any, Any]]) -> tuple[list[Unit], list[Any]]:
-    """The sweep's trials as units (`jobs/trial.py --resource <sweep> --trial <id>`), and the planned trials."""
+    """The sweep's trials as units (`jobs/trial.py --resource <sweep> --unit <json>`), and the planned trials."""
     trials = plan.plan_trials(sweep, sweep_envs(sweep, spaces))
-    return [Unit(t.id, ("--trial", t.id)) for t in trials], trials
+    return [Unit(t.id, ("--unit", json.dumps(t.to_json(), sort_keys=True))) for t in trials], trials
 
 
 def rank(sweep: CandidateSweep, trials: list[Any], spaces: dict[str, tuple[Any, Any]]) -> dict[str, Any]:

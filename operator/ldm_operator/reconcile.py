@@ -6,18 +6,16 @@ and in storage (unit results), so the operator can restart at any moment.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from ldm_core.kube import manifests
-from ldm_core.kube.lifecycle import decide
+from ldm_core.kube.lifecycle import attempt_of, decide
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.pipeline import plan
 from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRun, SpecError, parse_document
 from ldm_operator import kube, planning
 
-log = logging.getLogger("ldm_operator")
 
 EventFn = Callable[[str, str, str], None]  # (type, reason, message)
 
@@ -69,7 +67,7 @@ def reconcile_units(owner: dict[str, Any], child_kind: str, units: dict[str, Cal
         else:
             report.running += 1
         if attempts:
-            report.children[key] = max(attempts, key=lambda c: c["metadata"]["labels"].get(manifests.LABEL_ATTEMPT, "0"))
+            report.children[key] = max(attempts, key=attempt_of)
     return report
 
 

@@ -175,15 +175,17 @@ def cluster():
     c.close()
 
 
-@pytest.fixture()
-def operator(cluster: Cluster, tmp_path: Path):
-    op = Operator(cluster.kubeconfig(tmp_path / "kubeconfig.json"), tmp_path / "operator.log", {})
+@pytest.fixture(scope="module")
+def operator(cluster: Cluster, tmp_path_factory: pytest.TempPathFactory):
+    """One operator process for the module (tests use distinct resources; one test restarts it)."""
+    tmp = tmp_path_factory.mktemp("operator")
+    op = Operator(cluster.kubeconfig(tmp / "kubeconfig.json"), tmp / "operator.log", {})
     op.start()
     wait_for("the operator's liveness endpoint", op.alive)
     yield op
     op.stop()
     if os.environ.get("LDM_SHOW_OPERATOR_LOG"):
-        print((tmp_path / "operator.log").read_text()[-20000:])
+        print((tmp / "operator.log").read_text()[-20000:])
 
 
 def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
@@ -302,3 +304,92 @@ def test_envlibrary_probe_job_runs_in_the_library_image(cluster: Cluster, operat
     assert pod["initContainers"][0]["securityContext"]["readOnlyRootFilesystem"] is True
     assert pod["containers"][0]["command"][-1].endswith("jobs/probe.py")
     wait_for("phase Running", lambda: phase_of(cluster, lib, "Running"))
+
+
+def _unit_arg(job: dict[str, Any]) -> dict[str, Any]:
+    args = job["spec"]["template"]["spec"]["containers"][0]["args"]
+    return json.loads(args[args.index("--unit") + 1])
+
+
+def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Probe → one Job per trial → (operator restart: no duplicates) → real trials → ranking → RefPolicyRuns."""
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.envs.probe import probe_library
+
+    store = str(tmp_path / "store")
+    sweep = cluster.create(resource("CandidateSweep", "cc-tiny", {
+        "library": "classic-control", "envs": ["CartPole-v1"], "candidates": ["C1", "C8"], "budget": 256,
+        "numEnvs": 1, "seeds": [0], "topN": 1, "refEnvs": ["CartPole-v1"], "maxRefEnvs": 1,
+        "storage": {"uri": store}, "scheduling": {"queueName": "cpu-queue"}}))
+
+    # 1. no catalog yet: the sweep's probe Job; play it by running the real probe, then mark it complete.
+    probe = wait_for("the probe Job", lambda: children(cluster, "batch/v1", "Job", sweep))[0]
+    assert_valid(probe)
+    lib = get_library("classic-control")
+    lib = lib.model_copy(update={"spec": lib.spec.model_copy(update={"envIds": ["CartPole-v1"], "envPrefix": None,
+                                                                      "envRegex": None})})
+    probe_library(lib, store, isolation="inprocess", progress=False)
+    finish(cluster, probe, ok=True)
+
+    # 2. one Job per trial, trainer + env-server sidecar, Kueue label passed through.
+    trials = wait_for("two trial Jobs", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)
+                                                 if "--unit" in j["spec"]["template"]["spec"]["containers"][0]["args"]]
+                      if len(children(cluster, "batch/v1", "Job", sweep)) == 3 else None)
+    assert sorted(_unit_arg(j)["candidate"] for j in trials) == ["C1", "C8"]
+    for job in trials:
+        assert_valid(job)
+        assert job["metadata"]["labels"]["kueue.x-k8s.io/queue-name"] == "cpu-queue"
+        assert job["spec"]["template"]["spec"]["initContainers"][0]["name"] == "env-server"
+
+    # 3. restart the operator mid-sweep: it adopts the existing Jobs and creates no duplicates.
+    names = sorted(j["metadata"]["name"] for j in children(cluster, "batch/v1", "Job", sweep))
+    operator.stop("kill")
+    operator.start()
+    wait_for("the restarted operator", operator.alive)
+    time.sleep(1.5)  # several reconcile ticks of the new process
+    assert sorted(j["metadata"]["name"] for j in children(cluster, "batch/v1", "Job", sweep)) == names
+
+    # 4. the trial Jobs "run": the real jobs/trial.py with the Job's own arguments (tiny budget; its env
+    #    server is a local subprocess here instead of the sidecar) writes real results to storage.
+    for job in trials:
+        container = job["spec"]["template"]["spec"]["containers"][0]
+        script = ROOT / "jobs" / Path(container["command"][-1]).name
+        subprocess.run([sys.executable, str(script), *container["args"]], cwd=ROOT, check=True, timeout=300,
+                       capture_output=True, env={k: v for k, v in os.environ.items() if k != "LDM_ENV_SERVER"})
+        finish(cluster, job, ok=True)
+
+    # 5. ranking, then RefPolicyRuns owned by the sweep.
+    runs = wait_for("RefPolicyRuns", lambda: children(cluster, GROUP_VERSION, "RefPolicyRun", sweep))
+    ranked = cluster.get(GROUP_VERSION, "CandidateSweep", "cc-tiny")["status"]
+    assert len(ranked["selected"]) == 1 and ranked["selected"][0] in ("C1", "C8")
+    assert [r["metadata"]["name"] for r in runs] == ranked["refRuns"]
+    (run,) = runs
+    assert run["spec"]["candidate"] == ranked["selected"][0] and run["spec"]["envId"] == "CartPole-v1"
+    assert_valid({k: v for k, v in run.items() if k != "status"})
+    from ldm_core.storage import open_store
+
+    assert open_store(store).get_json("sweeps/cc-tiny/result.json")["selection"] == ranked["selected"]
+
+    # 6. the RefPolicyRun's own Job completes → the run and then the sweep succeed.
+    ref_job = wait_for("the reference-run Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
+    assert ref_job["spec"]["template"]["spec"]["containers"][0]["command"][-1].endswith("jobs/refpolicy.py")
+    finish(cluster, ref_job, ok=True)
+    wait_for("RefPolicyRun Succeeded", lambda: phase_of(cluster, run, "Succeeded"))
+    done = wait_for("sweep Succeeded", lambda: phase_of(cluster, sweep, "Succeeded"))
+    assert done["status"]["progress"] == "refruns 1/1"
+    assert len(children(cluster, "batch/v1", "Job", sweep)) == 3
+
+
+def test_ldmctl_pretrain_get_delete_against_the_api(cluster: Cluster, operator: Operator):
+    env = {**os.environ, "KUBECONFIG": str(operator.kubeconfig)}
+    cli = [str(Path(sys.executable).parent / "ldmctl")]
+    subprocess.run([*cli, "pretrain", "--name", "cli-pt", "--nodes", "2", "--gpus", "8", "--preset", "tiny",
+                    "--dataset", "s3://b/datasets/d/manifest.json"], env=env, check=True, capture_output=True)
+    pj = cluster.get(GROUP_VERSION, "PretrainJob", "cli-pt")
+    job = wait_for("the PyTorchJob", lambda: children(cluster, "kubeflow.org/v1", "PyTorchJob", pj))[0]
+    assert job["spec"]["nprocPerNode"] == "8" and job["spec"]["pytorchReplicaSpecs"]["Worker"]["replicas"] == 1
+    wait_for("phase Running", lambda: phase_of(cluster, pj, "Running"))
+    table = subprocess.run([*cli, "get", "ptjob"], env=env, check=True, capture_output=True, text=True).stdout
+    assert "cli-pt" in table and "Running" in table
+    subprocess.run([*cli, "delete", "ptjob", "cli-pt"], env=env, check=True, capture_output=True)
+    assert all(o["metadata"]["name"] != "cli-pt" for o in cluster.list(GROUP_VERSION, "PretrainJob"))

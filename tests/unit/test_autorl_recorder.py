@@ -154,3 +154,32 @@ def test_batch_flattening_follows_the_shared_rule(space):
     if not isinstance(space, gym.spaces.Dict):
         acts = flatten_action_batch(space, batch, 5)
         np.testing.assert_array_equal(acts, np.stack([flatten_action(space, r) for r in rows]))
+
+
+def test_image_observations_relabelled_on_raw_frames_stored_64x64():
+    """Atari frames (210x160x3): SB3's CnnPolicy relabels the original frames; shards get 64x64x3."""
+    import ale_py
+
+    from ldm_core.envs.spaces import resize_image
+
+    gym.register_envs(ale_py)
+    venv = make_vec_env("ALE/Pong-v5", n_envs=2, seed=0, env_kwargs={"frameskip": 4})
+    rec = TransitionRecorder(venv, chunk_steps=8)
+    model = PPO("CnnPolicy", rec, n_steps=16, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    frames = [rec.reset()]
+    for _ in range(20):
+        action, _ = model.predict(frames[-1])
+        rec.step_async(action)
+        frames.append(rec.step_wait()[0])
+    s = {}
+    for i, part in rec.streams(reference_of(model, batch=9)):
+        s.setdefault(i, []).append(part)
+    for i, parts in s.items():
+        images = np.concatenate([p.image for p in parts])
+        refs = np.concatenate([p.ref_action for p in parts])[:, 0]
+        assert images.shape == (20, 64, 64, 3) and images.dtype == np.uint8
+        raw = np.stack([f[i] for f in frames[:20]])
+        np.testing.assert_array_equal(images, np.stack([resize_image(f) for f in raw]))
+        np.testing.assert_array_equal(refs, model.predict(raw, deterministic=True)[0])
+        assert np.concatenate([p.obs for p in parts]).shape == (20, 0)
+    rec.close()

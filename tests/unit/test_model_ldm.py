@@ -12,7 +12,7 @@ from ldm_core.model.checkpoint import CheckpointError, load_model, save_model
 from ldm_core.model.ldm import LDM, STACK, masked_argmax
 from ldm_core.model.presets import PRESETS, get_preset
 from ldm_core.storage import open_store
-from test_model_rollouts import ENVS, make_batch, rollout
+from test_model_rollouts import ENVS, make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
 
 
 @pytest.fixture(scope="module")
@@ -155,3 +155,32 @@ def test_checkpoint_round_trip(model: LDM, mixed_batch, tmp_path) -> None:
     (tmp_path / "ckpt" / "model.safetensors").unlink()
     with pytest.raises(CheckpointError, match="model.safetensors is missing"):
         load_model(tmp_path / "ckpt")
+
+
+def test_cli_model_info_and_benches_run() -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from ldm_core.cli import app
+
+    runner = CliRunner()
+    res = runner.invoke(app, ["model", "info", "--preset", "308M", "--json"])
+    assert res.exit_code == 0, res.output
+    info = json.loads(res.stdout.strip().splitlines()[-1])
+    assert (info["n_layer"], info["n_head"], info["dim"], info["context"]) == (12, 12, 768, 2048)
+    p = info["params"]
+    assert p["total"] == p["embeddings"] + p["backbone"] + p["decoder"]
+    assert info["flops_per_transition"]["train"] == 3 * info["flops_per_transition"]["forward"]
+    assert runner.invoke(app, ["model", "info", "--preset", "9B"]).exit_code != 0
+    res = runner.invoke(app, ["bench", "inference", "--preset", "tiny", "--context", "32", "--steps", "4",
+                              "--full-repeats", "1"])
+    assert res.exit_code == 0, res.output
+    inf = json.loads(res.stdout.strip().splitlines()[-1])
+    assert inf["kv_speedup_32"] > 0 and inf["kv_max_abs_diff"] < 1e-4
+    res = runner.invoke(app, ["bench", "model", "--preset", "tiny", "--context", "32", "--repeats", "1",
+                              "--matmul-size", "256"])
+    assert res.exit_code == 0, res.output
+    mfu = json.loads(res.stdout.strip().splitlines()[-1])
+    assert mfu["cpu_model_flops_util"] > 0
+    assert (mfu["gpu_mfu"] is None) == (not torch.cuda.is_available())

@@ -10,7 +10,7 @@ import torch
 from ldm_core.model.ldm import LDM
 from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
-from test_model_rollouts import ENVS, Rollout, make_batch, rollout
+from test_model_rollouts import ENVS, Rollout, make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
 
 CONTEXT, SLIDE = 10, 3
 
@@ -67,7 +67,7 @@ def test_kv_cache_equals_full_forward_across_slides(setup) -> None:
         step = cursors[0]
         with torch.no_grad():
             full = model.logits(model(make_batch(rollouts, starts[step], step + 1))[:, -1])
-        worst = max(worst, float((full[rows] - logits).abs().max()))
+        worst = max(worst, float((full[rows, :logits.shape[1]] - logits).abs().max()))
     assert worst < 1e-4, worst
     assert starts[-1] > 2 * SLIDE  # the test went through several slides
 
@@ -89,8 +89,9 @@ def test_envs_step_independently(setup) -> None:
             if c < 14:
                 seen[i].append((c, lg))
     for i, items in seen.items():
+        dims = policy.act_dims[i]
         for c, lg in items:
-            torch.testing.assert_close(lg, solo[i][c], atol=1e-4, rtol=0)
+            torch.testing.assert_close(lg[:dims], solo[i][c][:dims], atol=1e-4, rtol=0)
 
 
 def test_reset_env_empties_one_context(setup) -> None:
@@ -104,7 +105,8 @@ def test_reset_env_empties_one_context(setup) -> None:
                [rollouts[0].terminated[3], False], [rollouts[0].truncated[3], False])
     with torch.no_grad():
         fresh = model.logits(model(make_batch([rollouts[1]], 0, 1))[:, -1])
-    torch.testing.assert_close(policy.last_logits[1:], fresh, atol=1e-4, rtol=0)
+    width = policy.last_logits.shape[1]
+    torch.testing.assert_close(policy.last_logits[1:], fresh[:, :width], atol=1e-4, rtol=0)
     assert policy.length.tolist() == [5, 1]
 
 

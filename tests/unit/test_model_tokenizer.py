@@ -10,7 +10,7 @@ import torch
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
-from test_model_rollouts import make_batch, rollout
+from test_model_rollouts import make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
 
 CFG = tok.TokenizerConfig()
 
@@ -75,7 +75,8 @@ def test_non_finite_values_in_absent_dims_or_padding_are_ignored() -> None:
     model = LDM(get_preset("tiny"))
     batch = make_batch([rollout("Pendulum-v1", 6), rollout("CartPole-v1", 4)])
     batch.obs[0, :, 3:] = float("nan")  # Pendulum has 3 obs dims
-    batch.target[1, 4:] = float("nan")  # padding steps of the shorter CartPole stream
+    for field in ("obs", "prev_action", "prev_reward", "target"):  # padding steps of the shorter CartPole stream
+        getattr(batch, field)[1, 4:] = float("nan")
     loss, _ = model.loss(batch)
     assert torch.isfinite(loss)
 

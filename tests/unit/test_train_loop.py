@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from typing import Iterator
+
 import pytest
 import torch
 
 from ldm_core.model.checkpoint import load_model
+from ldm_core.model.ldm import LDM
+from ldm_core.model.presets import get_preset
 from ldm_core.specs.pretrain import PretrainJob, PretrainJobSpec
 from ldm_core.storage import open_store
 from ldm_core.train.checkpoint import LATEST, load_latest
@@ -13,6 +17,15 @@ from ldm_core.train.distributed import spawn_local
 from ldm_core.train.metrics import read_metrics
 from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import ResumeMismatch, train
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """Tiny models run faster (and steadier on a shared 2-core machine) on one intra-op thread."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
@@ -80,16 +93,9 @@ def test_two_process_ddp_equals_single_process_with_accumulation(dataset_uri: st
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-5, atol=1e-6, msg=k)
     # the update moved the weights: equality is not the trivial one of untouched parameters
-    init = _params_after_zero_steps(dataset_uri, tmp_path / "zero")
+    torch.manual_seed(5)  # the trainer's initial weights
+    init = LDM(get_preset("tiny", context=16)).state_dict()
     assert any(not torch.equal(init[k], a[k]) for k in a)
-
-
-def _params_after_zero_steps(dataset_uri: str, out) -> dict[str, torch.Tensor]:
-    from ldm_core.model.ldm import LDM
-    from ldm_core.model.presets import get_preset
-
-    torch.manual_seed(5)
-    return LDM(get_preset("tiny", context=16)).state_dict()
 
 
 def test_metrics_have_loss_accuracy_per_env_and_throughput(dataset_uri: str, tmp_path) -> None:

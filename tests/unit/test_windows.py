@@ -10,7 +10,7 @@ from ldm_core.data.schema import DatasetManifest, RunManifest
 from ldm_core.data.shards import read_stream, stream_schema, to_arrays
 from ldm_core.data.windows import DatasetError, WindowDataset, WindowSampler, iterate_batches, open_manifest
 from ldm_core.storage import open_store
-from ldm_core.train.sample_data import write_rollout_dataset
+from ldm_core.train.sample_data import write_rollout_dataset, write_synthetic_dataset
 
 
 @pytest.fixture(scope="module")
@@ -150,3 +150,21 @@ def test_missing_and_corrupt_shards_fail_naming_the_object(tmp_path) -> None:
         WindowDataset.load(uri, context=16)
     with pytest.raises(DatasetError, match="nowhere"):
         WindowDataset.load(str(tmp_path / "nowhere" / "manifest.json"), context=16)
+
+
+def test_image_and_vector_envs_mix_in_one_batch(tmp_path) -> None:
+    store = open_store(str(tmp_path))
+    vec = open_manifest(write_rollout_dataset(store, envs=("CartPole-v1",), streams=1, steps=64))
+    img = open_manifest(write_synthetic_dataset(store, runs=1, streams=1, steps=64, obs_dims=0, act_dims=2,
+                                                image=True, name="img"))
+    merged = DatasetManifest(name="m", store=store.uri, runs=vec.runs + img.runs, created=vec.created)
+    ds = WindowDataset.load(merged, context=16)
+    ref = _streams(store.url("datasets/img/manifest.json"))["synthetic/Synthetic0-v0"][0]
+    k, starts = np.array([0, 1]), np.array([3, 5])
+    assert ds.runs[int(ds.stream_run[1])].image
+    b = ds.assemble(k, starts)
+    assert b.image is not None and b.image.shape == (2, 16, 64, 64, 3) and b.image.dtype == torch.uint8
+    assert b.has_image.tolist() == [False, True]
+    assert (b.image[0] == 0).all()
+    np.testing.assert_array_equal(b.image[1].numpy(), ref.image[5:21])
+    assert (b.obs_sizes[1] == -1).all() and b.act_sizes[1, :3].tolist() == [0, 0, -1]

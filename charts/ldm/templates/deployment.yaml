@@ -1,0 +1,89 @@
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: {{ include "ldm.name" . }}
+  namespace: {{ .Release.Namespace }}
+  labels:
+    {{- include "ldm.labels" . | nindent 4 }}
+spec:
+  replicas: 1  # Kopf runs standalone: exactly one operator at a time
+  strategy:
+    type: Recreate
+  selector:
+    matchLabels:
+      {{- include "ldm.selector" . | nindent 6 }}
+  template:
+    metadata:
+      labels:
+        {{- include "ldm.labels" . | nindent 8 }}
+    spec:
+      serviceAccountName: {{ include "ldm.name" . }}
+      {{- with .Values.imagePullSecrets }}
+      imagePullSecrets:
+        {{- range . }}
+        - name: {{ . }}
+        {{- end }}
+      {{- end }}
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: {{ .Values.operator.runAsUser }}
+        seccompProfile: {type: RuntimeDefault}
+      {{- with .Values.operator.nodeSelector }}
+      nodeSelector:
+        {{- toYaml . | nindent 8 }}
+      {{- end }}
+      {{- with .Values.operator.tolerations }}
+      tolerations:
+        {{- toYaml . | nindent 8 }}
+      {{- end }}
+      {{- with .Values.operator.priorityClassName }}
+      priorityClassName: {{ . }}
+      {{- end }}
+      containers:
+        - name: operator
+          image: {{ .Values.images.operator }}
+          imagePullPolicy: {{ .Values.images.pullPolicy | default "IfNotPresent" }}
+          command: [python, -m, ldm_operator]
+          env:
+            - {name: LDM_NAMESPACE, value: {{ .Values.watchNamespace | quote }}}
+            - {name: LDM_LIVENESS, value: "http://0.0.0.0:8080/healthz"}
+            - {name: LDM_VERBOSE, value: {{ ternary "1" "0" .Values.operator.verbose | quote }}}
+            - {name: LDM_OPERATOR_INTERVAL, value: {{ .Values.operator.reconcileIntervalSeconds | quote }}}
+            - {name: LDM_TRAINER_IMAGE, value: {{ .Values.images.trainer | quote }}}
+            - {name: LDM_PRETRAIN_IMAGE, value: {{ .Values.images.pretrain | quote }}}
+            - {name: LDM_ENVLIB_IMAGE, value: {{ .Values.images.envlib | quote }}}
+            - {name: LDM_IMAGE_PULL_POLICY, value: {{ .Values.images.pullPolicy | default "IfNotPresent" | quote }}}
+            - {name: LDM_STORAGE_URI, value: {{ .Values.storage.uri | quote }}}
+            - {name: LDM_S3_ENDPOINT, value: {{ .Values.storage.endpoint | quote }}}
+            - {name: LDM_S3_REGION, value: {{ .Values.storage.region | quote }}}
+            - {name: LDM_S3_SECRET, value: {{ .Values.storage.secretName | quote }}}
+            - {name: LDM_QUEUE_NAME, value: {{ .Values.kueue.queueName | quote }}}
+            - {name: LDM_ENV_SERVER_PORT, value: {{ .Values.operator.envServerPort | quote }}}
+            - {name: LDM_ENV_READ_ONLY_ROOT, value: {{ .Values.operator.envReadOnlyRootFilesystem | quote }}}
+            - {name: LDM_MAX_RETRIES, value: {{ .Values.operator.maxRetries | quote }}}
+            - {name: LDM_RETRY_BACKOFF_S, value: {{ .Values.operator.retryBackoffSeconds | quote }}}
+            - {name: LDM_RUN_AS_USER, value: {{ .Values.operator.runAsUser | quote }}}
+            - {name: LDM_TRAINER_RESOURCES, value: {{ .Values.resources.trainer | toJson | quote }}}
+            - {name: LDM_ENVLIB_RESOURCES, value: {{ .Values.resources.envlib | toJson | quote }}}
+            - {name: LDM_PRETRAIN_RESOURCES, value: {{ .Values.resources.pretrain | toJson | quote }}}
+            - {name: HOME, value: /tmp}
+          ports:
+            - {name: health, containerPort: 8080, protocol: TCP}
+          livenessProbe:
+            httpGet: {path: /healthz, port: health}
+            initialDelaySeconds: 10
+            periodSeconds: 20
+            timeoutSeconds: 5
+            failureThreshold: 3
+          resources:
+            {{- toYaml .Values.resources.operator | nindent 12 }}
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            runAsNonRoot: true
+            capabilities: {drop: [ALL]}
+          volumeMounts:
+            - {name: tmp, mountPath: /tmp}
+      volumes:
+        - name: tmp
+          emptyDir: {}

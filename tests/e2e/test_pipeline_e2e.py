@@ -1,0 +1,68 @@
+"""The whole pipeline on one machine at tiny budgets: onboard → sweep → reference runs → curation → pretraining →
+evaluation → report, then a second run that reuses everything from storage.
+
+Real parts throughout: envs behind the Environments API (server subprocesses), SB3 training with every
+transition recorded, shards on local disk, the real trainer and model, the real evaluation protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+from ldm_core.pipeline import quickstart as qs
+from ldm_core.storage import open_store
+
+# A2C learns CartPole measurably within 4k transitions (significant first→last improvement, so curation keeps
+# it); MiniGrid brings a second library and image observations (curation may drop it at this budget).
+TINY_SUITE = (
+    qs.SuiteLibrary("classic-control", ("CartPole-v1",), ("C1", "C8"), budget=1000, ref_budget=4000,
+                    num_envs=4, top_n=1),
+    qs.SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("C1",), budget=500, ref_budget=2000,
+                    num_envs=4, top_n=1),
+)
+
+
+def _resources(store: str):
+    resources = qs.build_resources(store, name="e2e", suite=TINY_SUITE)
+    job = resources[-1]
+    job.spec.steps, job.spec.batchSize, job.spec.context, job.spec.checkpointEvery = 40, 8, 32, 20
+    job.spec.evaluation = job.spec.evaluation.model_copy(update={"episodes": 2, "maxStepsPerEpisode": 200})
+    return resources
+
+
+def test_whole_pipeline_tiny(tmp_path):
+    uri = str(tmp_path / "store")
+    summary = qs.run_pipeline(_resources(uri))
+    assert list(summary["timings_s"]) == ["onboard", "sweeps", "dataset", "pretrain", "evaluate", "total"]
+    st = summary["stages"]
+    assert st["dataset"]["included"] >= 1 and st["dataset"]["transitions"] >= 4000
+    assert st["pretrain"]["step"] == 40
+
+    store = open_store(uri)
+    ev = st["evaluate"]
+    assert ev["envs"] == st["dataset"]["envs"] and "classic-control/CartPole-v1" in ev["scores"]
+    report_dir = "models/e2e/eval/e2e/report/"
+    md = store.get_bytes(report_dir + "report.md").decode()
+    for section in ("## Headline", "## Performance-threshold curve", "## Per library", "## Per environment",
+                    "## Notes", "≥ 80%", "≥ 100%", "IQM", "CartPole-v1"):
+        assert section in md, section
+    assert store.get_bytes(report_dir + "threshold.png")[:4] == b"\x89PNG"
+    assert store.get_bytes(report_dir + "threshold.csv").decode().count("\n") == 152
+    record = store.get_json("models/e2e/eval/e2e/evaluation.json")
+    for env in record["envs"]:
+        assert len(env["episode_returns"]) == 2 and all(len(r) == 2 for r in env["episode_returns"])
+    assert json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))["total"] > 0
+
+    # second run: every stage is found in storage; nothing is trained or evaluated again
+    stamps = {k: store.local_path(k).stat().st_mtime_ns for k in store.list("runs/") if k.endswith("manifest.json")}
+    stamps["eval"] = store.local_path("models/e2e/eval/e2e/evaluation.json").stat().st_mtime_ns
+    stamps["model"] = store.local_path("models/e2e/model/model.safetensors").stat().st_mtime_ns
+    t0 = time.perf_counter()
+    again = qs.run_pipeline(_resources(uri))
+    assert again["stages"]["evaluate"]["scores"] == ev["scores"]
+    after = {k: store.local_path(k).stat().st_mtime_ns for k in store.list("runs/") if k.endswith("manifest.json")}
+    after["eval"] = store.local_path("models/e2e/eval/e2e/evaluation.json").stat().st_mtime_ns
+    after["model"] = store.local_path("models/e2e/model/model.safetensors").stat().st_mtime_ns
+    assert after == stamps
+    assert time.perf_counter() - t0 < summary["timings_s"]["total"]

@@ -1,0 +1,162 @@
+"""Faults: bad actions, unknown ids, envs that raise, servers that die or hang, libraries that fail to install.
+
+The misbehaving envs are a real Gymnasium module written to a temporary directory and imported by the server
+subprocess (through PYTHONPATH), like any third-party library.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from ldm_core.envs.client import EnvServerError, RemoteEnvError
+from ldm_core.envs.launch import make_env, make_vec_env
+from ldm_core.envs.libraries import get_library
+from ldm_core.envs.probe import probe_library
+from ldm_core.specs import parse_document
+
+FAULTY = textwrap.dedent('''
+    import os, time
+    import gymnasium as gym
+    import numpy as np
+
+    class Faulty(gym.Env):
+        """Action 0: fine; 1: raises; 2: the process dies; 3: hangs."""
+        observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        action_space = gym.spaces.Discrete(4)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.t = 0
+            return np.zeros(2, np.float32), {}
+
+        def step(self, action):
+            if action == 1:
+                raise RuntimeError("the physics exploded")
+            if action == 2:
+                os._exit(3)
+            if action == 3:
+                time.sleep(120)
+            self.t += 1
+            return np.full(2, self.t / 100, np.float32), 1.0, False, False, {"t": self.t}
+
+    gym.register("Faulty-v0", entry_point=Faulty)
+''')
+
+
+@pytest.fixture()
+def faulty(tmp_path, monkeypatch):
+    (tmp_path / "ldm_faulty_envs.py").write_text(FAULTY)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    sys.path.insert(0, str(tmp_path))
+    yield parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "faulty"},
+                          "spec": {"imports": ["ldm_faulty_envs"], "envIds": ["Faulty-v0"]}})
+    sys.path.remove(str(tmp_path))
+
+
+@pytest.mark.parametrize("isolation", ["inprocess", "subprocess"])
+def test_invalid_action_is_reported_and_the_env_keeps_serving(faulty, isolation):
+    env = make_env(faulty, "Faulty-v0", isolation=isolation)
+    try:
+        env.reset(seed=0)
+        with pytest.raises(RemoteEnvError, match=r"invalid action: 7 is not in Discrete\(4\)"):
+            env.step(7)
+        with pytest.raises(RemoteEnvError, match="invalid action"):
+            env.step(0.5)  # a float for a Discrete space is not silently truncated
+        assert env.step(0)[4] == {"t": 1}
+    finally:
+        env.close()
+
+
+def test_invalid_batched_action_names_the_sub_env(faulty):
+    venv = make_vec_env(faulty, "Faulty-v0", 3)
+    try:
+        venv.reset(seed=0)
+        with pytest.raises(RemoteEnvError, match=r"sub-env 2\): 9 is not in Discrete"):
+            venv.step(np.array([0, 0, 9]))
+        with pytest.raises(RemoteEnvError, match="shape"):
+            venv.step(np.array([0, 0]))
+        obs, *_ = venv.step(np.zeros(3, dtype=np.int64))
+        np.testing.assert_allclose(obs, 0.01)  # nothing was stepped by the rejected calls
+    finally:
+        venv.close()
+
+
+def test_unknown_env_id_is_a_clear_error():
+    with pytest.raises(RemoteEnvError, match="unknown env id 'CartPole-v99'"):
+        make_env("classic-control", "CartPole-v99")
+
+
+def test_env_raising_inside_step_fails_its_sub_env_only(faulty):
+    venv = make_vec_env(faulty, "Faulty-v0", 3)
+    try:
+        venv.reset(seed=0)
+        with pytest.raises(RemoteEnvError, match="sub-env 1: RuntimeError: the physics exploded") as info:
+            venv.step(np.array([0, 1, 0]))
+        assert "exploded" in info.value.remote_message
+        obs, rewards, *_ = venv.step(np.zeros(3, dtype=np.int64))
+        np.testing.assert_allclose(obs[:, 0], [0.02, 0.01, 0.02])  # the others stepped, then served again
+        assert rewards.tolist() == [1.0, 1.0, 1.0]
+    finally:
+        venv.close()
+    env = make_env(faulty, "Faulty-v0")
+    try:
+        env.reset()
+        with pytest.raises(RemoteEnvError, match="the physics exploded"):
+            env.step(1)
+        assert env.step(0)[1] == 1.0
+    finally:
+        env.close()
+
+
+def test_server_that_dies_is_a_clear_error(faulty):
+    env = make_env(faulty, "Faulty-v0", timeout=30)
+    env.reset()
+    start = time.monotonic()
+    with pytest.raises(EnvServerError, match="exit code 3"):
+        env.step(2)
+    assert time.monotonic() - start < 10
+    with pytest.raises(EnvServerError, match="closed"):
+        env.step(0)
+    env.close()
+
+
+def test_server_killed_from_outside_is_a_clear_error(faulty):
+    env = make_env(faulty, "Faulty-v0", timeout=30)
+    env.reset()
+    os.kill(env.connection.server_info["pid"], signal.SIGKILL)
+    with pytest.raises(EnvServerError, match="exit code -9|gone"):
+        env.step(0)
+    env.close()
+
+
+def test_server_that_hangs_times_out(faulty):
+    env = make_env(faulty, "Faulty-v0", timeout=1.0)
+    env.reset()
+    start = time.monotonic()
+    with pytest.raises(EnvServerError, match=r"no answer within 1.0s"):
+        env.step(3)
+    assert time.monotonic() - start < 5
+    env.close()  # kills the hung server rather than waiting for it
+    assert time.monotonic() - start < 15
+
+
+def test_library_that_fails_to_install_is_reported_and_others_still_work(tmp_path, monkeypatch):
+    monkeypatch.setenv("LDM_VENV_CACHE", str(tmp_path / "venvs"))
+    broken = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "broken"},
+                             "spec": {"packages": ["ldm-no-such-package-for-tests==0.0.1"], "isolation": "venv",
+                                      "python": f"{sys.version_info.major}.{sys.version_info.minor}",
+                                      "envIds": ["Nothing-v0"]}})
+    catalog = probe_library(broken, str(tmp_path / "store"), progress=False)
+    assert catalog["error"].startswith("VenvError: library broken: pip install")
+    assert "ldm-no-such-package-for-tests" in catalog["error"] and catalog["envs"] == []
+    assert (tmp_path / "store" / "catalogs" / "broken.json").is_file()
+    assert not list((tmp_path / "venvs").glob("broken-*[!k]"))  # no half-built venv left to be reused
+    good = probe_library(get_library("classic-control"), str(tmp_path / "store"), max_envs=1, progress=False)
+    assert good["error"] is None and good["ok"] == 1

@@ -1,0 +1,70 @@
+"""Isolation in the library's own venv: legacy gym 0.26.2 with numpy < 2 on Python 3.8, adapted to Gymnasium 1.x.
+
+The venv is built once (about 15 s: python3.8 -m venv + pip from PyPI) and cached under ~/.cache/ldm/venvs.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from ldm_core.envs.launch import make_env, make_vec_env
+from ldm_core.envs.libraries import enumerate_envs, get_library
+from ldm_core.envs.venvs import VenvError, find_python
+
+LIB = get_library("legacy-gym26")
+
+try:
+    find_python(LIB.spec.python)
+except VenvError as exc:  # pragma: no cover - depends on the machine
+    pytest.skip(f"legacy library needs its interpreter: {exc}", allow_module_level=True)
+
+
+def test_legacy_server_runs_its_own_python_numpy_and_gym():
+    env = make_env(LIB, "CartPole-v1")
+    try:
+        info = env.connection.server_info
+        assert info["python"].startswith("3.8.") and info["numpy"].startswith("1.")
+        assert info["gym"] == "gym26 0.26.2"
+        check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_legacy_cartpole_steps_like_gymnasium_cartpole():
+    """Same dynamics and seeding in gym 0.26 and Gymnasium: the same seed and actions give the same episode."""
+    legacy = make_env(LIB, "CartPole-v1")
+    modern = gym.make("CartPole-v1")
+    try:
+        obs_a, _ = legacy.reset(seed=11)
+        obs_b, _ = modern.reset(seed=11)
+        np.testing.assert_allclose(obs_a, obs_b, rtol=1e-6)
+        for t in range(500):
+            a = legacy.step(t % 3 == 0)
+            b = modern.step(int(t % 3 == 0))
+            np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-6)
+            assert a[1:4] == b[1:4] and type(a[2]) is bool and type(a[3]) is bool
+            if a[2] or a[3]:
+                break
+        assert a[2]  # terminated (not a done flag)
+    finally:
+        legacy.close()
+        modern.close()
+
+
+def test_legacy_vector_env_truncates_at_the_time_limit():
+    venv = make_vec_env(LIB, "Pendulum-v1", 2, seed=0)
+    try:
+        venv.reset()
+        for _ in range(200):
+            obs, rewards, terminated, truncated, info = venv.step(np.zeros((2, 1), np.float32))
+        assert truncated.all() and not terminated.any() and info["_final_obs"].all()
+        assert obs.shape == (2, 3) and rewards.dtype == np.float64
+    finally:
+        venv.close()
+
+
+def test_legacy_registry_is_enumerated_by_its_own_server():
+    assert enumerate_envs(LIB) == LIB.spec.envIds

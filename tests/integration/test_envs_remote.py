@@ -1,0 +1,176 @@
+"""The Environments API end to end: check_env through the remote client, determinism local vs remote, vector
+envs (SAME_STEP autoreset), isolation modes, the TCP sidecar, SB3 through make_sb3_vec_env."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from ldm_core.envs.launch import SERVER_FILE, make_env, make_sb3_vec_env, make_vec_env
+
+CHECKED = [
+    ("classic-control", "CartPole-v1"),
+    ("classic-control", "Pendulum-v1"),
+    ("toy-text", "FrozenLake-v1"),
+    ("toy-text", "Blackjack-v1"),
+    ("box2d", "LunarLander-v3"),
+    ("atari", "ALE/Pong-v5"),
+    ("minigrid", "MiniGrid-Empty-5x5-v0"),
+    ("highway", "highway-fast-v0"),
+]
+
+
+@pytest.mark.parametrize("library,env_id", CHECKED)
+def test_check_env_passes_through_the_remote_client(library, env_id):
+    env = make_env(library, env_id)
+    try:
+        check_env(env, skip_render_check=True)
+        assert env.connection.server_info["pid"] != os.getpid()  # really in a server subprocess
+    finally:
+        env.close()
+
+
+def _rollout(env, seed, steps):
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        out.append((obs, reward, terminated, truncated))
+        if terminated or truncated:
+            out.append(env.reset()[0])
+    return out
+
+
+@pytest.mark.parametrize("library,env_id", [("classic-control", "Pendulum-v1"), ("toy-text", "FrozenLake-v1"),
+                                            ("atari", "ALE/Pong-v5")])
+@pytest.mark.parametrize("isolation", ["inprocess", "subprocess"])
+def test_same_seed_same_trajectory_locally_and_remotely(library, env_id, isolation):
+    if library == "atari":
+        import ale_py
+
+        gym.register_envs(ale_py)
+    local = gym.make(env_id)
+    remote = make_env(library, env_id, isolation=isolation)
+    try:
+        steps = 40 if library == "atari" else 120
+        for a, b in zip(_rollout(local, 7, steps), _rollout(remote, 7, steps), strict=True):
+            np.testing.assert_equal(a, b)
+    finally:
+        local.close()
+        remote.close()
+
+
+def test_vector_env_matches_sync_vector_env_same_step():
+    n, steps = 4, 120
+    local = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1") for _ in range(n)],
+                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    remote = make_vec_env("classic-control", "CartPole-v1", n)
+    assert remote.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    assert remote.observation_space == local.observation_space and remote.action_space == local.action_space
+    try:
+        np.testing.assert_equal(local.reset(seed=3)[0], remote.reset(seed=3)[0])
+        rng = np.random.default_rng(0)
+        ended = 0
+        for _ in range(steps):
+            actions = rng.integers(0, 2, n)
+            a, b = local.step(actions), remote.step(actions)
+            for x, y in zip(a[:4], b[:4]):
+                np.testing.assert_equal(x, y)
+            assert sorted(a[4]) == sorted(b[4])
+            if "final_obs" in a[4]:
+                ended += int(a[4]["_final_obs"].sum())
+                np.testing.assert_equal(a[4]["_final_obs"], b[4]["_final_obs"])
+                for i in np.nonzero(a[4]["_final_obs"])[0]:
+                    np.testing.assert_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+        assert ended > 0
+        obs, _ = remote.reset(options={"reset_mask": np.array([True, False, False, False])})
+        assert obs.shape == (n, 4)
+    finally:
+        local.close()
+        remote.close()
+
+
+@pytest.mark.parametrize("library,env_id", [("highway", "parking-v0"), ("toy-text", "Blackjack-v1")])
+def test_dict_and_tuple_observations_in_a_vector(library, env_id):
+    """Dict (highway's goal-conditioned parking) and Tuple (Blackjack) observations, stacked per member."""
+    remote = make_vec_env(library, env_id, 3, isolation="inprocess")
+    try:
+        obs, _ = remote.reset(seed=0)
+        assert obs in remote.observation_space
+        for _ in range(5):
+            obs, rewards, *_ = remote.step(remote.action_space.sample())
+            assert obs in remote.observation_space and rewards.shape == (3,)
+    finally:
+        remote.close()
+    single = make_env(library, env_id, isolation="inprocess")
+    try:
+        check_env(single, skip_render_check=True)
+    finally:
+        single.close()
+
+
+def test_tcp_sidecar_via_ldm_env_server(monkeypatch):
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, str(SERVER_FILE), "--listen", f"tcp://127.0.0.1:{port}"],
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        monkeypatch.setenv("LDM_ENV_SERVER", f"tcp://127.0.0.1:{port}")
+        env, venv = make_env("classic-control", "CartPole-v1"), make_vec_env("box2d", "LunarLander-v3", 3)
+        try:
+            assert env.connection.server_info["pid"] == proc.pid == venv.connection.server_info["pid"]
+            check_env(env, skip_render_check=True)
+            venv.reset(seed=0)
+            obs, *_ = venv.step(np.zeros(3, dtype=np.int64))
+            assert obs.shape == (3, 8)
+        finally:
+            env.close()
+            venv.close()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_sb3_ppo_runs_through_make_sb3_vec_env():
+    from stable_baselines3 import PPO
+
+    venv = make_sb3_vec_env("classic-control", "CartPole-v1", 4, seed=0)
+    try:
+        model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu")
+        model.learn(total_timesteps=512)
+        assert model.num_timesteps >= 512
+        assert len(model.ep_info_buffer) > 0  # episodes ended, were autoreset and monitored
+        obs = venv.reset()
+        obs, rewards, dones, infos = venv.step(model.predict(obs)[0])
+        assert obs.shape == (4, 4) and rewards.dtype == np.float32 and len(infos) == 4
+    finally:
+        venv.close()
+
+
+def test_sb3_terminal_observation_and_truncation_flags():
+    venv = make_sb3_vec_env("classic-control", "MountainCar-v0", 2, seed=1, monitor=False)
+    try:
+        venv.reset()
+        for t in range(200):
+            obs, _, dones, infos = venv.step(np.zeros(2, dtype=np.int64))
+        assert dones.all() and all(i["TimeLimit.truncated"] for i in infos)  # 200-step time limit
+        assert all(i["terminal_observation"].shape == (2,) for i in infos)
+    finally:
+        venv.close()

@@ -1,0 +1,108 @@
+"""Wire protocol: value encoding round trips, space JSON, framing over a real socketpair, refusals."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from ldm_core.envs import protocol
+from ldm_core.envs.client import _through_frame, space_from_json
+
+
+def roundtrip(value):
+    return _through_frame("x", value)[1]
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64", "uint8", "int64", "int8", "bool", "complex64", ">i4"])
+def test_arrays_keep_dtype_shape_and_values(dtype):
+    arr = (np.arange(24).reshape(2, 3, 4) % 2).astype(dtype)
+    out = roundtrip(arr)
+    assert out.dtype == arr.dtype and out.shape == arr.shape
+    np.testing.assert_array_equal(out, arr)
+    out[0, 0, 0] = 1  # received arrays are writable copies
+
+
+def test_nested_values_keep_python_and_numpy_types():
+    value = {"a": (np.float32(1.5), 2, 3.25, True, None, "s"), "b": [np.int64(7), {"c": np.zeros((0, 3))}],
+             "nan": float("nan"), "big": np.arange(100_000, dtype=np.float64)}
+    out = roundtrip(value)
+    assert isinstance(out["a"], tuple) and type(out["a"][0]) is np.float32 and out["a"][0] == 1.5
+    assert out["a"][1:] == (2, 3.25, True, None, "s") and type(out["a"][1]) is int
+    assert type(out["b"][0]) is np.int64 and out["b"][1]["c"].shape == (0, 3)
+    assert np.isnan(out["nan"])
+    np.testing.assert_array_equal(out["big"], value["big"])
+
+
+def test_non_contiguous_arrays_are_sent_in_order():
+    arr = np.arange(20, dtype=np.float32).reshape(4, 5)[:, ::2]
+    np.testing.assert_array_equal(roundtrip(arr), arr)
+
+
+def test_objects_are_never_pickled():
+    with pytest.raises(protocol.ProtocolError, match="dtype object"):
+        protocol.encode_frame("x", np.array([object()]))
+    assert roundtrip({"obj": object()})["obj"].startswith("<object")
+    with pytest.raises(protocol.ProtocolError, match="refusing"):
+        protocol.decode_frame(b'{"op":"x","a":{"__nd__":0},"b":[["|O",[1]]]}', bytearray(8))
+
+
+def test_malformed_header_is_a_protocol_error():
+    with pytest.raises(protocol.ProtocolError, match="malformed"):
+        protocol.decode_frame(b"not json", b"")
+    with pytest.raises(protocol.ProtocolError, match="shorter"):
+        protocol.decode_frame(b'{"op":"x","a":{"__nd__":0},"b":[["<f4",[10]]]}', bytearray(8))
+
+
+SPACES = [
+    spaces.Box(-1.0, 1.0, (3,), np.float32),
+    spaces.Box(np.array([-np.inf, 0.0]), np.array([np.inf, 2.0]), dtype=np.float64),
+    spaces.Box(0, 255, (84, 84, 3), np.uint8),
+    spaces.Discrete(5, start=-2),
+    spaces.MultiDiscrete([3, 4, 2]),
+    spaces.MultiDiscrete(np.array([[2, 3], [4, 5]]), start=np.array([[1, 1], [0, 0]])),
+    spaces.MultiBinary(6),
+    spaces.MultiBinary([2, 3]),
+    spaces.Tuple([spaces.Discrete(32), spaces.Discrete(11), spaces.Discrete(2)]),
+    spaces.Dict({"image": spaces.Box(0, 255, (16, 16, 3), np.uint8), "direction": spaces.Discrete(4),
+                 "pos": spaces.Tuple([spaces.Box(-1, 1, (2,)), spaces.MultiBinary(2)])}),
+    spaces.Text(12, min_length=1, charset="abc "),
+]
+
+
+@pytest.mark.parametrize("space", SPACES, ids=lambda s: type(s).__name__)
+def test_space_json_round_trip(space):
+    back = space_from_json(protocol.space_to_json(space))
+    assert back == space
+    if isinstance(space, spaces.Dict):
+        assert list(back.spaces) == list(space.spaces)  # key order is the flattening order
+
+
+def test_unknown_space_is_refused_with_its_name():
+    with pytest.raises(protocol.ProtocolError, match="Graph"):
+        protocol.space_to_json(spaces.Graph(spaces.Box(0, 1, (2,)), None))
+
+
+def test_framed_socket_large_frames_and_receive_timeout():
+    a, b = socket.socketpair()
+    fa, fb = protocol.FramedSocket(a, timeout=0.3), protocol.FramedSocket(b, timeout=5)
+    big = np.random.default_rng(0).integers(0, 255, (210, 160, 3, 4), dtype=np.uint8)
+    for value in ({"small": 1}, big, [big[0], "x"]):
+        sender = threading.Thread(target=fa.send, args=("msg", value))  # a large frame fills the socket buffer
+        sender.start()
+        op, out = fb.recv()
+        sender.join()
+        assert op == "msg"
+        np.testing.assert_equal(out, value)
+    start = time.monotonic()
+    with pytest.raises(protocol.ConnectionLost, match="no answer within 0.3s"):
+        fa.recv()
+    assert time.monotonic() - start < 2
+    fb.close()
+    with pytest.raises(protocol.ConnectionLost, match="closed"):
+        fa.recv()
+    fa.close()
