@@ -47,13 +47,13 @@ class _Chunk:
     obs: dict[Any, np.ndarray]
     action: np.ndarray
     reward: np.ndarray
-    terminated: np.ndarray
+    done: np.ndarray
     truncated: np.ndarray
     episode: np.ndarray
 
     def arrays(self) -> dict[str, np.ndarray]:
         named = {f"obs_{i}": v for i, v in enumerate(self.obs.values())}
-        return {**named, "action": self.action, "reward": self.reward, "terminated": self.terminated,
+        return {**named, "action": self.action, "reward": self.reward, "done": self.done,
                 "truncated": self.truncated, "episode": self.episode}
 
     @property
@@ -107,7 +107,8 @@ class TransitionRecorder(VecEnvWrapper):
         n = self.num_envs
         self._episode = np.zeros(n, np.int32)
         self._ep_return = np.zeros(n, np.float64)
-        self._in_episode = np.zeros(n, bool)
+        self._last_dones = np.ones(n, bool)  # "no episode running" until the first step after a reset
+        self._single = self._keys == [None]
         self.episode_returns: list[float] = []
         self.episode_envs: list[int] = []
         self._sealed: list[_Chunk | Path] = []
@@ -123,13 +124,12 @@ class TransitionRecorder(VecEnvWrapper):
     def reset(self) -> Any:
         """Reset every sub-env; episodes cut short are marked truncated at their last transition."""
         obs = self.venv.reset()
-        step = self._steps - 1
-        for i in np.flatnonzero(self._in_episode):
+        for i in np.flatnonzero(~self._last_dones):
             if self.keep:
-                self._cuts.append((step, int(i)))
+                self._cuts.append((self._steps - 1, int(i)))
             self._episode[i] += 1
         self._ep_return[:] = 0.0
-        self._in_episode[:] = False
+        self._last_dones = np.ones(self.num_envs, bool)
         if self.keep:
             self._store_obs(obs)
         return obs
@@ -141,31 +141,34 @@ class TransitionRecorder(VecEnvWrapper):
 
     def step_wait(self) -> Any:
         """Step, record the transition of every sub-env, forward the result unchanged."""
+        # the hot path: a handful of numpy row copies per vector step, Python work only for finished episodes
         obs, rewards, dones, infos = self.venv.step_wait()
-        truncated = np.zeros(self.num_envs, bool)
-        done_idx = np.flatnonzero(dones)
-        for i in done_idx:
-            truncated[i] = bool(infos[i].get("TimeLimit.truncated", False))
-        self._ep_return += rewards
-        self._in_episode[:] = True
         self._steps += 1
-        if self.keep:
+        self._ep_return += rewards
+        keep = self.keep
+        if keep:
             c, r = self._chunk, self._row
-            c.action[r] = np.asarray(self._actions).reshape(c.action.shape[1:])
+            try:
+                c.action[r] = self._actions
+            except ValueError:  # e.g. Discrete actions given as (n, 1)
+                c.action[r] = np.asarray(self._actions).reshape(c.action.shape[1:])
             c.reward[r] = rewards
-            c.terminated[r] = dones & ~truncated
-            c.truncated[r] = truncated
+            c.done[r] = dones
             c.episode[r] = self._episode
+        if dones.any():
+            for i in np.flatnonzero(dones):
+                if keep and infos[i].get("TimeLimit.truncated", False):
+                    c.truncated[r, i] = True
+                self.episode_returns.append(float(self._ep_return[i]))
+                self.episode_envs.append(int(i))
+                self._ep_return[i] = 0.0
+                self._episode[i] += 1
+        self._last_dones = dones
+        if keep:
             self._row += 1
             if self._row == self.chunk_steps:
                 self._seal()
             self._store_obs(obs)
-        for i in done_idx:
-            self.episode_returns.append(float(self._ep_return[i]))
-            self.episode_envs.append(int(i))
-        self._ep_return[done_idx] = 0.0
-        self._episode[done_idx] += 1
-        self._in_episode[done_idx] = False
         return obs, rewards, dones, infos
 
     def close(self) -> None:
@@ -206,6 +209,7 @@ class TransitionRecorder(VecEnvWrapper):
             act = flatten_action_batch(act_space, actions, m)
             ref = act if reference is None else flatten_action_batch(act_space, reference(raw_obs), m)
             truncated = chunk.truncated[:rows].copy()
+            terminated = chunk.done[:rows] & ~truncated
             for step, i in self._cuts:
                 if ci * self.chunk_steps <= step < ci * self.chunk_steps + rows:
                     truncated[step - ci * self.chunk_steps, i] = True
@@ -215,7 +219,7 @@ class TransitionRecorder(VecEnvWrapper):
             for i in range(n):
                 yield i, StreamArrays(
                     obs=vec[:, i], action=act[:, i], ref_action=ref[:, i], reward=chunk.reward[:rows, i],
-                    terminated=chunk.terminated[:rows, i], truncated=truncated[:, i],
+                    terminated=terminated[:, i], truncated=truncated[:, i],
                     episode=chunk.episode[:rows, i], image=None if image is None else image[:, i],
                 )
 
@@ -233,13 +237,16 @@ class TransitionRecorder(VecEnvWrapper):
             obs={k: np.empty((c, n, *self._obs_shapes[k]), self._obs_dtypes[k]) for k in self._keys},
             action=np.empty((c, n, *self._act_shape), self._act_dtype),
             reward=np.empty((c, n), np.float32),
-            terminated=np.empty((c, n), bool),
-            truncated=np.empty((c, n), bool),
+            done=np.empty((c, n), bool),
+            truncated=np.zeros((c, n), bool),  # set only where an episode hits its time limit
             episode=np.empty((c, n), np.int32),
         )
 
     def _store_obs(self, obs: Any) -> None:
-        arrays = obs if isinstance(obs, dict) else {None: obs}
+        if self._single:
+            self._chunk.obs[None][self._row] = obs
+            return
+        arrays = obs if isinstance(obs, dict) else dict(enumerate(obs))  # Dict or Tuple observations
         for k in self._keys:
             self._chunk.obs[k][self._row] = arrays[k]
 
@@ -262,7 +269,7 @@ class TransitionRecorder(VecEnvWrapper):
     def _load(self, path: Path) -> _Chunk:
         get = lambda name: np.load(path / f"{name}.npy", allow_pickle=False)  # noqa: E731
         return _Chunk(obs={k: get(f"obs_{i}") for i, k in enumerate(self._keys)}, action=get("action"),
-                      reward=get("reward"), terminated=get("terminated"), truncated=get("truncated"),
+                      reward=get("reward"), done=get("done"), truncated=get("truncated"),
                       episode=get("episode"))
 
     def _chunks(self) -> Iterator[_Chunk]:

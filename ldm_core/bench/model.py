@@ -8,8 +8,7 @@
 
 Model FLOPs are counted analytically (`LDM.flops_per_transition`): ``6·N + 12·L·dim·T`` per transition, N the
 matmul parameters (backbone, the full 28×1024 decoder, embedding projection), attention at full T×T (the
-PaLM / nanoGPT / nanochat convention). Recomputation (the checkpointed loss chunks) is overhead, not model
-FLOPs. The batch is the widest vector layout (128 continuous obs dims, 28 continuous action dims), so every
+PaLM / nanoGPT / nanochat convention). The batch is the widest vector layout (128 continuous obs dims, 28 continuous action dims), so every
 decoder dim is live, filled with random values (the values do not change the cost).
 """
 

@@ -117,7 +117,9 @@ def _stack(items):
         return tuple(_stack([x[j] for x in items]) for j in range(len(first)))
     if isinstance(first, str):
         return list(items)
-    return np.stack([np.asarray(x) for x in items])
+    if isinstance(first, np.ndarray):
+        return np.array(items, dtype=first.dtype)  # one C-level copy; faster than np.stack for small arrays
+    return np.array(items)
 
 
 def _unstack(batch, i):
@@ -287,12 +289,11 @@ class Session:
             if self.act_kind == "Box":
                 return list(value)
             start, count = self._discrete
-            bad = np.nonzero((value < start) | (value >= start + count))[0] if value.dtype.kind in "iu" \
-                else np.arange(n)
-            if len(bad):
-                i = int(bad[0])
-                raise EnvCallError("invalid action (sub-env %d): %r is not in %s" % (i, value[i].tolist(), space), i)
-            return value.tolist()
+            actions = value.tolist()
+            if value.dtype.kind not in "iu" or min(actions) < start or max(actions) >= start + count:
+                i = next(i for i, a in enumerate(actions) if type(a) is not int or not start <= a < start + count)
+                raise EnvCallError("invalid action (sub-env %d): %r is not in %s" % (i, actions[i], space), i)
+            return actions
         return [self._check_action(_unstack(value, i), i) for i in range(n)]
 
     def op_render(self, value):

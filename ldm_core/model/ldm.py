@@ -17,8 +17,9 @@ Data flow for a `Batch` of B windows × T steps (see ldm_core/data/batch.py):
 2. **Backbone.** Decoder-only Llama: pre-RMSNorm blocks, rotary embeddings, causal SDPA attention, SwiGLU MLP.
    Positions run 0..T-1 inside each window (training) and inside each env's cache (deployment).
 3. **Decoder.** Linear ``dim → MAX_ACT_DIMS × n_bins`` logits. `loss` is cross-entropy over the real action dims
-   of the valid steps only, categorical dims masked to their first n classes, computed in token chunks under
-   activation checkpointing so the full logits tensor never exists.
+   of the valid steps only (mean over target dims), categorical dims masked to their first n classes, computed
+   in token chunks that also accumulate the gradients (`ChunkedCrossEntropy`), so the full logits tensor never
+   exists and nothing is recomputed. Only decoder dims real in some sequence of the batch are computed.
 
 Padding steps (``valid`` False) must trail the real ones: attention is causal, so trailing padding never
 influences a real step.
@@ -38,7 +39,6 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
 
 from ldm_core.data.batch import Batch
 from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_CATEGORIES, MAX_OBS_DIMS
@@ -379,18 +379,11 @@ class LDM(nn.Module):
             weight = weight.view(MAX_ACT_DIMS, n_bins, -1)[active].reshape(len(active) * n_bins, -1)
 
         chunk = max(1, self.cfg.loss_chunk_logits // max(1, len(active) * n_bins))
-        total = hidden.new_zeros((), dtype=torch.float32)
-        preds = []
-        for s in range(0, hidden.shape[0], chunk):
-            part_loss, part_pred = checkpoint(
-                _chunk_loss, hidden[s:s + chunk], weight, target[s:s + chunk], n_cls[s:s + chunk], n_bins,
-                use_reentrant=False)
-            total = total + part_loss
-            preds.append(part_pred)
+        total, pred = ChunkedCrossEntropy.apply(hidden, weight, target, n_cls, n_bins, chunk)
         is_target = target >= 0
         n_targets = is_target.sum()
         loss = total / n_targets.clamp_min(1)
-        correct = (torch.cat(preds) == target) & is_target if preds else is_target
+        correct = (pred == target) & is_target
         has_target = is_target.any(-1)
         action_ok = (correct | ~is_target).all(-1) & has_target
         metrics = {
@@ -436,14 +429,50 @@ class LDM(nn.Module):
         return 3 * per if train else per
 
 
-def _chunk_loss(hidden: Tensor, weight: Tensor, target: Tensor, n_cls: Tensor, n_bins: int) -> tuple[Tensor, Tensor]:
-    """Summed masked cross-entropy and argmax predictions of one token chunk ((n, dim) → (n, A) targets)."""
-    n, a = target.shape
-    logits = (hidden @ weight.t()).float().view(n, a, n_bins)
-    invalid = torch.arange(n_bins, device=hidden.device) >= n_cls[..., None]
-    logits = logits.masked_fill(invalid, float("-inf"))
-    loss = F.cross_entropy(logits.view(n * a, n_bins), target.reshape(-1), ignore_index=-1, reduction="sum")
-    return loss, logits.argmax(-1)
+class ChunkedCrossEntropy(torch.autograd.Function):
+    """Summed masked cross-entropy of ``hidden @ weight.T`` over token chunks, and the argmax predictions.
+
+    Inputs: hidden (n, dim), weight (A·n_bins, dim), target (n, A) class or -1 (not a target), n_cls (n, A)
+    valid classes per dim. Each chunk's logits are formed once; the gradients w.r.t. hidden and weight are
+    accumulated chunk by chunk in the forward pass (only when autograd needs them), so at most one chunk of
+    logits ever exists and nothing is recomputed: 6·(A·n_bins·dim) FLOPs per token, like a plain linear.
+    """
+
+    @staticmethod
+    def forward(ctx, hidden: Tensor, weight: Tensor, target: Tensor, n_cls: Tensor, n_bins: int,
+                chunk: int) -> tuple[Tensor, Tensor]:
+        n, a = target.shape
+        need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        total = torch.zeros((), device=hidden.device, dtype=torch.float32)
+        grad_h = torch.zeros_like(hidden) if need_grad else None
+        grad_w = torch.zeros(weight.shape, device=weight.device, dtype=torch.float32) if need_grad else None
+        classes = torch.arange(n_bins, device=hidden.device)
+        preds = []
+        for s in range(0, n, chunk):
+            h, tgt = hidden[s:s + chunk], target[s:s + chunk]
+            logits = (h @ weight.t()).float().view(len(h), a, n_bins)
+            logits.masked_fill_(classes >= n_cls[s:s + chunk, :, None], float("-inf"))
+            lse = logits.logsumexp(-1)
+            is_target = (tgt >= 0)[..., None]
+            picked = logits.gather(-1, tgt.clamp_min(0)[..., None])
+            total += ((lse[..., None] - picked) * is_target).sum()
+            preds.append(logits.argmax(-1))
+            if need_grad:  # d(CE)/d(logits) = softmax - one_hot(target), zero for non-targets
+                g = (logits - lse[..., None]).exp_()
+                g.scatter_add_(-1, tgt.clamp_min(0)[..., None], -torch.ones_like(picked))
+                g = (g * is_target).view(len(h), a * n_bins)
+                grad_h[s:s + chunk] = g.to(h.dtype) @ weight.to(h.dtype)
+                grad_w += (g.t().to(h.dtype) @ h).float()
+        ctx.save_for_backward(grad_h, grad_w)
+        ctx.weight_dtype = weight.dtype
+        pred = torch.cat(preds) if preds else target.new_zeros(target.shape)
+        ctx.mark_non_differentiable(pred)
+        return total, pred
+
+    @staticmethod
+    def backward(ctx, grad_total: Tensor, grad_pred: Tensor):
+        grad_h, grad_w = ctx.saved_tensors
+        return grad_h * grad_total, (grad_w * grad_total).to(ctx.weight_dtype), None, None, None, None
 
 
 def masked_argmax(logits: Tensor, sizes: Tensor) -> Tensor:

@@ -82,19 +82,38 @@ def test_causality(model: LDM) -> None:
     assert (out[:, t0:] - base[:, t0:]).abs().amax(-1).min() > 1e-4
 
 
-def test_chunked_loss_equals_unchunked(mixed_batch) -> None:
+def _reference_loss(model: LDM, batch) -> torch.Tensor:
+    """The loss written the naive way: all logits at once, masked, plain cross-entropy."""
+    logits = model.logits(model(batch))  # (B, T, 28, n_bins)
+    n_bins = logits.shape[-1]
+    sizes = batch.act_sizes[:, None, :].expand(batch.target.shape)
+    n_cls = torch.where(sizes > 0, sizes, n_bins)
+    logits = logits.masked_fill(torch.arange(n_bins) >= n_cls[..., None], float("-inf"))
+    target = model.encode_actions("target", batch.target, batch, batch.valid[..., None])
+    keep = target >= 0
+    return torch.nn.functional.cross_entropy(logits[keep], target[keep])
+
+
+def test_chunked_loss_equals_the_naive_loss_and_gradients(mixed_batch) -> None:
     torch.manual_seed(1)
-    big = LDM(get_preset("tiny"))
-    small = LDM(dataclasses.replace(big.cfg, loss_chunk_logits=3000))  # ~1 token per chunk
-    small.load_state_dict(big.state_dict())
-    l1, m1 = big.loss(mixed_batch)
-    l2, m2 = small.loss(mixed_batch)
-    torch.testing.assert_close(l1, l2)
-    assert torch.equal(m1["seq_correct"], m2["seq_correct"])
-    l1.backward()
-    l2.backward()
-    for (name, p1), p2 in zip(big.named_parameters(), small.parameters()):
-        torch.testing.assert_close(p1.grad, p2.grad, msg=name)
+    ref = LDM(get_preset("tiny"))
+    small = LDM(dataclasses.replace(ref.cfg, loss_chunk_logits=3000))  # one token per chunk
+    small.load_state_dict(ref.state_dict())
+    expected = _reference_loss(ref, mixed_batch)
+    expected.backward()
+    loss, metrics = small.loss(mixed_batch)
+    torch.testing.assert_close(loss, expected)
+    loss.backward()
+    for (name, p1), p2 in zip(ref.named_parameters(), small.parameters()):
+        if p1.grad is None:
+            assert p2.grad is None or not p2.grad.any(), name
+        else:
+            torch.testing.assert_close(p2.grad, p1.grad, msg=name, atol=1e-6, rtol=1e-4)
+    big_loss, big_metrics = ref.loss(mixed_batch)
+    torch.testing.assert_close(big_loss, loss)
+    assert torch.equal(big_metrics["seq_correct"], metrics["seq_correct"])
+    with torch.no_grad():
+        torch.testing.assert_close(small.loss(mixed_batch)[0], loss)
 
 
 def test_loss_masks_categories_beyond_the_space(model: LDM) -> None:
