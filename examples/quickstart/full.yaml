@@ -7,13 +7,22 @@ spec:
   envs:
   - CartPole-v1
   - Acrobot-v1
-  - Pendulum-v1
-  numEnvs: 8
   refBudget: 3000000
   refEnvs:
   - CartPole-v1
   - Acrobot-v1
-  - Pendulum-v1
+---
+apiVersion: ldm.dev/v1alpha1
+kind: CandidateSweep
+metadata:
+  name: quickstart-mujoco
+spec:
+  library: mujoco
+  envs:
+  - InvertedPendulum-v5
+  refBudget: 3000000
+  refEnvs:
+  - InvertedPendulum-v5
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -22,10 +31,10 @@ metadata:
 spec:
   library: toy-text
   envs:
-  - FrozenLake-v1
+  - Taxi-v4
   refBudget: 3000000
   refEnvs:
-  - FrozenLake-v1
+  - Taxi-v4
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -35,7 +44,6 @@ spec:
   library: minigrid
   envs:
   - MiniGrid-Empty-5x5-v0
-  - MiniGrid-Empty-Random-5x5-v0
   refBudget: 3000000
   refEnvs:
   - MiniGrid-Empty-5x5-v0

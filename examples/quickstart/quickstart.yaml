@@ -7,19 +7,32 @@ spec:
   envs:
   - CartPole-v1
   - Acrobot-v1
-  - Pendulum-v1
-  maxEnvs: 3
   candidates:
   - C8
-  - C12
+  - C10
   budget: 4000
-  numEnvs: 8
-  topN: 2
-  refBudget: 48000
+  topN: 1
+  refBudget: 50000
   refEnvs:
   - CartPole-v1
   - Acrobot-v1
-  - Pendulum-v1
+---
+apiVersion: ldm.dev/v1alpha1
+kind: CandidateSweep
+metadata:
+  name: quickstart-mujoco
+spec:
+  library: mujoco
+  envs:
+  - InvertedPendulum-v5
+  candidates:
+  - C8
+  - C10
+  budget: 4000
+  topN: 1
+  refBudget: 24000
+  refEnvs:
+  - InvertedPendulum-v5
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -28,8 +41,7 @@ metadata:
 spec:
   library: toy-text
   envs:
-  - FrozenLake-v1
-  maxEnvs: 1
+  - Taxi-v4
   candidates:
   - C7
   - C8
@@ -37,7 +49,7 @@ spec:
   topN: 1
   refBudget: 40000
   refEnvs:
-  - FrozenLake-v1
+  - Taxi-v4
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -47,11 +59,9 @@ spec:
   library: minigrid
   envs:
   - MiniGrid-Empty-5x5-v0
-  - MiniGrid-Empty-Random-5x5-v0
-  maxEnvs: 2
   candidates:
   - C8
-  - C1
+  - C10
   budget: 4000
   topN: 1
   refBudget: 20000

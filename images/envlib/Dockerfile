@@ -1,3 +1,4 @@
+# syntax=docker/dockerfile:1
 # The image of one environment library: its own Python, its own packages, and the LDM env server as the
 # entrypoint, listening on TCP (the Kubernetes sidecar that env factories reach through LDM_ENV_SERVER).
 #

@@ -3,7 +3,8 @@
 * ``rtt_p50_us`` — median wall time of one single-env `step` round trip (subprocess server, socketpair);
   the in-process step and Gymnasium's AsyncVectorEnv(1) step are measured alongside as anchors.
 * ``batch64_ratio`` — env-steps/s of a 64-env batched step through the API ÷ in-process SyncVectorEnv(64).
-* ``ppo_overhead`` — SB3 PPO wall time (8 envs) through the API ÷ the same on in-process envs, minus 1.
+* ``ppo_overhead`` — SB3 PPO wall time (8 envs, rl-zoo's CartPole settings) through the API ÷ the same on
+  in-process envs (SB3's DummyVecEnv), minus 1; interleaved runs, best of two per side.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from ldm_core.envs.launch import make_env, make_sb3_vec_env, make_vec_env
 
 ENV_ID = "CartPole-v1"
 LIBRARY = "classic-control"
+# rl-baselines3-zoo's tuned PPO for CartPole-v1 (8 envs), learning-rate and clip schedules made constant.
+PPO_CARTPOLE = dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
+                    learning_rate=1e-3, clip_range=0.2)
 
 
 def _step_times(env: Any, steps: int) -> np.ndarray:
@@ -46,10 +50,14 @@ def _vector_step_times(env: Any, steps: int) -> np.ndarray:
     return times
 
 
-def _steps_per_s(env: Any, steps: int, rounds: int = 3) -> float:
-    """Best of `rounds` timed runs (the least disturbed by other load on the machine)."""
-    best = min(float(_vector_step_times(env, steps).sum()) for _ in range(rounds))
-    return env.num_envs * steps / best
+def _steps_per_s(envs: list[Any], steps: int, rounds: int = 5) -> list[float]:
+    """Env-steps/s of each vector env: interleaved timed runs, best of `rounds` each (other load on the machine
+    hits every side alike, and the best run is the least disturbed)."""
+    best = [float("inf")] * len(envs)
+    for _ in range(rounds):
+        for i, env in enumerate(envs):
+            best[i] = min(best[i], float(_vector_step_times(env, steps).sum()))
+    return [env.num_envs * steps / t for env, t in zip(envs, best)]
 
 
 def _ppo_seconds(make: Callable[[], Any], steps: int) -> float:
@@ -59,7 +67,7 @@ def _ppo_seconds(make: Callable[[], Any], steps: int) -> float:
     torch.set_num_threads(1)
     venv = make()
     try:
-        model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, n_epochs=4, seed=0, device="cpu", verbose=0)
+        model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **PPO_CARTPOLE)
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps)
         return time.perf_counter() - t0
@@ -95,8 +103,7 @@ def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: 
     try:
         _vector_step_times(api_vec, 20)
         _vector_step_times(sync_vec, 20)
-        api_sps = _steps_per_s(api_vec, batch_steps)
-        sync_sps = _steps_per_s(sync_vec, batch_steps)
+        api_sps, sync_sps = _steps_per_s([api_vec, sync_vec], batch_steps)
     finally:
         api_vec.close()
         sync_vec.close()

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pyarrow as pa
@@ -146,8 +146,8 @@ class StreamWriter:
         n = len(arrays)
         if n == 0:
             return
-        arrays.t = np.arange(self._rows, self._rows + n, dtype=np.int64)
-        self._pending.append(to_table(arrays, self.obs_dims, self.act_dims))
+        steps = np.arange(self._rows, self._rows + n, dtype=np.int64)
+        self._pending.append(to_table(replace(arrays, t=steps), self.obs_dims, self.act_dims))
         self._pending_rows += n
         self._rows += n
         self._episodes = max(self._episodes, int(np.max(arrays.episode)) + 1)

@@ -7,7 +7,6 @@ of the finished episode — exactly Gymnasium's `AutoresetMode.SAME_STEP` conven
 
 from __future__ import annotations
 
-import functools
 import os
 from typing import Any, Callable
 
@@ -44,8 +43,6 @@ class RemoteEnvError(RuntimeError):
 class Connection:
     """A request/reply channel to one server session. Subclasses provide `_roundtrip`."""
 
-    describe: Callable[[], str] = staticmethod(lambda: "")
-
     def __init__(self, name: str, timeout: float | None = None) -> None:
         self.name = name
         self.timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
@@ -78,6 +75,10 @@ class Connection:
         self.server_info = info
         return info
 
+    def describe(self) -> str:
+        """Extra context for transport errors (a child server's exit code and stderr); empty by default."""
+        return ""
+
     def _roundtrip(self, op: str, value: Any, timeout: float | None) -> tuple[str, Any]:
         raise NotImplementedError
 
@@ -103,8 +104,11 @@ class SocketConnection(Connection):
         super().__init__(name, timeout)
         self.framed = protocol.FramedSocket(sock, self.timeout)
         self._on_close = on_close
-        if describe is not None:
-            self.describe = describe
+        self._describe = describe
+
+    def describe(self) -> str:
+        """The child server's state, when this connection owns one."""
+        return self._describe() if self._describe is not None else ""
 
     def _roundtrip(self, op: str, value: Any, timeout: float | None) -> tuple[str, Any]:
         if timeout is not None and timeout != self.framed.timeout:
@@ -236,7 +240,7 @@ class RemoteEnv(_Remote, gym.Env):
         reply = self._connect(connection, dict(make or {}, env_id=env_id, num_envs=1, vector=False))
         self.observation_space = space_from_json(reply["observation_space"])
         self.action_space = space_from_json(reply["action_space"])
-        self.metadata = dict(reply["metadata"], autoreset=False)
+        self.metadata = dict(reply["metadata"])
         self.render_mode = reply["render_mode"]
         self._first_seed = seed
         if seed is not None:
@@ -251,6 +255,7 @@ class RemoteEnv(_Remote, gym.Env):
         """Reset the remote env (the first reset uses the factory's seed if none is given)."""
         if seed is None and self._first_seed is not None:
             seed, self._first_seed = self._first_seed, None
+        seed = None if seed is None else int(seed)
         super().reset(seed=seed)
         obs, info = self.connection.call("reset", {"seed": seed, "options": options})
         return obs, info
@@ -305,7 +310,10 @@ class RemoteVectorEnv(_Remote, VectorEnv):
         if seed is None and self._first_seed is not None:
             seed, self._first_seed = self._first_seed, None
         if isinstance(seed, (int, np.integer)):
-            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(int(seed))
+            seed = int(seed)
+            self._np_random, self._np_random_seed = gym.utils.seeding.np_random(seed)
+        elif seed is not None:
+            seed = [None if s is None else int(s) for s in seed]
         if options and "reset_mask" in options:
             options = dict(options, reset_mask=np.asarray(options["reset_mask"], dtype=bool))
         obs, infos = self.connection.call("reset", {"seed": seed, "options": options})
@@ -333,8 +341,3 @@ class RemoteVectorEnv(_Remote, VectorEnv):
     def close_extras(self, **kwargs: Any) -> None:
         """Close the sub-envs and their server."""
         self.close_connection()
-
-
-def remote_env_factory(make_one: Callable[[], RemoteEnv]) -> Callable[..., RemoteEnv]:
-    """An EnvSpec entry point that builds another RemoteEnv like this one (used by `spec.make()`)."""
-    return functools.wraps(make_one)(lambda **_: make_one())

@@ -18,6 +18,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import weakref
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +53,13 @@ class ServerProcess:
             raise EnvServerError(f"cannot start the env server of {self.name} with {python}: {exc}") from None
         finally:
             child.close()
-        self.sock = parent
+        self._sock: socket.socket | None = parent
+
+    def take_socket(self) -> socket.socket:
+        """Our end of the socketpair (handed to the connection, which owns it from then on)."""
+        sock, self._sock = self._sock, None
+        assert sock is not None, "the socket was already taken"
+        return sock
 
     def describe(self) -> str:
         """Exit status and the tail of the server's stderr, for error messages."""
@@ -64,6 +71,8 @@ class ServerProcess:
 
     def stop(self, graceful: bool) -> None:
         """After the socket closed: give a `graceful` server a few seconds to exit, else kill it now."""
+        if self.proc.returncode is not None:
+            return
         try:
             self.proc.wait(timeout=5 if graceful else 0.05)
         except subprocess.TimeoutExpired:
@@ -98,8 +107,9 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
 
                 python = str(ensure_venv(lib))
             proc = ServerProcess(python, lib)
-            conn = client.SocketConnection(proc.sock, lib.metadata.name, timeout, on_close=proc.stop,
+            conn = client.SocketConnection(proc.take_socket(), lib.metadata.name, timeout, on_close=proc.stop,
                                            describe=proc.describe)
+            weakref.finalize(conn, proc.stop, False)  # an env dropped without close(): its server goes too
     try:
         conn.hello()
     except BaseException:

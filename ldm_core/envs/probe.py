@@ -23,7 +23,7 @@ from ldm_core.envs.launch import make_env, open_connection
 from ldm_core.envs.libraries import get_library
 from ldm_core.envs.spaces import UnsupportedSpace, action_layout, is_image_space, leaf_spaces, obs_layout
 from ldm_core.specs import EnvLibrary
-from ldm_core.storage import open_store
+from ldm_core.storage import Store, open_store
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
@@ -102,8 +102,12 @@ def _describe(env: Any) -> dict[str, Any]:
 
 
 def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_envs: int | None = None,
-                  isolation: str | None = None, progress: bool = True) -> dict[str, Any]:
-    """Enumerate and check every env of `library`; write and return its catalog."""
+                  isolation: str | None = None, progress: bool = True, store: Store | None = None) -> dict[str, Any]:
+    """Enumerate and check every env of `library`; write and return its catalog.
+
+    The catalog goes to `store` if given, else to the store `store_uri` names, else to the library's own
+    `spec.storage` (endpoint and region from there).
+    """
     lib = get_library(library)
     name = lib.metadata.name
     catalog: dict[str, Any] = {"library": name, "spec": lib.spec.model_dump(mode="json"), "envs": [],
@@ -132,8 +136,9 @@ def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_e
             bar.advance(task)
     catalog["ok"] = sum(r["ok"] for r in catalog["envs"])
     catalog["failed"] = len(catalog["envs"]) - catalog["ok"]
-    store = open_store(store_uri or lib.spec.storage.uri, endpoint=lib.spec.storage.endpoint,
-                       region=lib.spec.storage.region)
+    if store is None:
+        store = open_store(store_uri or lib.spec.storage.uri, endpoint=lib.spec.storage.endpoint,
+                           region=lib.spec.storage.region)
     store.put_json(catalog_key(name), catalog)
     catalog["catalog_url"] = store.url(catalog_key(name))
     return catalog

@@ -257,13 +257,18 @@ def _num(v):
     return v
 
 
-def space_to_json(space):
-    """JSON form of a gym or gymnasium space (duck-typed by class name, so both libraries work)."""
-    kind = None
+def space_kind(space):
+    """The wire type of a gym or gymnasium space: the first class in its MRO named like a supported space
+    (so gym's and gymnasium's spaces and their subclasses all work), else its own class name."""
     for cls in type(space).__mro__:
         if cls.__name__ in _SPACE_TYPES:
-            kind = cls.__name__
-            break
+            return cls.__name__
+    return type(space).__name__
+
+
+def space_to_json(space):
+    """JSON form of a gym or gymnasium space."""
+    kind = space_kind(space)
     if kind == "Box":
         return {"type": "Box", "shape": list(space.shape), "dtype": np.dtype(space.dtype).str,
                 "low": _bounds_json(space.low), "high": _bounds_json(space.high)}

@@ -13,8 +13,8 @@ from ldm_core.envs.client import RemoteVectorEnv
 class RemoteSB3VecEnv(VecEnv):
     """SB3's VecEnv contract on top of the SAME_STEP autoreset of `RemoteVectorEnv`.
 
-    As in SB3's DummyVecEnv, an ended sub-env's info carries ``terminal_observation`` and
-    ``TimeLimit.truncated`` (truncated and not terminated), and the returned observation is the reset one.
+    As in SB3's DummyVecEnv, every info carries ``TimeLimit.truncated`` (truncated and not terminated), an ended
+    sub-env's info carries ``terminal_observation``, and the returned observation is the reset one.
     """
 
     def __init__(self, venv: RemoteVectorEnv) -> None:
@@ -43,15 +43,15 @@ class RemoteSB3VecEnv(VecEnv):
         """One batched step through the env server."""
         obs, rewards, terminated, truncated, sparse = self.venv.step_raw(self._actions)
         dones = terminated | truncated
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        time_limited = (truncated & ~terminated).tolist()
+        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": t} for t in time_limited]
         for i, info in sparse:
             if dones[i]:
-                step_info = dict(info.get("final_info") or {})
-                step_info["terminal_observation"] = info["final_obs"]
-                step_info["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
                 self.reset_infos[i] = {k: v for k, v in info.items() if k not in ("final_obs", "final_info")}
-                info = step_info
-            infos[i] = info
+                infos[i] = dict(info.get("final_info") or {}, terminal_observation=info["final_obs"])
+            else:
+                infos[i] = dict(info)
+            infos[i]["TimeLimit.truncated"] = time_limited[i]
         return obs, rewards.astype(np.float32), dones, infos
 
     def close(self) -> None:

@@ -102,13 +102,6 @@ class SubEnv:
         return self.env.step(action)
 
 
-def _space_kind(space):
-    for cls in type(space).__mro__:
-        if cls.__name__ in ("Box", "Discrete", "MultiDiscrete", "MultiBinary", "Dict", "Tuple", "Text"):
-            return cls.__name__
-    return type(space).__name__
-
-
 def _stack(items):
     first = items[0]
     if isinstance(first, dict):
@@ -196,7 +189,7 @@ class Session:
         self._steps = [sub.step if self.api == "gym21" else sub.env.step for sub in self.envs]
         self._step0 = self._steps[0]
         self.act_space = env.action_space
-        self.act_kind = _space_kind(self.act_space)
+        self.act_kind = protocol.space_kind(self.act_space)
         self._discrete = (int(getattr(self.act_space, "start", 0)), int(self.act_space.n)) \
             if self.act_kind == "Discrete" else None
         spec = getattr(env, "spec", None)
@@ -360,6 +353,9 @@ def serve_connection(framed, defaults=None):
             try:
                 op, value = framed.recv()
             except protocol.ConnectionLost:
+                return
+            except protocol.ProtocolError as exc:  # a malformed frame: say why, then drop the connection
+                framed.send("error", {"type": "ProtocolError", "message": str(exc), "traceback": ""})
                 return
             reply_op, reply = session.handle(op, value)
             try:

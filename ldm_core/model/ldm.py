@@ -3,11 +3,12 @@
 Data flow for a `Batch` of B windows × T steps (see ldm_core/data/batch.py):
 
 1. **Transition token.** Token t stacks obs dims (≤128) of step t with the previous step's action dims (≤28),
-   reward and termination/truncation flags (a learned "no previous" row where ``first``), plus the CNN embedding of
-   the step's 64x64x3 image when the env has one. The paper maps the stack of per-dim embeddings to the token
-   with a linear layer. Because each per-dim embedding is a table lookup, ``W · concat_d(E_d[v_d])`` equals
-   ``Σ_d F[d, v_d]`` with ``F[d] = W_d · E_d`` — so the model stores the *fused* tables F directly (one row per
-   (position, value)) and computes the token with one ``embedding_bag(mode="sum")`` over ≤158 indices per token.
+   reward and termination/truncation flags (a learned "no previous" row where ``first``), plus the CNN
+   embedding of the step's 64x64x3 image when the env has one (images are resized at recording time by
+   ``ldm_core.envs.spaces.flatten_obs``, so shards, batches and deployment all carry 64x64x3 uint8). The paper
+   maps the stack of per-dim embeddings to the token with a linear layer. Because each per-dim embedding is a
+   table lookup, ``W · concat_d(E_d[v_d])`` equals ``Σ_d F[d, v_d]`` with ``F[d] = W_d · E_d`` — so the model
+   stores the *fused* tables F directly (one row per (position, value)) and computes the token with one ``embedding_bag(mode="sum")`` over ≤158 indices per token.
    No (tokens, 128, dim) tensor is ever built. Absent dims point at a zero padding row and contribute nothing.
    Value spaces per position: obs dims ``n_bins`` μ-law bins + ``MAX_CATEGORIES`` categories (separate tables
    for continuous and discrete inputs, as in the paper); previous action dims the ``n_bins`` action classes the

@@ -93,7 +93,7 @@ class Policy:
         if not rows:
             return [None] * len(obs)
         for i in rows:
-            if (first is not None and first[i]) or self.length[i] == 0:
+            if first is not None and first[i]:
                 self.reset_env(i)
         batch = self._step_batch(rows, obs, prev_action, prev_reward, prev_terminated, prev_truncated)
         x = self.model.embed(batch)

@@ -14,7 +14,7 @@ import dataclasses
 from ldm_core.model.ldm import LDMConfig
 
 PRESETS: dict[str, dict] = {
-    "tiny": dict(n_layer=2, n_head=2, dim=64, context=128, embed_dim=8, image_channels=(8, 16, 16)),
+    "tiny": dict(n_layer=2, n_head=2, dim=64, context=128, embed_dim=16, image_channels=(8, 16, 16)),
     "32M": dict(n_layer=8, n_head=8, dim=256, context=2048, embed_dim=64),
     "70M": dict(n_layer=8, n_head=8, dim=512, context=2048, embed_dim=96),
     "308M": dict(n_layer=12, n_head=12, dim=768, context=2048),

@@ -44,7 +44,8 @@ class SuiteLibrary:
     """One library of the built-in suite and the sweep settings of its quickstart run."""
 
     library: str
-    envs: tuple[str, ...]
+    envs: tuple[str, ...]  # envs the candidate sweep trains on
+    ref_envs: tuple[str, ...]  # envs that get reference runs (and end up in the dataset and the evaluation)
     candidates: tuple[str, ...]
     budget: int  # transitions per sweep trial
     ref_budget: int  # transitions per reference run
@@ -56,12 +57,14 @@ class SuiteLibrary:
 # final deterministic policy is worth imitating (docs/quickstart.md, "Why these envs"). Candidates: the
 # paper's ids; the sweep ranks them and the top-N compatible ones train the reference runs of every env.
 SUITE: tuple[SuiteLibrary, ...] = (
-    SuiteLibrary("classic-control", ("CartPole-v1", "Acrobot-v1", "Pendulum-v1"), ("C8", "C12"),
-                 budget=4000, ref_budget=48000, num_envs=8, top_n=2),
-    SuiteLibrary("toy-text", ("FrozenLake-v1",), ("C7", "C8"),
+    SuiteLibrary("classic-control", ("CartPole-v1", "Acrobot-v1"), ("CartPole-v1", "Acrobot-v1"), ("C8", "C10"),
+                 budget=4000, ref_budget=50000, num_envs=4, top_n=1),
+    SuiteLibrary("mujoco", ("InvertedPendulum-v5",), ("InvertedPendulum-v5",), ("C8", "C10"),
+                 budget=4000, ref_budget=24000, num_envs=4, top_n=1),
+    SuiteLibrary("toy-text", ("Taxi-v4",), ("Taxi-v4",), ("C7", "C8"),
                  budget=4000, ref_budget=40000, num_envs=4, top_n=1),
-    SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0", "MiniGrid-Empty-Random-5x5-v0"), ("C8", "C1"),
-                 budget=4000, ref_budget=20000, num_envs=4, top_n=1),
+    SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("MiniGrid-Empty-5x5-v0", "MiniGrid-Empty-Random-5x5-v0"),
+                 ("C8", "C10"), budget=4000, ref_budget=20000, num_envs=4, top_n=1),
 )
 
 # The small model and schedule of the quickstart (CPU, minutes) and the paper's (GPU nodes, days).
@@ -84,10 +87,10 @@ def build_resources(store_uri: str = DEFAULT_STORE, full: bool = False, name: st
     out: list[Resource] = []
     for lib in suite:
         spec = CandidateSweepSpec(
-            library=lib.library, envs=list(lib.envs), maxEnvs=max(len(lib.envs), 1) if not full else 5,
+            library=lib.library, envs=list(lib.envs), maxEnvs=5,
             candidates=[] if full else list(lib.candidates), budget=3_000_000 if full else lib.budget,
             refBudget=3_000_000 if full else lib.ref_budget, numEnvs=lib.num_envs, topN=3 if full else lib.top_n,
-            refEnvs=list(lib.envs), maxRefEnvs=250, storage=storage)
+            refEnvs=list(lib.ref_envs), maxRefEnvs=250, storage=storage)
         out.append(CandidateSweep(metadata=Metadata(name=f"{name}-{lib.library}"), spec=spec))
     pretrain = FULL_PRETRAIN if full else QUICK_PRETRAIN
     out.append(PretrainJob(

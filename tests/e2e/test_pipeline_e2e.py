@@ -16,10 +16,10 @@ from ldm_core.storage import open_store
 # A2C learns CartPole measurably within 4k transitions (significant first→last improvement, so curation keeps
 # it); MiniGrid brings a second library and image observations (curation may drop it at this budget).
 TINY_SUITE = (
-    qs.SuiteLibrary("classic-control", ("CartPole-v1",), ("C1", "C8"), budget=1000, ref_budget=4000,
-                    num_envs=4, top_n=1),
-    qs.SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("C1",), budget=500, ref_budget=2000,
-                    num_envs=4, top_n=1),
+    qs.SuiteLibrary("classic-control", ("CartPole-v1",), ("CartPole-v1",), ("C1",), budget=1000,
+                    ref_budget=4000, num_envs=4, top_n=1),
+    qs.SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("MiniGrid-Empty-5x5-v0",), ("C1",), budget=500,
+                    ref_budget=2000, num_envs=4, top_n=1),
 )
 
 

@@ -164,6 +164,29 @@ def test_sb3_ppo_runs_through_make_sb3_vec_env():
         venv.close()
 
 
+def test_sb3_adapter_matches_dummy_vec_env():
+    """Same seeds and actions: the SB3 adapter returns what SB3's own DummyVecEnv returns, infos included."""
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
+    local = sb3_make_vec_env("CartPole-v1", n_envs=3, seed=5)
+    remote = make_sb3_vec_env("classic-control", "CartPole-v1", 3, seed=5)
+    try:
+        np.testing.assert_equal(local.reset(), remote.reset())
+        rng = np.random.default_rng(1)
+        for _ in range(150):
+            actions = rng.integers(0, 2, 3)
+            (o1, r1, d1, i1), (o2, r2, d2, i2) = local.step(actions), remote.step(actions)
+            np.testing.assert_equal((o1, r1, d1), (o2, r2, d2))
+            for a, b in zip(i1, i2):
+                assert a.keys() == b.keys()
+                for info in (a, b):
+                    info.get("episode", {}).pop("t", None)  # wall-clock time of the episode
+                np.testing.assert_equal(a, b)
+    finally:
+        local.close()
+        remote.close()
+
+
 def test_sb3_terminal_observation_and_truncation_flags():
     venv = make_sb3_vec_env("classic-control", "MountainCar-v0", 2, seed=1, monitor=False)
     try:

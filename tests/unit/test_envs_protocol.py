@@ -106,3 +106,21 @@ def test_framed_socket_large_frames_and_receive_timeout():
     with pytest.raises(protocol.ConnectionLost, match="closed"):
         fa.recv()
     fa.close()
+
+
+def test_server_answers_a_malformed_frame_with_an_error_and_hangs_up():
+    from ldm_core.envs import server
+
+    a, b = socket.socketpair()
+    worker = threading.Thread(target=server.serve_connection, args=(protocol.FramedSocket(b),))
+    worker.start()
+    client = protocol.FramedSocket(a, timeout=10)
+    client.send("bogus-op")
+    assert client.recv() == ("error", {"type": "ProtocolError", "message": "unknown op 'bogus-op'", "traceback": ""})
+    head = b"{not json"
+    a.sendall(protocol.PREFIX.pack(len(head), 0) + head)
+    op, error = client.recv()
+    assert op == "error" and "malformed frame header" in error["message"]
+    worker.join(timeout=10)
+    assert not worker.is_alive()
+    client.close()

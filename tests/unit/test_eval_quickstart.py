@@ -22,7 +22,7 @@ def _inprocess_envs(monkeypatch):
 def test_suite_covers_the_required_modalities():
     from ldm_core.envs.launch import make_env
 
-    envs = [(lib.library, e) for lib in qs.SUITE for e in lib.envs]
+    envs = [(lib.library, e) for lib in qs.SUITE for e in lib.ref_envs]
     assert len(envs) >= 6 and len({lib for lib, _ in envs}) >= 3
     kinds = set()
     for lib, env_id in envs:

@@ -108,6 +108,14 @@ def test_reset_env_empties_one_context(setup) -> None:
     width = policy.last_logits.shape[1]
     torch.testing.assert_close(policy.last_logits[1:], fresh[:, :width], atol=1e-4, rtol=0)
     assert policy.length.tolist() == [5, 1]
+    # first=True does the same for env 0, and ignores the previous-step values passed with it
+    policy.act([rollouts[0].obs[0], rollouts[1].obs[1]], [rollouts[0].action[3], rollouts[1].action[0]],
+               [9.0, rollouts[1].reward[0]], [True, rollouts[1].terminated[0]], [False, rollouts[1].truncated[0]],
+               first=[True, False])
+    with torch.no_grad():
+        fresh = model.logits(model(make_batch([rollouts[0]], 0, 1))[:, -1])
+    torch.testing.assert_close(policy.last_logits[:1, :1], fresh[:, :1], atol=1e-4, rtol=0)
+    assert policy.length.tolist() == [1, 2]
 
 
 def test_continuous_actions_decode_inside_the_box() -> None:

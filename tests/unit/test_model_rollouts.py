@@ -46,7 +46,7 @@ class MultiDiscreteEcho(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._t = 0
-        self._obs = self.observation_space.sample()
+        self._obs = self.np_random.integers(0, self.observation_space.nvec)
         return self._obs.copy(), {}
 
     def step(self, action):
@@ -78,7 +78,8 @@ ENVS: dict[str, tuple[Callable[[], gym.Env], Callable[[Any], Any]]] = {
     "CartPole-v1": (lambda: gym.make("CartPole-v1"), _cartpole_ref),
     "Pendulum-v1": (lambda: gym.make("Pendulum-v1"), _pendulum_ref),
     "FrozenLake-v1": (lambda: gym.make("FrozenLake-v1"), lambda o: int((7 * int(o) + 3) % 4)),
-    "MiniGrid-Dict-Image": (_minigrid, lambda o: int(o["direction"] + int(o["image"][28, 28, 1] > 100)) % 3),
+    # forward when the tile ahead (pixels around row 44, col 28 of the agent's view) is floor, else turn
+    "MiniGrid-Dict-Image": (_minigrid, lambda o: 2 if o["image"][44, 28, 0] < 100 else int(o["direction"]) % 2),
     "MultiDiscreteEcho": (MultiDiscreteEcho, lambda o: np.asarray(o).copy()),
     "Blackjack-v1": (lambda: gym.make("Blackjack-v1"), lambda o: int(o[0] < 17)),
 }
