@@ -11,12 +11,12 @@ spec:
   library: classic-control
   envs: [CartPole-v1, Pendulum-v1]
   candidates: [C1, C3, C8, C12]   # A2C, ARS, PPO (any action space), SAC (continuous only)
-  budget: 6000
+  budget: 4000
   numEnvs: 2
   seeds: [0]
   alpha: 0.05
   topN: 2
-  refBudget: 8000
+  refBudget: 6000
   refEnvs: [CartPole-v1, Pendulum-v1]
   storage:
     uri: ./ldm-store

@@ -10,7 +10,7 @@ Rule (documented in docs/dataset-format.md):
   - ``MultiDiscrete(nvec, start)`` → one categorical dim per entry (size nvec[i]).
   - ``MultiBinary(n)`` → n categorical dims of size 2.
   - ``Tuple`` → its members in order; ``Dict`` → its members in the space's key order.
-  - ``Text`` and ``Graph`` members are dropped.
+  - ``Text``, ``Graph`` and MiniGrid ``MissionSpace`` members are dropped.
 * Action → up to ``MAX_ACT_DIMS`` dims by the same rule (no images); continuous dims keep their Box bounds.
 
 A layout lists per dim its size (0 continuous, n>0 categorical) and, for continuous action dims, bounds.
@@ -68,12 +68,17 @@ def _is_image(space: spaces.Space) -> bool:
     return False
 
 
+def _is_dropped(space: spaces.Space) -> bool:
+    # MiniGrid's MissionSpace is a free-text space that does not subclass spaces.Text.
+    return isinstance(space, (spaces.Text, spaces.Graph)) or type(space).__name__ == "MissionSpace"
+
+
 def _leaves(space: spaces.Space) -> list[spaces.Space]:
     if isinstance(space, spaces.Dict):
         return [leaf for sub in space.spaces.values() for leaf in _leaves(sub)]
     if isinstance(space, spaces.Tuple):
         return [leaf for sub in space.spaces for leaf in _leaves(sub)]
-    if isinstance(space, (spaces.Text, spaces.Graph)):
+    if _is_dropped(space):
         return []
     return [space]
 
@@ -83,7 +88,7 @@ def _values(space: spaces.Space, x: Any) -> list[Any]:
         return [v for k, sub in space.spaces.items() for v in _values(sub, x[k])]
     if isinstance(space, spaces.Tuple):
         return [v for sub, xi in zip(space.spaces, x) for v in _values(sub, xi)]
-    if isinstance(space, (spaces.Text, spaces.Graph)):
+    if _is_dropped(space):
         return []
     return [x]
 

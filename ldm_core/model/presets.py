@@ -4,7 +4,8 @@ Total parameter counts (`ldmctl model info`) are within ±15% of each name: 32M 
 308M → 332.0M, 736M → 740.4M. The 308M preset is the paper's main model (12 layers, 12 heads, hidden 768,
 context 2048); about two thirds of its parameters are the fused per-(dim, value) embedding tables, which cost
 a lookup, not a matmul, per transition. Smaller presets narrow those tables (`embed_dim`) and project them.
-All paper presets share the paper's context of 2048 transitions.
+All paper presets share the paper's context of 2048 transitions. `tiny` has 6.7M parameters (4.7M of them the
+16-wide fused tables) and a context of 128.
 """
 
 from __future__ import annotations

@@ -64,11 +64,11 @@ SUITE: tuple[SuiteLibrary, ...] = (
     SuiteLibrary("toy-text", ("Taxi-v4",), ("Taxi-v4",), ("C7", "C8"),
                  budget=4000, ref_budget=40000, num_envs=4, top_n=1),
     SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("MiniGrid-Empty-5x5-v0", "MiniGrid-Empty-Random-5x5-v0"),
-                 ("C8", "C10"), budget=4000, ref_budget=20000, num_envs=4, top_n=1),
+                 ("C8", "C10"), budget=4000, ref_budget=20000, num_envs=2, top_n=1),
 )
 
 # The small model and schedule of the quickstart (CPU, minutes) and the paper's (GPU nodes, days).
-QUICK_PRETRAIN = dict(preset="tiny", context=64, steps=1500, batchSize=32, lr=1e-3, checkpointEvery=250,
+QUICK_PRETRAIN = dict(preset="tiny", context=64, steps=600, batchSize=32, lr=1e-3, checkpointEvery=200,
                       sampling="runs", seed=0)
 FULL_PRETRAIN = dict(preset="308M", steps=100_000, batchSize=1024, lr=2.5e-4, checkpointEvery=1000,
                      sampling="runs", seed=0)

@@ -16,8 +16,6 @@ import io
 import re
 from typing import Any
 
-import torch
-
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 PREFIX = "checkpoints/"
@@ -32,6 +30,8 @@ def checkpoint_key(step: int) -> str:
 
 def save_checkpoint(store: Store, step: int, state: dict[str, Any], keep: int) -> str:
     """Write `state` as the checkpoint of `step`, move `latest` to it, then prune to the newest `keep`."""
+    import torch  # lazily: the operator reads LATEST without torch installed
+
     buf = io.BytesIO()
     torch.save(state, buf)
     key = checkpoint_key(step)
@@ -55,6 +55,8 @@ def load_latest(store: Store) -> dict[str, Any] | None:
         data = store.get_bytes(key)
     except ObjectNotFound:
         raise StorageError(f"{store.url(LATEST)} points at {key}, which does not exist") from None
+    import torch
+
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means the object is unusable

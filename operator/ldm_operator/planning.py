@@ -13,9 +13,7 @@ from typing import Any
 from ldm_core.pipeline import plan
 from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRun, SpecError, parse_document
 from ldm_core.storage import ObjectNotFound, Store, open_store
-
-# Written by ldm_core.train.checkpoint.save_checkpoint (not imported: it pulls in torch).
-CHECKPOINT_POINTER = "checkpoints/latest.json"
+from ldm_core.train.checkpoint import LATEST
 
 
 @dataclass(frozen=True)
@@ -49,15 +47,14 @@ def catalog_spaces(library: EnvLibrary, store: Store) -> dict[str, tuple[Any, An
 
     None while no catalog exists (the probe has not run yet).
     """
-    from ldm_core.envs.client import space_from_json
     from ldm_core.envs.probe import catalog_key
+    from ldm_core.pipeline.plan import catalog_spaces as spaces_of
 
     try:
         catalog = store.get_json(catalog_key(library.metadata.name))
     except ObjectNotFound:
         return None
-    return {r["id"]: (space_from_json(r["observation_space"]), space_from_json(r["action_space"]))
-            for r in catalog["envs"] if r.get("ok") and r.get("usable", True)}
+    return spaces_of(catalog)
 
 
 def catalog_summary(library: EnvLibrary, store: Store) -> dict[str, Any]:
@@ -102,7 +99,7 @@ def training_progress(job: PretrainJob) -> dict[str, Any]:
     s = job.spec
     store = open_store(s.output, endpoint=s.storage.endpoint, region=s.storage.region)
     try:
-        pointer = store.get_json(CHECKPOINT_POINTER)
+        pointer = store.get_json(LATEST)
     except ObjectNotFound:
         return {}
     return {"step": pointer.get("step"), "lastCheckpoint": store.url(pointer.get("key", ""))}

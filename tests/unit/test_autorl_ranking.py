@@ -40,6 +40,7 @@ def test_welch_degenerate(a, b, expected):
     assert (math.isnan(t) and math.isnan(expected[0])) or t == expected[0]
 
 
+@pytest.mark.filterwarnings("ignore:Precision loss:RuntimeWarning")
 def test_welch_identical_nonconstant_and_one_constant():
     assert welch_one_tailed(A, A) == pytest.approx((0.0, 0.5))
     t, p = welch_one_tailed(A, [1.0, 1.0, 1.0])

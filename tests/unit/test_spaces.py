@@ -68,3 +68,19 @@ def test_unsupported_spaces_are_rejected_clearly() -> None:
 def test_resize_grey_and_rgba() -> None:
     assert resize_image(np.zeros((210, 160), np.uint8)).shape == IMAGE_SHAPE
     assert resize_image(np.zeros((40, 40, 4), np.uint8)).shape == IMAGE_SHAPE
+
+
+def test_minigrid_mission_text_is_dropped() -> None:
+    import gymnasium as gym
+    import minigrid  # noqa: F401  (registers the envs)
+
+    env = gym.make("MiniGrid-Empty-5x5-v0")
+    # the mission text is dropped; what is left is the 7x7x3 symbolic grid + direction: too many dims
+    with pytest.raises(UnsupportedSpace, match="148 dims"):
+        obs_layout(env.observation_space)
+    sub = gym.spaces.Dict({"direction": env.observation_space["direction"],
+                           "mission": env.observation_space["mission"]})
+    obs, _ = env.reset(seed=0)
+    assert obs_layout(sub).sizes == [4]
+    vec, img = flatten_obs(sub, {"direction": obs["direction"], "mission": obs["mission"]})
+    assert vec.tolist() == [float(obs["direction"])] and img is None
