@@ -154,7 +154,7 @@ def _onboard(sweeps: Sequence[CandidateSweep], store: Store) -> dict[str, Any]:
     return out
 
 
-def _sweeps(sweeps: Sequence[CandidateSweep], store: Store) -> dict[str, Any]:
+def _sweeps(sweeps: Sequence[CandidateSweep]) -> dict[str, Any]:
     from ldm_core.pipeline.local import run_sweep
 
     return {s.metadata.name: run_sweep(s) for s in sweeps}
@@ -174,13 +174,13 @@ def _dataset(sweeps: Sequence[CandidateSweep], job: PretrainJob, store: Store) -
             "dropped": {r.run_id: r.reason for r in ds.runs if not r.included}}
 
 
-def _pretrain(job: PretrainJob, store: Store) -> dict[str, Any]:
+def _pretrain(job: PretrainJob) -> dict[str, Any]:
     from ldm_core.train.job import run_pretrain_job
 
     return run_pretrain_job(job)
 
 
-def _evaluate(job: PretrainJob, store: Store) -> dict[str, Any]:
+def _evaluate(job: PretrainJob) -> dict[str, Any]:
     from ldm_core.evaluate.job import run_evaluation
 
     return run_evaluation(job)
@@ -210,10 +210,10 @@ def run_pipeline(resources: Sequence[Resource], stop_after: str | None = None) -
     dataset_name(job)
     stages: list[tuple[str, Callable[[], dict[str, Any]]]] = [
         ("onboard", lambda: _onboard(sweeps, store)),
-        ("sweeps", lambda: _sweeps(sweeps, store)),
+        ("sweeps", lambda: _sweeps(sweeps)),
         ("dataset", lambda: _dataset(sweeps, job, store)),
-        ("pretrain", lambda: _pretrain(job, store)),
-        ("evaluate", lambda: _evaluate(job, store)),
+        ("pretrain", lambda: _pretrain(job)),
+        ("evaluate", lambda: _evaluate(job)),
     ]
     summary: dict[str, Any] = {"stages": {}, "timings_s": {}}
     t_all = time.perf_counter()

@@ -1,5 +1,5 @@
-"""The whole pipeline on one machine at tiny budgets: onboard → sweep → reference runs → curation → pretraining →
-evaluation → report, then a second run that reuses everything from storage.
+"""The whole pipeline on one machine at tiny budgets: onboard → sweep → reference runs → curation →
+pretraining → evaluation → report, then a second run that reuses everything from storage.
 
 Real parts throughout: envs behind the Environments API (server subprocesses), SB3 training with every
 transition recorded, shards on local disk, the real trainer and model, the real evaluation protocol.
@@ -7,6 +7,7 @@ transition recorded, shards on local disk, the real trainer and model, the real 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 
@@ -55,14 +56,16 @@ def test_whole_pipeline_tiny(tmp_path):
     assert json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))["total"] > 0
 
     # second run: every stage is found in storage; nothing is trained or evaluated again
-    stamps = {k: store.local_path(k).stat().st_mtime_ns for k in store.list("runs/") if k.endswith("manifest.json")}
-    stamps["eval"] = store.local_path("models/e2e/eval/e2e/evaluation.json").stat().st_mtime_ns
-    stamps["model"] = store.local_path("models/e2e/model/model.safetensors").stat().st_mtime_ns
+    def record() -> dict:
+        out = {k: store.local_path(k).stat().st_mtime_ns for k in store.list("runs/") if k.endswith("manifest.json")}
+        out["eval"] = store.local_path("models/e2e/eval/e2e/evaluation.json").stat().st_mtime_ns
+        out["checkpoints"] = store.list("models/e2e/checkpoints/")
+        out["weights"] = hashlib.sha256(store.get_bytes("models/e2e/model/model.safetensors")).hexdigest()
+        return out
+
+    before = record()
     t0 = time.perf_counter()
     again = qs.run_pipeline(_resources(uri))
     assert again["stages"]["evaluate"]["scores"] == ev["scores"]
-    after = {k: store.local_path(k).stat().st_mtime_ns for k in store.list("runs/") if k.endswith("manifest.json")}
-    after["eval"] = store.local_path("models/e2e/eval/e2e/evaluation.json").stat().st_mtime_ns
-    after["model"] = store.local_path("models/e2e/model/model.safetensors").stat().st_mtime_ns
-    assert after == stamps
+    assert record() == before
     assert time.perf_counter() - t0 < summary["timings_s"]["total"]

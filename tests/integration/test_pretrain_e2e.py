@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Iterator
 
 import pytest
-import torch
 import yaml
 from typer.testing import CliRunner
 
@@ -23,15 +22,6 @@ from ldm_core.train.checkpoint import LATEST
 from ldm_core.train.metrics import read_metrics
 from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import train
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    """Tiny models run faster (and steadier on a shared 2-core machine) on one intra-op thread."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def test_apply_local_on_real_env_shards_drives_loss_down(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ from ldm_core.model.checkpoint import CheckpointError, load_model, save_model
 from ldm_core.model.ldm import LDM, STACK, masked_argmax
 from ldm_core.model.presets import PRESETS, get_preset
 from ldm_core.storage import open_store
-from test_model_rollouts import ENVS, make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
+from test_model_rollouts import ENVS, make_batch, rollout
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ from ldm_core.envs.spaces import flatten_action
 from ldm_core.model.ldm import LDM
 from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
-from test_model_rollouts import make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
+from test_model_rollouts import make_batch, rollout
 
 NAMES = ["CartPole-v1", "Pendulum-v1", "FrozenLake-v1", "MultiDiscreteEcho", "MiniGrid-Dict-Image"]
 STEPS = 40

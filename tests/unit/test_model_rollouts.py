@@ -12,7 +12,6 @@ from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
-import pytest
 import torch
 from gymnasium import spaces
 
@@ -20,19 +19,6 @@ from ldm_core.data.batch import Batch
 from ldm_core.envs.spaces import (
     IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, action_layout, flatten_action, flatten_obs, obs_layout,
 )
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Run model tests on one torch thread (import this fixture into a test module to use it there).
-
-    Tiny models gain nothing from a second thread, and on a shared, loaded machine OpenMP synchronisation
-    makes every small op orders of magnitude slower.
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 class MultiDiscreteEcho(gym.Env):

@@ -10,7 +10,7 @@ import torch
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
-from test_model_rollouts import make_batch, one_thread, rollout  # noqa: F401 (one_thread: autouse)
+from test_model_rollouts import make_batch, rollout
 
 CFG = tok.TokenizerConfig()
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Iterator
 
 import pytest
 import torch
@@ -17,15 +16,6 @@ from ldm_core.train.distributed import spawn_local
 from ldm_core.train.metrics import read_metrics
 from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import ResumeMismatch, train
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    """Tiny models run faster (and steadier on a shared 2-core machine) on one intra-op thread."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
