@@ -4,13 +4,17 @@ metadata:
   name: quickstart-classic-control
 spec:
   library: classic-control
-  envs:
-  - CartPole-v1
-  - Acrobot-v1
+  envs: []
+  maxEnvs: 5
+  candidates: []
+  budget: 3000000
+  numEnvs: 4
+  topN: 3
   refBudget: 3000000
-  refEnvs:
-  - CartPole-v1
-  - Acrobot-v1
+  refEnvs: []
+  maxRefEnvs: 250
+  storage:
+    uri: ./ldm-store
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -18,11 +22,17 @@ metadata:
   name: quickstart-mujoco
 spec:
   library: mujoco
-  envs:
-  - InvertedPendulum-v5
+  envs: []
+  maxEnvs: 5
+  candidates: []
+  budget: 3000000
+  numEnvs: 4
+  topN: 3
   refBudget: 3000000
-  refEnvs:
-  - InvertedPendulum-v5
+  refEnvs: []
+  maxRefEnvs: 250
+  storage:
+    uri: ./ldm-store
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -30,11 +40,17 @@ metadata:
   name: quickstart-toy-text
 spec:
   library: toy-text
-  envs:
-  - Taxi-v4
+  envs: []
+  maxEnvs: 5
+  candidates: []
+  budget: 3000000
+  numEnvs: 4
+  topN: 3
   refBudget: 3000000
-  refEnvs:
-  - Taxi-v4
+  refEnvs: []
+  maxRefEnvs: 250
+  storage:
+    uri: ./ldm-store
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -42,12 +58,17 @@ metadata:
   name: quickstart-minigrid
 spec:
   library: minigrid
-  envs:
-  - MiniGrid-Empty-5x5-v0
+  envs: []
+  maxEnvs: 5
+  candidates: []
+  budget: 3000000
+  numEnvs: 2
+  topN: 3
   refBudget: 3000000
-  refEnvs:
-  - MiniGrid-Empty-5x5-v0
-  - MiniGrid-Empty-Random-5x5-v0
+  refEnvs: []
+  maxRefEnvs: 250
+  storage:
+    uri: ./ldm-store
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: PretrainJob
@@ -56,4 +77,15 @@ metadata:
 spec:
   dataset: ./ldm-store/datasets/quickstart/manifest.json
   output: ./ldm-store/models/quickstart
-  evaluation: {}
+  preset: 308M
+  steps: 100000
+  batchSize: 1024
+  lr: 0.00025
+  sampling: runs
+  seed: 0
+  checkpointEvery: 1000
+  evaluation:
+    rollouts: 2
+    episodes: 10
+  storage:
+    uri: ./ldm-store

@@ -147,6 +147,8 @@ def register(app: typer.Typer) -> None:
             export.write_text(qs.to_yaml(resources))
             console.print(f"wrote {export}")
             return
+        if full:
+            qs.use_local_gpus(resources)
         summary = qs.run_pipeline(resources)
         ev = summary["stages"]["evaluate"]
         _print_summary(ev, "quickstart")

@@ -106,7 +106,7 @@ def plot_curves(curves: dict[str, list[int]], total: int, title: str) -> bytes:
     ax.grid(alpha=0.3)
     ax.yaxis.get_major_locator().set_params(integer=True)
     if len(curves) > 1 or next(iter(curves), ""):
-        ax.legend(loc="upper right")
+        ax.legend(loc="lower left")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

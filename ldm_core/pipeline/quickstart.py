@@ -80,17 +80,18 @@ def build_resources(store_uri: str = DEFAULT_STORE, full: bool = False, name: st
                     suite: Sequence[SuiteLibrary] = SUITE) -> list[Resource]:
     """The quickstart's resources: one CandidateSweep per suite library, then the PretrainJob (with evaluation).
 
-    `full` switches to the paper's settings: 3M transitions per trial and reference run, every compatible
+    `full` switches to the paper's settings on the suite's libraries: 5 sweep envs picked per library, reference
+    runs on every env of the library (cap 250), 3M transitions per trial and reference run, every compatible
     candidate, top-3, the 308M preset with batch 1024.
     """
     storage = StorageRef(uri=store_uri)
     out: list[Resource] = []
     for lib in suite:
         spec = CandidateSweepSpec(
-            library=lib.library, envs=list(lib.envs), maxEnvs=5,
+            library=lib.library, envs=[] if full else list(lib.envs), maxEnvs=5,
             candidates=[] if full else list(lib.candidates), budget=3_000_000 if full else lib.budget,
             refBudget=3_000_000 if full else lib.ref_budget, numEnvs=lib.num_envs, topN=3 if full else lib.top_n,
-            refEnvs=list(lib.ref_envs), maxRefEnvs=250, storage=storage)
+            refEnvs=[] if full else list(lib.ref_envs), maxRefEnvs=250, storage=storage)
         out.append(CandidateSweep(metadata=Metadata(name=f"{name}-{lib.library}"), spec=spec))
     pretrain = FULL_PRETRAIN if full else QUICK_PRETRAIN
     out.append(PretrainJob(
@@ -101,10 +102,20 @@ def build_resources(store_uri: str = DEFAULT_STORE, full: bool = False, name: st
     return out
 
 
+def use_local_gpus(resources: Sequence[Resource]) -> None:
+    """Give the PretrainJob every CUDA GPU of this machine (the `--full` run; the shipped YAML says 0 = CPU)."""
+    import torch
+
+    if torch.cuda.is_available():
+        for r in resources:
+            if isinstance(r, PretrainJob) and r.spec.gpusPerNode == 0:
+                r.spec.gpusPerNode = torch.cuda.device_count()
+
+
 def to_yaml(resources: Sequence[Resource]) -> str:
     """Multi-document YAML of `resources` (what `examples/quickstart/*.yaml` hold)."""
-    docs = [r.model_dump(mode="json", exclude={"status"}, exclude_defaults=True) for r in resources]
-    for doc, r in zip(docs, resources):  # keep apiVersion/kind even though they are defaults
+    docs = [r.model_dump(mode="json", exclude={"status"}, exclude_unset=True) for r in resources]
+    for doc, r in zip(docs, resources):  # apiVersion/kind are defaults, never "set"
         doc["apiVersion"], doc["kind"] = r.apiVersion, r.kind
     return yaml.safe_dump_all([{k: d[k] for k in ("apiVersion", "kind", "metadata", "spec")} for d in docs],
                               sort_keys=False)

@@ -52,6 +52,8 @@ def test_full_is_the_paper_settings():
     sweeps, job = qs.split_resources(qs.build_resources(full=True))
     assert all(s.spec.budget == 3_000_000 and s.spec.refBudget == 3_000_000 for s in sweeps)
     assert all(s.spec.topN == 3 and s.spec.candidates == [] for s in sweeps)  # every compatible candidate
+    assert all(s.spec.envs == [] and s.spec.maxEnvs == 5 for s in sweeps)  # 5 sweep envs picked per library
+    assert all(s.spec.refEnvs == [] and s.spec.maxRefEnvs == 250 for s in sweeps)  # every env, cap 250
     assert job.spec.preset == "308M" and job.spec.batchSize == 1024 and job.spec.lr == 2.5e-4
     assert job.spec.evaluation.rollouts == 2 and job.spec.evaluation.episodes == 10
 
