@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary = run_refpolicy(run)
     except Exception as exc:
-        key = f"{run_prefix(ref_run_id(s.library, s.envId, s.candidate, s.seed, s.budget))}failed.json"
+        key = f"{run_prefix(ref_run_id(s.library, s.envId, s.candidate, s.seed, s.budget, s.numEnvs))}failed.json"
         record_failure(s.storage.model_dump(), key, exc)
         print(f"run failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         return 1

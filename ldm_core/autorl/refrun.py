@@ -24,9 +24,10 @@ class RunFailed(RuntimeError):
     """A reference run could not produce a usable result (the message says why)."""
 
 
-def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int) -> str:
-    """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget)."""
-    digest = hashlib.sha256(f"{library}|{env_id}|{candidate}|{seed}|{budget}".encode()).hexdigest()[:10]
+def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
+    """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget, sub-env count)."""
+    key = f"{library}|{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
+    digest = hashlib.sha256(key.encode()).hexdigest()[:10]
     slug = re.sub(r"[^a-z0-9]+", "-", f"{library}-{env_id}".lower()).strip("-")[:30].strip("-")
     return f"{slug}-{candidate.lower()}-s{seed}-{digest}"
 
@@ -47,7 +48,7 @@ def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int |
     from ldm_core.autorl.trial import train
     from ldm_core.envs.protocol import space_to_json
 
-    run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget)
+    run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget, spec.numEnvs)
     if store.exists(manifest_key(run_id)):
         return load_manifest(store, run_id)
     for key in store.list(run_prefix(run_id)):  # leftovers of an attempt that was killed before its manifest

@@ -53,7 +53,7 @@ def register(app: typer.Typer) -> None:
         model: str = typer.Argument(None, help="PretrainJob output / checkpoint folder / model name"),
         file: Path = typer.Option(None, "-f", "--filename", exists=True, dir_okay=False,
                                   help="a PretrainJob YAML: evaluate its output by its spec.evaluation"),
-        dataset: str = typer.Option(None, "--dataset", help="dataset manifest URI (the normalisation anchors)"),
+        dataset: str = typer.Option(None, "--dataset", help="dataset manifest URI (the normalisation anchors); default: the one MODEL was trained on"),
         envs: list[str] = typer.Option(None, "--env", help="'library/env_id' (repeat); default: all of the dataset"),
         rollouts: int = typer.Option(2, min=1, help="fresh rollouts per env"),
         episodes: int = typer.Option(10, min=1, help="episodes per rollout"),
@@ -64,7 +64,9 @@ def register(app: typer.Typer) -> None:
         force: bool = typer.Option(False, "--force", help="re-run even if this evaluation is already stored"),
     ) -> None:
         """Evaluate a pretrained LDM by the paper's protocol and write its report (next to the model)."""
-        from ldm_core.evaluate.job import EvaluationError, evaluate_model, report_summary, resolve_model, run_evaluation
+        from ldm_core.evaluate.job import (
+            EvaluationError, evaluate_model, report_summary, resolve_model, run_evaluation, trained_on,
+        )
         from ldm_core.specs import EvaluationSpec, PretrainJob, SpecError, load_documents
 
         try:
@@ -74,9 +76,10 @@ def register(app: typer.Typer) -> None:
                     fail(f"{file}: expected one PretrainJob, found {len(jobs)}")
                 summary = run_evaluation(jobs[0], device=device, force=force)
             else:
-                if model is None or dataset is None:
-                    fail("give MODEL and --dataset, or -f pretrain.yaml")
+                if model is None:
+                    fail("give MODEL (and --dataset unless it is a PretrainJob output), or -f pretrain.yaml")
                 model_uri, store = resolve_model(model)
+                dataset = dataset or trained_on(store)
                 spec = EvaluationSpec(rollouts=rollouts, episodes=episodes, envs=envs or [], seed=seed,
                                       maxStepsPerEpisode=max_steps)
                 eval_name = name or Path(store.uri.rstrip("/")).name

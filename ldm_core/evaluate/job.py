@@ -23,7 +23,7 @@ from ldm_core.evaluate.result import EnvResult, EvaluationResult, evaluation_key
 from ldm_core.evaluate.rollout import run_rollouts
 from ldm_core.evaluate.scores import AnchorRun, choose_anchors
 from ldm_core.specs.pretrain import EvaluationSpec, PretrainJob
-from ldm_core.storage import Store, open_store
+from ldm_core.storage import ObjectNotFound, Store, open_store
 
 MODEL_DIR = "model"  # where the trainer saves the final model inside a PretrainJob's output
 
@@ -109,6 +109,16 @@ def resolve_model(model: str) -> tuple[str, Store]:
             return uri, open_store(parent)
     raise EvaluationError(f"no model at {' or '.join(candidates)}: expected a PretrainJob output (with "
                           f"{MODEL_DIR}/config.json) or a checkpoint folder (with config.json)")
+
+
+def trained_on(store: Store) -> str:
+    """The dataset a PretrainJob output was trained on (its `summary.json`), for its normalisation anchors."""
+    from ldm_core.train.trainer import SUMMARY_KEY
+
+    try:
+        return store.get_json(SUMMARY_KEY)["dataset"]
+    except (ObjectNotFound, KeyError):
+        raise EvaluationError(f"{store.url(SUMMARY_KEY)} does not name the training dataset: pass --dataset") from None
 
 
 def run_evaluation(resource: PretrainJob, device: str = "cpu", force: bool = False,

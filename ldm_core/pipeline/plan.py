@@ -180,7 +180,7 @@ def plan_ref_runs(sweep: CandidateSweep, result: Mapping[str, Any], env_spaces: 
         for cid in result["selection"]:
             if incompatibility(get_candidate(cid), obs, act) is not None:
                 continue
-            name = ref_run_id(s.library, env, cid, seed, budget)
+            name = ref_run_id(s.library, env, cid, seed, budget, s.numEnvs)
             spec = RefPolicyRunSpec(library=s.library, envId=env, candidate=cid, budget=budget, numEnvs=s.numEnvs,
                                     seed=seed, sweep=sweep.metadata.name, storage=s.storage,
                                     scheduling=s.scheduling)
@@ -193,7 +193,7 @@ def plan_ref_runs(sweep: CandidateSweep, result: Mapping[str, Any], env_spaces: 
 def ref_run_key(run: RefPolicyRun) -> str:
     """Key whose existence means the run is done (its manifest)."""
     s = run.spec
-    return manifest_key(ref_run_id(s.library, s.envId, s.candidate, s.seed, s.budget))
+    return manifest_key(ref_run_id(s.library, s.envId, s.candidate, s.seed, s.budget, s.numEnvs))
 
 
 def pending_runs(runs: Sequence[RefPolicyRun], store: Store) -> list[RefPolicyRun]:

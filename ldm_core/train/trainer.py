@@ -215,7 +215,7 @@ class Trainer:
 
     def finish(self) -> dict[str, Any]:
         """Rank 0 saves the final model and the summary; returns the summary (on every rank)."""
-        summary: dict[str, Any] = {"step": self.step, "output": self.store.uri}
+        summary: dict[str, Any] = {"step": self.step, "output": self.store.uri, "dataset": self.spec.dataset}
         if self.ctx.is_main:
             summary["model"] = save_final_model(self.model, self.store)
             summary["metrics"] = self.store.url("metrics.jsonl")

@@ -11,6 +11,9 @@ import hashlib
 import json
 import time
 
+from typer.testing import CliRunner
+
+from ldm_core.cli import app
 from ldm_core.pipeline import quickstart as qs
 from ldm_core.storage import open_store
 
@@ -50,8 +53,8 @@ def test_whole_pipeline_tiny(tmp_path):
         assert section in md, section
     assert store.get_bytes(report_dir + "threshold.png")[:4] == b"\x89PNG"
     assert store.get_bytes(report_dir + "threshold.csv").decode().count("\n") == 152
-    record = store.get_json("models/e2e/eval/e2e/evaluation.json")
-    for env in record["envs"]:
+    record_envs = store.get_json("models/e2e/eval/e2e/evaluation.json")["envs"]
+    for env in record_envs:
         assert len(env["episode_returns"]) == 2 and all(len(r) == 2 for r in env["episode_returns"])
     assert json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))["total"] > 0
 
@@ -69,3 +72,11 @@ def test_whole_pipeline_tiny(tmp_path):
     assert again["stages"]["evaluate"]["scores"] == ev["scores"]
     assert record() == before
     assert time.perf_counter() - t0 < summary["timings_s"]["total"]
+
+    # the CLI evaluates a PretrainJob output on the dataset it was trained on, without being told which
+    res = CliRunner().invoke(app, ["evaluate", str(tmp_path / "store" / "models" / "e2e"), "--name", "cli",
+                                   "--rollouts", "1", "--episodes", "1", "--max-steps", "50"])
+    assert res.exit_code == 0, res.output
+    cli_record = store.get_json("models/e2e/eval/cli/evaluation.json")
+    assert [e["env_id"] for e in cli_record["envs"]] == [e["env_id"] for e in record_envs]
+    assert all(len(e["episode_returns"]) == 1 for e in cli_record["envs"])

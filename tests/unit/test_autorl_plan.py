@@ -77,7 +77,7 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
     assert sorted((r.spec.envId, r.spec.candidate) for r in runs) == [("cont", "C1"), ("cont", "C12"),
                                                                       ("disc", "C1")]
     r = runs[0]
-    assert r.metadata.name == ref_run_id("lib", r.spec.envId, r.spec.candidate, 0, 100)
+    assert r.metadata.name == ref_run_id("lib", r.spec.envId, r.spec.candidate, 0, 100, r.spec.numEnvs)
     assert r.spec.sweep == "sw" and r.metadata.labels["ldm.dev/sweep"] == "sw"
     assert plan.pending_runs(runs, store) == runs
     store.put_json(plan.ref_run_key(r), {})
@@ -85,8 +85,9 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
 
 
 def test_ref_run_id_is_deterministic_and_a_dns_label():
-    rid = ref_run_id("very-long-library-name", "ALE/SomeVeryLongEnvironmentName-v5", "C19", 123456, 3_000_000)
-    assert rid == ref_run_id("very-long-library-name", "ALE/SomeVeryLongEnvironmentName-v5", "C19", 123456,
-                             3_000_000)
+    lib, env = "very-long-library-name", "ALE/SomeVeryLongEnvironmentName-v5"
+    rid = ref_run_id(lib, env, "C19", 123456, 3_000_000, 8)
+    assert rid == ref_run_id(lib, env, "C19", 123456, 3_000_000, 8)
     assert len(rid) <= 63 and rid.replace("-", "").isalnum() and rid == rid.lower()
-    assert rid != ref_run_id("very-long-library-name", "ALE/SomeVeryLongEnvironmentName-v5", "C19", 123456, 1)
+    assert rid != ref_run_id(lib, env, "C19", 123456, 1, 8)
+    assert rid != ref_run_id(lib, env, "C19", 123456, 3_000_000, 4)  # another sub-env count is another run
