@@ -5,17 +5,30 @@
 * ``batch64_ratio`` — env-steps/s of a 64-env batched step through the API ÷ in-process SyncVectorEnv(64).
 * ``ppo_overhead`` — SB3 PPO wall time (8 envs, rl-zoo's CartPole settings) through the API ÷ the same on
   in-process envs (SB3's DummyVecEnv), minus 1; interleaved runs, best of two per side.
+
+The headline fields use the defaults (no pinning, no polling). ``pin_same`` repeats all three with
+``pin="same"`` (this thread and the server pinned to one CPU) and ``spin_300us`` with the client polling 300 µs
+before it blocks (``$LDM_ENV_SPIN_US``); see ldm_core.envs.launch and protocol.FramedSocket. Context fields, so a
+reader sees the machine's own floor: ``socketpair_rtt_us`` — a bare 32-byte round trip between this process and
+a child Python echo process over a socketpair, placed by the kernel (``unpinned``) and with both on this
+thread's CPU (``same_cpu``); ``cpus`` and ``loadavg_1m`` at the start. On a VM whose idle vCPUs halt, a
+cross-vCPU wake-up goes through the hypervisor, so the unpinned figures depend on how idle the machine is.
 """
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 import time
 from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
 
-from ldm_core.envs.launch import make_env, make_sb3_vec_env, make_vec_env
+from ldm_core.envs.client import SPIN_ENV
+from ldm_core.envs.launch import current_cpu, make_env, make_sb3_vec_env, make_vec_env
 
 ENV_ID = "CartPole-v1"
 LIBRARY = "classic-control"
@@ -60,74 +73,158 @@ def _steps_per_s(envs: list[Any], steps: int, rounds: int = 5) -> list[float]:
     return [env.num_envs * steps / t for env, t in zip(envs, best)]
 
 
-def _ppo_seconds(make: Callable[[], Any], steps: int) -> float:
+_ECHO = ("import socket, sys\ns = socket.socket(fileno=int(sys.argv[1]))\n"
+         "while True:\n    d = s.recv(64)\n    if not d: break\n    s.sendall(d)\n")
+
+
+def _socketpair_rtt_us(same_cpu: bool, trips: int = 5000) -> float:
+    """Median bare round trip (µs) to a child echo process over a socketpair; `same_cpu` pins both to this CPU."""
+    parent, child = socket.socketpair()
+    proc = subprocess.Popen([sys.executable, "-c", _ECHO, str(child.fileno())], pass_fds=(child.fileno(),))
+    child.close()
+    saved = os.sched_getaffinity(0)
+    try:
+        if same_cpu:
+            cpu = {current_cpu()}
+            os.sched_setaffinity(0, cpu)
+            os.sched_setaffinity(proc.pid, cpu)
+        msg = b"x" * 32
+        times = np.empty(trips)
+        clock = time.perf_counter
+        for k in range(trips + 500):  # the first 500: the child's start-up and warm-up
+            t0 = clock()
+            parent.sendall(msg)
+            parent.recv(64)
+            if k >= 500:
+                times[k - 500] = clock() - t0
+        return round(float(np.median(times)) * 1e6, 1)
+    finally:
+        os.sched_setaffinity(0, saved)
+        parent.close()
+        proc.wait(timeout=10)
+
+
+class _Variant:
+    """Run the enclosed measurement under one placement variant: `pin` for the factories, `spin_us` for
+    $LDM_ENV_SPIN_US; this thread's CPU affinity and the variable are restored on exit."""
+
+    def __init__(self, pin: str = "off", spin_us: float = 0.0) -> None:
+        self.pin, self.spin_us = pin, spin_us
+
+    def __enter__(self) -> str:
+        self.saved = os.sched_getaffinity(0), os.environ.get(SPIN_ENV)
+        os.environ[SPIN_ENV] = str(self.spin_us)
+        return self.pin
+
+    def __exit__(self, *exc: Any) -> None:
+        affinity, spin = self.saved
+        os.sched_setaffinity(0, affinity)
+        if spin is None:
+            os.environ.pop(SPIN_ENV, None)
+        else:
+            os.environ[SPIN_ENV] = spin
+
+
+# name → (pin, client polling µs); "off" gives the headline figures
+VARIANTS = {"off": _Variant(), "pin_same": _Variant("same"), "spin_300us": _Variant(spin_us=300.0)}
+
+
+def _ppo_seconds(make: Callable[[], Any], steps: int, variant: _Variant = VARIANTS["off"]) -> float:
     import torch
     from stable_baselines3 import PPO
 
     torch.set_num_threads(1)
-    venv = make()
-    try:
-        model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **PPO_CARTPOLE)
-        t0 = time.perf_counter()
-        model.learn(total_timesteps=steps)
-        return time.perf_counter() - t0
-    finally:
-        venv.close()
+    with variant:
+        venv = make()
+        try:
+            model = PPO("MlpPolicy", venv, seed=0, device="cpu", verbose=0, **PPO_CARTPOLE)
+            t0 = time.perf_counter()
+            model.learn(total_timesteps=steps)
+            return time.perf_counter() - t0
+        finally:
+            venv.close()
+
+
+def _rtt_us(variant: _Variant, steps: int) -> float:
+    """Median single-env step round trip (µs) through a subprocess server under `variant`."""
+    with variant as pin:
+        remote = make_env(LIBRARY, ENV_ID, isolation="subprocess", pin=pin)
+        try:
+            _step_times(remote, min(500, steps))
+            return float(np.median(_step_times(remote, steps))) * 1e6
+        finally:
+            remote.close()
+
+
+def _batch64_ratio(variant: _Variant, steps: int) -> tuple[float, float]:
+    """Env-steps/s of the 64-env vector through the API (under `variant`) and of SyncVectorEnv(64), interleaved."""
+    with variant as pin:
+        api_vec = make_vec_env(LIBRARY, ENV_ID, 64, isolation="subprocess", pin=pin)
+        sync_vec = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(64)],
+                                            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        try:
+            _vector_step_times(api_vec, 20)
+            _vector_step_times(sync_vec, 20)
+            api_sps, sync_sps = _steps_per_s([api_vec, sync_vec], steps)
+            return api_sps, sync_sps
+        finally:
+            api_vec.close()
+            sync_vec.close()
 
 
 def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: int = 20_000,
                       log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the three measurements and return the result dict (the bench's final JSON line)."""
+    """Run the three measurements under every variant (headline: ``off``) and return the final JSON line."""
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
-    warm = min(500, rtt_steps)
-    remote = make_env(LIBRARY, ENV_ID, isolation="subprocess")
+    machine = {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2)}
+    floor = {"unpinned": _socketpair_rtt_us(False), "same_cpu": _socketpair_rtt_us(True)}
+    log(f"bare socketpair round trip: {floor['unpinned']} µs unpinned, {floor['same_cpu']} µs on one CPU "
+        f"({machine['cpus']} CPUs, load {machine['loadavg_1m']})")
+
+    rtt = {name: _rtt_us(v, rtt_steps) for name, v in VARIANTS.items()}
     local = gym.make(ENV_ID)
     async_env = gym.vector.AsyncVectorEnv([lambda: gym.make(ENV_ID)])
     try:
-        for env in (remote, local):
-            _step_times(env, warm)
-        rtt = float(np.median(_step_times(remote, rtt_steps))) * 1e6
+        _step_times(local, min(500, rtt_steps))
         local_step = float(np.median(_step_times(local, rtt_steps))) * 1e6
         async_rtt = float(np.median(_vector_step_times(async_env, min(rtt_steps, 2000)))) * 1e6
     finally:
-        remote.close()
         local.close()
         async_env.close()
-    log(f"single-env step: API {rtt:.1f} µs (goal <= 40), in-process {local_step:.1f} µs, "
+    log(f"single-env step: API {rtt['off']:.1f} µs (goal <= 40; " + ", ".join(
+        f"{k} {v:.1f}" for k, v in rtt.items() if k != "off") + f"), in-process {local_step:.1f} µs, "
         f"AsyncVectorEnv {async_rtt:.1f} µs")
 
-    api_vec = make_vec_env(LIBRARY, ENV_ID, 64, isolation="subprocess")
-    sync_vec = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(64)],
-                                        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    try:
-        _vector_step_times(api_vec, 20)
-        _vector_step_times(sync_vec, 20)
-        api_sps, sync_sps = _steps_per_s([api_vec, sync_vec], batch_steps)
-    finally:
-        api_vec.close()
-        sync_vec.close()
-    log(f"64-env batch: API {api_sps:,.0f} env-steps/s, SyncVectorEnv {sync_sps:,.0f} env-steps/s")
+    batch = {name: _batch64_ratio(v, batch_steps) for name, v in VARIANTS.items()}
+    api_sps, sync_sps = batch["off"]
+    log(f"64-env batch: API {api_sps:,.0f} env-steps/s, SyncVectorEnv {sync_sps:,.0f} env-steps/s; ratio "
+        + ", ".join(f"{k} {a / s:.3f}" for k, (a, s) in batch.items()))
 
-    def api() -> Any:
-        return make_sb3_vec_env(LIBRARY, ENV_ID, 8, seed=0, isolation="subprocess")
+    def api(pin: str) -> Any:
+        return make_sb3_vec_env(LIBRARY, ENV_ID, 8, seed=0, isolation="subprocess", pin=pin)
 
     def in_process() -> Any:
         return sb3_make_vec_env(ENV_ID, n_envs=8, seed=0)
 
     _ppo_seconds(in_process, 2048)  # warm-up: torch's first-use costs must not land on either side
-    runs: dict[str, list[float]] = {"api": [], "local": []}
-    for _ in range(2):  # interleaved, best of two per side: other load on the machine hits both alike
-        runs["api"].append(_ppo_seconds(api, ppo_steps))
+    runs: dict[str, list[float]] = {name: [] for name in (*VARIANTS, "local")}
+    for _ in range(2):  # interleaved, best of two per side: other load on the machine hits every side alike
+        for name, variant in VARIANTS.items():
+            runs[name].append(_ppo_seconds(lambda v=variant: api(v.pin), ppo_steps, variant))
         runs["local"].append(_ppo_seconds(in_process, ppo_steps))
-    ppo_api, ppo_local = min(runs["api"]), min(runs["local"])
-    log(f"PPO {ppo_steps} steps, 8 envs: API {ppo_api:.1f} s, in-process {ppo_local:.1f} s")
+    ppo = {name: min(times) for name, times in runs.items()}
+    log(f"PPO {ppo_steps} steps, 8 envs: " + ", ".join(f"{k} {v:.2f} s" for k, v in ppo.items()))
     return {
         "bench": "env-api", "env": ENV_ID,
-        "rtt_p50_us": round(rtt, 1), "rtt_goal_us": 40,
+        "rtt_p50_us": round(rtt["off"], 1), "rtt_goal_us": 40,
         "local_step_p50_us": round(local_step, 1), "async_vector_rtt_p50_us": round(async_rtt, 1),
         "batch64_ratio": round(api_sps / sync_sps, 3), "batch64_goal": 0.85,
         "batch64_api_steps_per_s": round(api_sps), "batch64_sync_steps_per_s": round(sync_sps),
-        "ppo_overhead": round(ppo_api / ppo_local - 1, 3), "ppo_goal": 0.05,
-        "ppo_api_s": round(ppo_api, 2), "ppo_inprocess_s": round(ppo_local, 2), "ppo_steps": ppo_steps,
+        "ppo_overhead": round(ppo["off"] / ppo["local"] - 1, 3), "ppo_goal": 0.05,
+        "ppo_api_s": round(ppo["off"], 2), "ppo_inprocess_s": round(ppo["local"], 2), "ppo_steps": ppo_steps,
+        **{name: {"rtt_p50_us": round(rtt[name], 1), "batch64_ratio": round(batch[name][0] / batch[name][1], 3),
+                  "ppo_overhead": round(ppo[name] / ppo["local"] - 1, 3), "ppo_api_s": round(ppo[name], 2)}
+           for name in VARIANTS if name != "off"},
+        "socketpair_rtt_us": floor, **machine,
     }

@@ -21,6 +21,7 @@ from ldm_core.envs import protocol
 
 DEFAULT_TIMEOUT_S = float(os.environ.get("LDM_ENV_TIMEOUT", "60"))
 STARTUP_TIMEOUT_S = float(os.environ.get("LDM_ENV_STARTUP_TIMEOUT", "300"))
+SPIN_ENV = "LDM_ENV_SPIN_US"  # µs a client receive polls before it blocks (protocol.FramedSocket); default 0: off
 
 
 class EnvServerError(RuntimeError):
@@ -97,12 +98,17 @@ class Connection:
 
 
 class SocketConnection(Connection):
-    """A connection over a stream socket (socketpair to a child process, or TCP to a sidecar)."""
+    """A connection over a stream socket (socketpair to a child process, or TCP to a sidecar).
+
+    `spin_us`: how long a receive polls before it blocks (default $LDM_ENV_SPIN_US, else 0; see FramedSocket).
+    """
 
     def __init__(self, sock: Any, name: str, timeout: float | None = None,
-                 on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None) -> None:
+                 on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None,
+                 spin_us: float | None = None) -> None:
         super().__init__(name, timeout)
-        self.framed = protocol.FramedSocket(sock, self.timeout)
+        spin = float(os.environ.get(SPIN_ENV) or 0) if spin_us is None else spin_us
+        self.framed = protocol.FramedSocket(sock, self.timeout, spin * 1e-6)
         self._on_close = on_close
         self._describe = describe
 

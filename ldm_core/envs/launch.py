@@ -8,6 +8,15 @@ Isolation modes (``EnvLibrary.spec.isolation``, overridable per call or by ``$LD
 
 If ``$LDM_ENV_SERVER=tcp://host:port`` is set (the Kubernetes sidecar), factories connect there instead,
 unless ``isolation`` is passed explicitly.
+
+CPU placement of a child server (``pin`` argument, else ``$LDM_ENV_PIN``): ``off`` (default) — the server
+inherits the caller's CPU affinity and the kernel places it; ``same`` — the calling thread *and* the server are
+pinned to the CPU the calling thread runs on at that moment (pinning the server alone does not help: the caller
+then runs on another CPU). On a VM whose idle vCPUs halt, every request that wakes a peer on another vCPU goes
+through the hypervisor (tens of µs); on one CPU it is a local context switch. Opt-in only, because it changes the
+caller's affinity (threads it starts later inherit it) and because several trainers that happen to run on one
+CPU when they start would all stack there; a process pool should rather give each worker its own CPU set
+(``taskset``/cpusets), which its servers inherit. Measurements: docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ from ldm_core.specs import EnvLibrary
 
 SERVER_FILE = Path(server.__file__).resolve()
 ISOLATION_MODES = ("inprocess", "subprocess", "venv")
+PIN_MODES = ("off", "same")
 # Runs server.py as a file without putting its directory on sys.path (whose module names would shadow others).
 _BOOTSTRAP = "import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
 
@@ -36,7 +46,7 @@ _BOOTSTRAP = "import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.arg
 class ServerProcess:
     """A child env server: its process and a log of its stderr (quoted in errors when it dies)."""
 
-    def __init__(self, python: str, lib: EnvLibrary) -> None:
+    def __init__(self, python: str, lib: EnvLibrary, cpus: set[int] | None = None) -> None:
         self.name = lib.metadata.name
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         self.log = tempfile.TemporaryFile(mode="w+b")
@@ -54,6 +64,10 @@ class ServerProcess:
         finally:
             child.close()
         self._sock: socket.socket | None = parent
+        self.cpus = cpus
+        if cpus is not None:  # while the server is still importing, so its serving loop starts on these CPUs
+            os.sched_setaffinity(self.proc.pid, cpus)
+            os.sched_setaffinity(0, cpus)  # 0: the calling thread (Linux), the server's only client
 
     def take_socket(self) -> socket.socket:
         """Our end of the socketpair (handed to the connection, which owns it from then on)."""
@@ -88,9 +102,27 @@ def resolve_isolation(lib: EnvLibrary, isolation: str | None) -> str:
     return mode
 
 
+def current_cpu() -> int:
+    """The CPU the calling thread is running on now (Linux: field 39 of /proc/thread-self/stat)."""
+    with open("/proc/thread-self/stat", "rb") as f:
+        return int(f.read().rsplit(b")", 1)[1].split()[36])
+
+
+def server_cpus(pin: str | None) -> set[int] | None:
+    """The CPU set for a child server and its caller under `pin` (else $LDM_ENV_PIN, else off); None: no pinning."""
+    mode = (pin or os.environ.get("LDM_ENV_PIN") or "off").lower()
+    if mode not in PIN_MODES:
+        raise ValueError(f"LDM_ENV_PIN / pin must be one of {', '.join(PIN_MODES)}, got {mode!r}")
+    if mode == "off":
+        return None
+    if not hasattr(os, "sched_setaffinity") or not os.path.exists("/proc/thread-self/stat"):
+        raise ValueError(f"pin={mode!r} needs Linux CPU affinity, unavailable on this platform")
+    return {current_cpu()}
+
+
 def open_connection(library: str | EnvLibrary, isolation: str | None = None,
-                    timeout: float | None = None) -> Connection:
-    """A checked (hello'd) connection to a fresh server session of `library`."""
+                    timeout: float | None = None, pin: str | None = None) -> Connection:
+    """A checked (hello'd) connection to a fresh server session of `library` (`pin`: see the module docstring)."""
     lib = get_library(library)
     address = os.environ.get("LDM_ENV_SERVER")
     if address and isolation is None:
@@ -106,9 +138,10 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
                 from ldm_core.envs.venvs import ensure_venv
 
                 python = str(ensure_venv(lib))
-            proc = ServerProcess(python, lib)
+            proc = ServerProcess(python, lib, server_cpus(pin))
+            # on one CPU with its server, a polling client only delays the answer it waits for
             conn = client.SocketConnection(proc.take_socket(), lib.metadata.name, timeout, on_close=proc.stop,
-                                           describe=proc.describe)
+                                           describe=proc.describe, spin_us=0.0 if proc.cpus else None)
             weakref.finalize(conn, proc.stop, False)  # an env dropped without close(): its server goes too
     try:
         conn.hello()
@@ -146,37 +179,38 @@ def _closing_on_error(conn: Connection, build: Any) -> Any:
 
 
 def make_env(library: str | EnvLibrary, env_id: str, seed: int | None = None, isolation: str | None = None,
-             timeout: float | None = None, **make_kwargs: Any) -> RemoteEnv:
+             timeout: float | None = None, pin: str | None = None, **make_kwargs: Any) -> RemoteEnv:
     """One env of `library` behind its own server session; `seed` seeds the first reset and the action space.
 
     Extra keyword arguments (e.g. ``render_mode="rgb_array"``) go to the library's ``make``.
     """
     lib = get_library(library)
-    conn = open_connection(lib, isolation, timeout)
-    factory = functools.partial(make_env, lib, env_id, None, isolation, timeout)
+    conn = open_connection(lib, isolation, timeout, pin)
+    factory = functools.partial(make_env, lib, env_id, None, isolation, timeout, pin)
     return _closing_on_error(conn, lambda: RemoteEnv(conn, env_id, make_options(lib, **make_kwargs), seed,
                                                      factory=factory))
 
 
 def make_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
-                 isolation: str | None = None, timeout: float | None = None, **make_kwargs: Any) -> RemoteVectorEnv:
+                 isolation: str | None = None, timeout: float | None = None, pin: str | None = None,
+                 **make_kwargs: Any) -> RemoteVectorEnv:
     """`num_envs` sub-envs in one server; SAME_STEP autoreset; one round trip per batched step."""
     lib = get_library(library)
-    conn = open_connection(lib, isolation, timeout)
+    conn = open_connection(lib, isolation, timeout, pin)
     return _closing_on_error(conn, lambda: RemoteVectorEnv(conn, env_id, num_envs, make_options(lib, **make_kwargs),
                                                            seed))
 
 
 def make_sb3_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
                      isolation: str | None = None, monitor: bool = True, timeout: float | None = None,
-                     **make_kwargs: Any) -> Any:
+                     pin: str | None = None, **make_kwargs: Any) -> Any:
     """An SB3 `VecEnv` over `make_vec_env` (one round trip per step for all sub-envs).
 
     With `monitor` (default) it is wrapped in SB3's `VecMonitor`, so `info["episode"]` and the ep_rew_mean logs work.
     """
     from ldm_core.envs.sb3 import RemoteSB3VecEnv
 
-    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, **make_kwargs))
+    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, pin, **make_kwargs))
     if seed is not None:
         venv.seed(seed)
     if monitor:

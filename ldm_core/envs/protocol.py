@@ -10,8 +10,10 @@ Nothing is ever pickled.
 """
 
 import json
+import os
 import socket
 import struct
+import time
 
 import numpy as np
 
@@ -46,6 +48,7 @@ except (AttributeError, TypeError):  # pure-Python json (not CPython)
     _dumps = _ENCODER.encode
 _DECODER = json.JSONDecoder()
 _DTYPES = {}
+_CAN_SPIN = hasattr(socket, "MSG_DONTWAIT") and hasattr(os, "sched_yield")
 
 
 def _encode(x, bufs):
@@ -108,13 +111,19 @@ def encode_frame(op, value=None):
     bufs = []
     tree = _encode(value, bufs)
     if bufs:
-        arrays = [b if b.flags.c_contiguous else b.copy() for b in bufs]
-        head = _dumps({"op": op, "a": tree, "b": [[a.dtype.str, a.shape] for a in arrays]}).encode("utf-8")
-        parts = [memoryview(a).cast("B") for a in arrays if a.nbytes]
+        meta = []
+        parts = [None]
         payload = 0
-        for a in arrays:
-            payload += a.nbytes
-        return [PREFIX.pack(len(head), payload) + head] + parts
+        for a in bufs:  # one pass: the header's array list, the payload views and their total size
+            if not a.flags.c_contiguous:
+                a = a.copy()
+            meta.append([a.dtype.str, a.shape])
+            if a.nbytes:
+                parts.append(memoryview(a).cast("B"))
+                payload += a.nbytes
+        head = _dumps({"op": op, "a": tree, "b": meta}).encode("utf-8")
+        parts[0] = PREFIX.pack(len(head), payload) + head
+        return parts
     head = _dumps({"op": op, "a": tree}).encode("utf-8")
     return [PREFIX.pack(len(head), 0) + head]
 
@@ -158,15 +167,19 @@ def decode_frame(head, payload):
 class FramedSocket:
     """Send and receive frames on a connected stream socket (blocking; optional receive timeout in seconds).
 
-    Receives go through one reusable buffer, so a small frame costs a single recv system call.
+    Receives go through one reusable buffer, so a small frame costs a single recv system call. With `spin` > 0
+    (seconds), a receive first polls without blocking for up to that long, yielding the CPU between polls, and
+    only then blocks: a thread that never sleeps is not parked, so the peer's answer needs no wake-up of an idle
+    CPU (on a VM: no trip through the hypervisor).
     """
 
-    def __init__(self, sock, timeout=None):
+    def __init__(self, sock, timeout=None, spin=0.0):
         self.sock = sock
         self._buf = bytearray(1 << 16)
         self._view = memoryview(self._buf)
         self._start = 0
         self._end = 0
+        self.spin = spin if _CAN_SPIN else 0.0
         self.set_timeout(timeout)
 
     def set_timeout(self, timeout):
@@ -205,6 +218,8 @@ class FramedSocket:
                 self._view = memoryview(self._buf)
             self._buf[:len(rest)] = rest
             self._start, self._end = 0, len(rest)
+        if self.spin and self._end - self._start < need:
+            self._poll(need)
         while self._end - self._start < need:
             try:
                 k = self.sock.recv_into(self._view[self._end:])
@@ -216,6 +231,23 @@ class FramedSocket:
                 raise ConnectionLost("connection error: %s" % exc)
             if k == 0:
                 raise ConnectionLost("connection closed by peer")
+            self._end += k
+
+    def _poll(self, need):
+        """Non-blocking receives for up to self.spin seconds (or until `need` bytes are there, or the peer closed)."""
+        deadline = time.perf_counter() + self.spin
+        while self._end - self._start < need:
+            try:
+                k = self.sock.recv_into(self._view[self._end:], 0, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                if time.perf_counter() > deadline:
+                    return
+                os.sched_yield()  # let anything else runnable on this CPU go first
+                continue
+            except OSError:
+                return  # the blocking receive reports it
+            if k == 0:
+                return
             self._end += k
 
     def recv(self):

@@ -197,3 +197,37 @@ def test_sb3_terminal_observation_and_truncation_flags():
         assert all(i["terminal_observation"].shape == (2,) for i in infos)
     finally:
         venv.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is Linux-only")
+@pytest.mark.parametrize("via_env", [False, True])
+def test_pin_same_puts_caller_and_server_on_the_callers_cpu(monkeypatch, via_env):
+    saved = os.sched_getaffinity(0)
+    try:
+        if via_env:
+            monkeypatch.setenv("LDM_ENV_PIN", "same")
+        env = make_env("classic-control", "CartPole-v1", isolation="subprocess", pin=None if via_env else "same")
+        try:
+            mine = os.sched_getaffinity(0)
+            assert len(mine) == 1 and mine <= saved  # the caller is pinned to one of its own CPUs...
+            assert os.sched_getaffinity(env.connection.server_info["pid"]) == mine  # ...and its server with it
+            env.reset(seed=0)
+            assert env.step(0)[0].shape == (4,)
+        finally:
+            env.close()
+    finally:
+        os.sched_setaffinity(0, saved)
+
+
+def test_pin_off_by_default_and_bad_pin_named(monkeypatch):
+    monkeypatch.delenv("LDM_ENV_PIN", raising=False)
+    saved = os.sched_getaffinity(0)
+    env = make_env("classic-control", "CartPole-v1", isolation="subprocess")
+    try:
+        assert os.sched_getaffinity(0) == saved
+        assert os.sched_getaffinity(env.connection.server_info["pid"]) == saved  # inherited, not pinned
+    finally:
+        env.close()
+    monkeypatch.setenv("LDM_ENV_PIN", "core7")
+    with pytest.raises(ValueError, match="LDM_ENV_PIN"):
+        make_env("classic-control", "CartPole-v1", isolation="subprocess")

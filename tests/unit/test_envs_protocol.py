@@ -124,3 +124,47 @@ def test_server_answers_a_malformed_frame_with_an_error_and_hangs_up():
     worker.join(timeout=10)
     assert not worker.is_alive()
     client.close()
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.05])  # answered within the polling budget / after it (then blocks)
+def test_spinning_receive_gets_the_frame_either_way(delay_s):
+    a, b = socket.socketpair()
+    client = protocol.FramedSocket(a, timeout=5, spin=0.002)
+    peer = protocol.FramedSocket(b, timeout=5)
+
+    def answer():
+        op, value = peer.recv()
+        time.sleep(delay_s)
+        peer.send("ok", {"echo": value, "arr": np.arange(3, dtype=np.int16)})
+
+    worker = threading.Thread(target=answer)
+    worker.start()
+    try:
+        client.send("step", np.ones(2))
+        op, value = client.recv()
+        assert op == "ok" and value["echo"].tolist() == [1.0, 1.0] and value["arr"].dtype == np.int16
+    finally:
+        worker.join()
+        client.close()
+        peer.close()
+
+
+def test_spinning_receive_still_reports_a_closed_peer():
+    a, b = socket.socketpair()
+    client = protocol.FramedSocket(a, timeout=5, spin=0.002)
+    b.close()
+    with pytest.raises(protocol.ConnectionLost, match="closed"):
+        client.recv()
+    client.close()
+
+
+def test_client_polling_is_off_unless_ldm_env_spin_us_is_set(monkeypatch):
+    from ldm_core.envs.client import SocketConnection
+
+    monkeypatch.delenv("LDM_ENV_SPIN_US", raising=False)
+    a, b = socket.socketpair()
+    assert SocketConnection(a, "t").framed.spin == 0.0
+    monkeypatch.setenv("LDM_ENV_SPIN_US", "250")
+    assert SocketConnection(b, "t").framed.spin == pytest.approx(250e-6)
+    a.close()
+    b.close()
