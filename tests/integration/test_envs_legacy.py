@@ -70,43 +70,27 @@ def test_legacy_registry_is_enumerated_by_its_own_server():
     assert enumerate_envs(LIB) == LIB.spec.envIds
 
 
-def test_image_layout_sidecar_serves_legacy_envs_over_tcp(tmp_path, monkeypatch):
+def test_image_layout_sidecar_serves_legacy_envs_over_tcp(tmp_path, monkeypatch, start_tcp_server):
     """What images/envlib/Dockerfile runs: only server.py + protocol.py, in the library's own interpreter (no
     ldm_core there), configured by LDM_ENV_API / LDM_ENV_IMPORTS, reached through LDM_ENV_SERVER."""
     import os
     import shutil
-    import socket
     import subprocess
-    import time
 
     from ldm_core.envs.launch import SERVER_FILE
     from ldm_core.envs.venvs import ensure_venv
 
     for name in ("server.py", "protocol.py"):
         shutil.copy(SERVER_FILE.with_name(name), tmp_path / name)
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
     python = str(ensure_venv(LIB))
     assert subprocess.run([python, "-c", "import ldm_core"], cwd=tmp_path, capture_output=True).returncode != 0
     env = dict(os.environ, LDM_ENV_API="gym26", LDM_ENV_IMPORTS="")
-    proc = subprocess.Popen([python, str(tmp_path / "server.py"), "--listen", f"tcp://127.0.0.1:{port}"],
-                            env=env, cwd=tmp_path, stderr=subprocess.DEVNULL)
+    address, _ = start_tcp_server([python, str(tmp_path / "server.py")], env=env, cwd=tmp_path,
+                                  stderr=subprocess.DEVNULL)
+    monkeypatch.setenv("LDM_ENV_SERVER", address)
+    remote = make_env(LIB, "Acrobot-v1", seed=4)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        monkeypatch.setenv("LDM_ENV_SERVER", f"tcp://127.0.0.1:{port}")
-        remote = make_env(LIB, "Acrobot-v1", seed=4)
-        try:
-            assert remote.connection.server_info["python"].startswith("3.8.")
-            check_env(remote, skip_render_check=True)
-        finally:
-            remote.close()
+        assert remote.connection.server_info["python"].startswith("3.8.")
+        check_env(remote, skip_render_check=True)
     finally:
-        proc.kill()
-        proc.wait()
+        remote.close()

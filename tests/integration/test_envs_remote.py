@@ -4,10 +4,8 @@ envs (SAME_STEP autoreset), isolation modes, the TCP sidecar, SB3 through make_s
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -118,34 +116,19 @@ def test_dict_and_tuple_observations_in_a_vector(library, env_id):
         single.close()
 
 
-def test_tcp_sidecar_via_ldm_env_server(monkeypatch):
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, str(SERVER_FILE), "--listen", f"tcp://127.0.0.1:{port}"],
-                            stderr=subprocess.PIPE)
+def test_tcp_sidecar_via_ldm_env_server(monkeypatch, start_tcp_server):
+    address, proc = start_tcp_server([sys.executable, str(SERVER_FILE)], stderr=subprocess.PIPE)
+    monkeypatch.setenv("LDM_ENV_SERVER", address)
+    env, venv = make_env("classic-control", "CartPole-v1"), make_vec_env("box2d", "LunarLander-v3", 3)
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=1).close()
-                break
-            except OSError:
-                time.sleep(0.1)
-        monkeypatch.setenv("LDM_ENV_SERVER", f"tcp://127.0.0.1:{port}")
-        env, venv = make_env("classic-control", "CartPole-v1"), make_vec_env("box2d", "LunarLander-v3", 3)
-        try:
-            assert env.connection.server_info["pid"] == proc.pid == venv.connection.server_info["pid"]
-            check_env(env, skip_render_check=True)
-            venv.reset(seed=0)
-            obs, *_ = venv.step(np.zeros(3, dtype=np.int64))
-            assert obs.shape == (3, 8)
-        finally:
-            env.close()
-            venv.close()
+        assert env.connection.server_info["pid"] == proc.pid == venv.connection.server_info["pid"]
+        check_env(env, skip_render_check=True)
+        venv.reset(seed=0)
+        obs, *_ = venv.step(np.zeros(3, dtype=np.int64))
+        assert obs.shape == (3, 8)
     finally:
-        proc.kill()
-        proc.wait()
+        env.close()
+        venv.close()
 
 
 def test_sb3_ppo_runs_through_make_sb3_vec_env():
