@@ -442,6 +442,7 @@ class ChunkedCrossEntropy(torch.autograd.Function):
     @staticmethod
     def forward(ctx, hidden: Tensor, weight: Tensor, target: Tensor, n_cls: Tensor, n_bins: int,
                 chunk: int) -> tuple[Tensor, Tensor]:
+        """Summed cross-entropy over the real targets and the argmax prediction per (token, dim)."""
         n, a = target.shape
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         total = torch.zeros((), device=hidden.device, dtype=torch.float32)
@@ -472,6 +473,7 @@ class ChunkedCrossEntropy(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_total: Tensor, grad_pred: Tensor):
+        """Scale the gradients accumulated in the forward pass by the incoming gradient of the loss."""
         grad_h, grad_w = ctx.saved_tensors
         return grad_h * grad_total, (grad_w * grad_total).to(ctx.weight_dtype), None, None, None, None
 
