@@ -6,9 +6,7 @@ import typer
 from rich.table import Table
 
 from ldm_core.cli.bench import bench_app
-from ldm_core.cli.common import fail, out, print_json_line
-
-STORE_HELP = "store URI: a directory, file://… or s3://bucket/prefix"
+from ldm_core.cli.common import EndpointOption, RegionOption, StoreOption, fail, out, print_json_line
 
 
 def _store(uri: str, endpoint: str | None, region: str | None):
@@ -43,9 +41,9 @@ def register(app: typer.Typer) -> None:
     @sweep_app.command("show")
     def sweep_show(
         name: str = typer.Argument(..., help="sweep name"),
-        store: str = typer.Option("./ldm-store", help=STORE_HELP),
-        endpoint: str = typer.Option(None, help="S3 endpoint URL"),
-        region: str = typer.Option(None, help="S3 region"),
+        store: StoreOption = "./ldm-store",
+        endpoint: EndpointOption = None,
+        region: RegionOption = None,
         as_json: bool = typer.Option(False, "--json", help="print the result as one JSON line"),
     ) -> None:
         """Show a sweep's trial table, pairwise matrix, ranking and selection."""
@@ -81,9 +79,9 @@ def register(app: typer.Typer) -> None:
         name: str = typer.Argument(..., help="dataset name"),
         sweep: list[str] = typer.Option([], "--sweep", help="include the reference runs of this sweep"),
         run: list[str] = typer.Option([], "--run", help="include this run id"),
-        store: str = typer.Option("./ldm-store", help=STORE_HELP),
-        endpoint: str = typer.Option(None, help="S3 endpoint URL"),
-        region: str = typer.Option(None, help="S3 region"),
+        store: StoreOption = "./ldm-store",
+        endpoint: EndpointOption = None,
+        region: RegionOption = None,
         alpha: float = typer.Option(0.05, help="level of the improvement test"),
         tolerance: float = typer.Option(0.05, help="keep runs within this fraction of the env's poor→best span"),
     ) -> None:
@@ -100,9 +98,9 @@ def register(app: typer.Typer) -> None:
     @dataset_app.command("show")
     def dataset_show(
         name: str = typer.Argument(..., help="dataset name"),
-        store: str = typer.Option("./ldm-store", help=STORE_HELP),
-        endpoint: str = typer.Option(None, help="S3 endpoint URL"),
-        region: str = typer.Option(None, help="S3 region"),
+        store: StoreOption = "./ldm-store",
+        endpoint: EndpointOption = None,
+        region: RegionOption = None,
         as_json: bool = typer.Option(False, "--json", help="print the manifest as one JSON line"),
     ) -> None:
         """Per-library / per-env transition counts of a dataset and why runs were dropped."""

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import json
-from typing import Any, NoReturn
+from typing import Annotated, Any, NoReturn, Optional
 
 import typer
 from rich.console import Console
+
+# Options shared by every command that reads or writes the store.
+StoreOption = Annotated[str, typer.Option(help="store URI: a directory, file://… or s3://bucket/prefix")]
+EndpointOption = Annotated[Optional[str], typer.Option(help="S3 endpoint URL")]
+RegionOption = Annotated[Optional[str], typer.Option(help="S3 region")]
 
 console = Console(stderr=True)
 out = Console()
