@@ -6,8 +6,6 @@ Writes, in this order (the manifest last, so a run is complete iff its manifest 
 
 from __future__ import annotations
 
-import hashlib
-import re
 from datetime import datetime, timezone
 
 import numpy as np
@@ -16,6 +14,7 @@ from ldm_core.autorl.ranking import first_fraction, last_fraction, welch_one_tai
 from ldm_core.data.schema import RunManifest, RunStats
 from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_prefix
 from ldm_core.envs.spaces import action_layout, obs_layout
+from ldm_core.specs.common import dns_slug, short_digest
 from ldm_core.specs.refpolicy import RefPolicyRunSpec
 from ldm_core.storage import Store
 
@@ -27,9 +26,7 @@ class RunFailed(RuntimeError):
 def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
     """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget, sub-env count)."""
     key = f"{library}|{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
-    digest = hashlib.sha256(key.encode()).hexdigest()[:10]
-    slug = re.sub(r"[^a-z0-9]+", "-", f"{library}-{env_id}".lower()).strip("-")[:30].strip("-")
-    return f"{slug}-{candidate.lower()}-s{seed}-{digest}"
+    return f"{dns_slug(f'{library}-{env_id}', 30)}-{candidate.lower()}-s{seed}-{short_digest(key, 10)}"
 
 
 def run_stats(returns: list[float]) -> RunStats:

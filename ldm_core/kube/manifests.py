@@ -7,13 +7,12 @@ restarts finds what exists instead of creating duplicates.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import re
 from typing import Any
 
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import GROUP_VERSION, EnvLibrary, PretrainJob, Resource, Scheduling, StorageRef
+from ldm_core.specs.common import dns_slug, short_digest
 
 MANAGED_BY = "ldm-operator"
 LABEL_KIND = "ldm.dev/owner-kind"
@@ -26,21 +25,15 @@ APP_DIR = "/app"
 DEFAULT_STORE = StorageRef().uri
 
 
-def _slug(text: str, limit: int) -> str:
-    slug = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
-    return slug[:limit].rstrip("-") or "x"
-
-
 def unit_label(unit_key: str) -> str:
     """A label value (≤63 chars, valid charset) that identifies a unit key uniquely."""
-    digest = hashlib.sha256(unit_key.encode()).hexdigest()[:10]
-    return f"{_slug(unit_key, 52)}-{digest}"
+    return f"{dns_slug(unit_key, 52)}-{short_digest(unit_key, 10)}"
 
 
 def child_name(parent: str, unit_key: str, attempt: int) -> str:
     """Deterministic DNS-1123 name (≤63 chars) of attempt `attempt` of a parent's unit."""
-    digest = hashlib.sha256(f"{parent}/{unit_key}".encode()).hexdigest()[:8]
-    return f"{_slug(parent, 28)}-{_slug(unit_key, 20)}-{digest}-{attempt}"
+    digest = short_digest(f"{parent}/{unit_key}", 8)
+    return f"{dns_slug(parent, 28)}-{dns_slug(unit_key, 20)}-{digest}-{attempt}"
 
 
 def owner_reference(owner: dict[str, Any]) -> dict[str, Any]:
@@ -58,7 +51,7 @@ def child_metadata(owner: dict[str, Any], unit_key: str, attempt: int, schedulin
         "app.kubernetes.io/managed-by": MANAGED_BY,
         "app.kubernetes.io/part-of": "ldm",
         LABEL_KIND: owner["kind"],
-        LABEL_OWNER: _slug(meta["name"], 63),
+        LABEL_OWNER: dns_slug(meta["name"], 63),
         LABEL_UNIT: unit_label(unit_key),
         LABEL_ATTEMPT: str(attempt),
     }
@@ -286,7 +279,7 @@ def owned_resource(owner: dict[str, Any], resource: Resource) -> dict[str, Any]:
     if owner["metadata"].get("namespace"):
         meta["namespace"] = owner["metadata"]["namespace"]
     meta.setdefault("labels", {}).update({"app.kubernetes.io/managed-by": MANAGED_BY, LABEL_KIND: owner["kind"],
-                                          LABEL_OWNER: _slug(owner["metadata"]["name"], 63)})
+                                          LABEL_OWNER: dns_slug(owner["metadata"]["name"], 63)})
     if owner["metadata"].get("uid"):
         meta["ownerReferences"] = [owner_reference(owner)]
     doc["apiVersion"] = GROUP_VERSION

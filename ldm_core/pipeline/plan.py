@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import random
-import re
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping, Sequence
 
@@ -24,7 +23,7 @@ from ldm_core.autorl.candidates import CANDIDATES, get_candidate, incompatibilit
 from ldm_core.autorl.ranking import rank
 from ldm_core.autorl.refrun import ref_run_id
 from ldm_core.data.shards import manifest_key
-from ldm_core.specs.common import Metadata
+from ldm_core.specs.common import Metadata, dns_slug, short_digest
 from ldm_core.specs.refpolicy import RefPolicyRun, RefPolicyRunSpec
 from ldm_core.specs.sweep import CandidateSweep
 from ldm_core.storage import Store
@@ -58,9 +57,7 @@ class TrialUnit:
     def id(self) -> str:
         """Deterministic, DNS-label-safe id, unique within the sweep (a changed budget is a new trial)."""
         ident = f"{self.env_id}|{self.candidate}|{self.seed}|{self.budget}|{self.num_envs}"
-        digest = hashlib.sha256(ident.encode()).hexdigest()[:8]
-        slug = re.sub(r"[^a-z0-9]+", "-", self.env_id.lower()).strip("-")[:30].strip("-")
-        return f"{slug}-{self.candidate.lower()}-s{self.seed}-{digest}"
+        return f"{dns_slug(self.env_id, 30)}-{self.candidate.lower()}-s{self.seed}-{short_digest(ident, 8)}"
 
     @property
     def key(self) -> str:

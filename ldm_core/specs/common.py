@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import re
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -11,6 +13,20 @@ API_VERSION = "v1alpha1"
 GROUP_VERSION = f"{API_GROUP}/{API_VERSION}"
 
 DNS_LABEL = r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$"
+
+
+
+def dns_slug(text: str, limit: int) -> str:
+    """`text` lower-cased, every run of other characters than [a-z0-9] as one '-', cut to at most `limit`
+    characters with no '-' at either end ("x" when nothing is left): a piece of a DNS-1123 name."""
+    slug = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+    return slug[:limit].rstrip("-") or "x"
+
+
+def short_digest(text: str, length: int) -> str:
+    """The first `length` hex digits of the SHA-256 of `text`: the unique part of a deterministic name."""
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
 
 Phase = Literal["Pending", "Running", "Succeeded", "Failed"]
 
