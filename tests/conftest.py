@@ -11,6 +11,8 @@ from typing import Any
 import pytest
 import torch
 
+from ldm_core.train.distributed import free_port
+
 
 @pytest.fixture(autouse=True, scope="session")
 def one_torch_thread() -> Iterator[None]:
@@ -34,9 +36,7 @@ def start_tcp_server() -> Iterator[Callable[..., tuple[str, subprocess.Popen]]]:
     procs: list[subprocess.Popen] = []
 
     def start(cmd: list[str], **popen_kw: Any) -> tuple[str, subprocess.Popen]:
-        with socket.socket() as probe:
-            probe.bind(("127.0.0.1", 0))
-            port = probe.getsockname()[1]
+        port = free_port()
         proc = subprocess.Popen([*cmd, "--listen", f"tcp://127.0.0.1:{port}"], **popen_kw)
         procs.append(proc)
         deadline = time.monotonic() + 60

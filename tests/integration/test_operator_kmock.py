@@ -11,7 +11,6 @@ import asyncio
 import datetime as dt
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -29,6 +28,7 @@ pytest.importorskip("kopf")
 
 from ldm_core.kube.crds import KIND_INFO  # noqa: E402
 from ldm_core.kube.validate import manifest_errors  # noqa: E402
+from ldm_core.train.distributed import free_port  # noqa: E402
 from ldm_core.specs import API_GROUP, API_VERSION, GROUP_VERSION  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -144,10 +144,7 @@ class Operator:
         self.liveness = ""
 
     def start(self) -> None:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        self.liveness = f"http://127.0.0.1:{port}/healthz"
+        self.liveness = f"http://127.0.0.1:{free_port()}/healthz"
         env = {**os.environ, "KUBECONFIG": str(self.kubeconfig), "PYTHONPATH": str(ROOT / "operator"),
                "LDM_LIVENESS": self.liveness, "LDM_OPERATOR_INTERVAL": "0.3", "LDM_WATCH_TIMEOUT": "5",
                "LDM_MAX_RETRIES": "1", "LDM_RETRY_BACKOFF_S": "0.2", **self.extra}

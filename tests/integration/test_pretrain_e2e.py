@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ from typer.testing import CliRunner
 
 from ldm_core.cli import app
 from ldm_core.data.windows import DatasetError
+from ldm_core.train.distributed import free_port
 from ldm_core.model.checkpoint import load_model
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
@@ -46,18 +46,12 @@ def test_apply_local_on_real_env_shards_drives_loss_down(tmp_path: Path) -> None
     assert model.cfg.context == 32
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
 def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     """A real S3-protocol server (moto) with bucket `ldm`; yields its endpoint."""
     import boto3
 
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-p", str(port)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     endpoint = f"http://127.0.0.1:{port}"

@@ -13,6 +13,7 @@ from ldm_core.data.schema import shard_schema
 from ldm_core.data.shards import ShardError, StreamArrays, read_stream, to_arrays, write_stream
 from ldm_core.storage import ObjectNotFound, StorageError, open_store
 from ldm_core.storage_s3 import MIN_PART_SIZE, S3Store
+from ldm_core.train.distributed import free_port
 
 moto_server = pytest.importorskip("moto.server")
 
@@ -140,10 +141,7 @@ def test_lasting_outage_fails_clearly_and_leaves_nothing(moto):
 
 
 def test_dead_endpoint_fails_clearly():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()  # nothing listens there any more
+    port = free_port()  # nothing listens there
     store = S3Store(BUCKET, "t4", endpoint=f"http://127.0.0.1:{port}", retries=2, backoff=0.01)
     with pytest.raises(StorageError, match="after 2 attempts"):
         store.get_bytes("x")
