@@ -4,11 +4,13 @@
   the in-process step and Gymnasium's AsyncVectorEnv(1) step are measured alongside as anchors.
 * ``batch64_ratio`` — env-steps/s of a 64-env batched step through the API ÷ in-process SyncVectorEnv(64).
 * ``ppo_overhead`` — SB3 PPO wall time (8 envs, rl-zoo's CartPole settings) through the API ÷ the same on
-  in-process envs (SB3's DummyVecEnv), minus 1; interleaved runs, best of two per side.
+  in-process envs (SB3's DummyVecEnv), minus 1; interleaved runs, best of `ppo_rounds` (5) per side; the median
+  of the per-round ratios is given beside it (``ppo_overhead_paired_median``) as a reading of the noise.
 
-The headline fields use the defaults (no pinning, no polling). ``pin_same`` repeats all three with
-``pin="same"`` (this thread and the server pinned to one CPU) and ``spin_300us`` with the client polling 300 µs
-before it blocks (``$LDM_ENV_SPIN_US``); see ldm_core.envs.launch and protocol.FramedSocket. Context fields, so a
+The headline fields use the defaults (no pinning, ``$LDM_ENV_SPIN_US`` unset: both ends poll before they block,
+see ldm_core.envs.launch and protocol.FramedSocket). ``no_polling`` repeats all three with
+``LDM_ENV_SPIN_US=0`` and ``pin_same`` with ``pin="same"`` (this thread and the server pinned to one CPU,
+polling then off). Context fields, so a
 reader sees the machine's own floor: ``socketpair_rtt_us`` — a bare 32-byte round trip between this process and
 a child Python echo process over a socketpair, placed by the kernel (``unpinned``) and with both on this
 thread's CPU (``same_cpu``); ``cpus`` and ``loadavg_1m`` at the start. On a VM whose idle vCPUs halt, a
@@ -105,31 +107,36 @@ def _socketpair_rtt_us(same_cpu: bool, trips: int = 5000) -> float:
 
 
 class _Variant:
-    """Run the enclosed measurement under one placement variant: `pin` for the factories, `spin_us` for
-    $LDM_ENV_SPIN_US; this thread's CPU affinity and the variable are restored on exit."""
+    """Run the enclosed measurement under one placement variant: `pin` for the factories, `spin` for
+    $LDM_ENV_SPIN_US (None: unset, i.e. auto); this thread's CPU affinity and the variable are restored on exit."""
 
-    def __init__(self, pin: str = "off", spin_us: float = 0.0) -> None:
-        self.pin, self.spin_us = pin, spin_us
+    def __init__(self, pin: str = "off", spin: str | None = None) -> None:
+        self.pin, self.spin = pin, spin
 
     def __enter__(self) -> str:
         self.saved = os.sched_getaffinity(0), os.environ.get(SPIN_ENV)
-        os.environ[SPIN_ENV] = str(self.spin_us)
+        _set_env(SPIN_ENV, self.spin)
         return self.pin
 
     def __exit__(self, *exc: Any) -> None:
         affinity, spin = self.saved
         os.sched_setaffinity(0, affinity)
-        if spin is None:
-            os.environ.pop(SPIN_ENV, None)
-        else:
-            os.environ[SPIN_ENV] = spin
+        _set_env(SPIN_ENV, spin)
 
 
-# name → (pin, client polling µs); "off" gives the headline figures
-VARIANTS = {"off": _Variant(), "pin_same": _Variant("same"), "spin_300us": _Variant(spin_us=300.0)}
+def _set_env(name: str, value: str | None) -> None:
+    if value is None:
+        os.environ.pop(name, None)
+    else:
+        os.environ[name] = value
 
 
-def _ppo_seconds(make: Callable[[], Any], steps: int, variant: _Variant = VARIANTS["off"]) -> float:
+VARIANT_ROUNDS = 2  # PPO runs of each context variant (the headline pair gets `ppo_rounds`)
+# name → variant; "default" (no pinning, polling on auto) gives the headline figures
+VARIANTS = {"default": _Variant(), "no_polling": _Variant(spin="0"), "pin_same": _Variant("same")}
+
+
+def _ppo_seconds(make: Callable[[], Any], steps: int, variant: _Variant = VARIANTS["default"]) -> float:
     import torch
     from stable_baselines3 import PPO
 
@@ -172,9 +179,9 @@ def _batch64_ratio(variant: _Variant, steps: int) -> tuple[float, float]:
             sync_vec.close()
 
 
-def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: int = 20_000,
+def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: int = 20_000, ppo_rounds: int = 5,
                       log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run the three measurements under every variant (headline: ``off``) and return the final JSON line."""
+    """Run the three measurements under every variant (headline: ``default``) and return the final JSON line."""
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
     machine = {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2)}
@@ -192,12 +199,12 @@ def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: 
     finally:
         local.close()
         async_env.close()
-    log(f"single-env step: API {rtt['off']:.1f} µs (goal <= 40; " + ", ".join(
-        f"{k} {v:.1f}" for k, v in rtt.items() if k != "off") + f"), in-process {local_step:.1f} µs, "
+    log(f"single-env step: API {rtt['default']:.1f} µs (goal <= 40; " + ", ".join(
+        f"{k} {v:.1f}" for k, v in rtt.items() if k != "default") + f"), in-process {local_step:.1f} µs, "
         f"AsyncVectorEnv {async_rtt:.1f} µs")
 
     batch = {name: _batch64_ratio(v, batch_steps) for name, v in VARIANTS.items()}
-    api_sps, sync_sps = batch["off"]
+    api_sps, sync_sps = batch["default"]
     log(f"64-env batch: API {api_sps:,.0f} env-steps/s, SyncVectorEnv {sync_sps:,.0f} env-steps/s; ratio "
         + ", ".join(f"{k} {a / s:.3f}" for k, (a, s) in batch.items()))
 
@@ -209,22 +216,26 @@ def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: 
 
     _ppo_seconds(in_process, 2048)  # warm-up: torch's first-use costs must not land on either side
     runs: dict[str, list[float]] = {name: [] for name in (*VARIANTS, "local")}
-    for _ in range(2):  # interleaved, best of two per side: other load on the machine hits every side alike
+    for k in range(ppo_rounds):  # interleaved: other load on the machine hits every side alike
         for name, variant in VARIANTS.items():
-            runs[name].append(_ppo_seconds(lambda v=variant: api(v.pin), ppo_steps, variant))
+            if name == "default" or k < VARIANT_ROUNDS:
+                runs[name].append(_ppo_seconds(lambda v=variant: api(v.pin), ppo_steps, variant))
         runs["local"].append(_ppo_seconds(in_process, ppo_steps))
     ppo = {name: min(times) for name, times in runs.items()}
-    log(f"PPO {ppo_steps} steps, 8 envs: " + ", ".join(f"{k} {v:.2f} s" for k, v in ppo.items()))
+    paired = float(np.median(np.array(runs["default"]) / np.array(runs["local"]))) - 1
+    log(f"PPO {ppo_steps} steps, 8 envs, best of {ppo_rounds}: " + ", ".join(f"{k} {v:.2f} s" for k, v in ppo.items())
+        + f"; overhead {ppo['default'] / ppo['local'] - 1:.3f} (median of the paired rounds {paired:.3f})")
     return {
         "bench": "env-api", "env": ENV_ID,
-        "rtt_p50_us": round(rtt["off"], 1), "rtt_goal_us": 40,
+        "rtt_p50_us": round(rtt["default"], 1), "rtt_goal_us": 40,
         "local_step_p50_us": round(local_step, 1), "async_vector_rtt_p50_us": round(async_rtt, 1),
         "batch64_ratio": round(api_sps / sync_sps, 3), "batch64_goal": 0.85,
         "batch64_api_steps_per_s": round(api_sps), "batch64_sync_steps_per_s": round(sync_sps),
-        "ppo_overhead": round(ppo["off"] / ppo["local"] - 1, 3), "ppo_goal": 0.05,
-        "ppo_api_s": round(ppo["off"], 2), "ppo_inprocess_s": round(ppo["local"], 2), "ppo_steps": ppo_steps,
+        "ppo_overhead": round(ppo["default"] / ppo["local"] - 1, 3), "ppo_goal": 0.05,
+        "ppo_overhead_paired_median": round(paired, 3), "ppo_api_s": round(ppo["default"], 2),
+        "ppo_inprocess_s": round(ppo["local"], 2), "ppo_steps": ppo_steps, "ppo_rounds": ppo_rounds,
         **{name: {"rtt_p50_us": round(rtt[name], 1), "batch64_ratio": round(batch[name][0] / batch[name][1], 3),
                   "ppo_overhead": round(ppo[name] / ppo["local"] - 1, 3), "ppo_api_s": round(ppo[name], 2)}
-           for name in VARIANTS if name != "off"},
+           for name in VARIANTS if name != "default"},
         "socketpair_rtt_us": floor, **machine,
     }

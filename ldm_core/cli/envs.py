@@ -89,14 +89,16 @@ def bench_env_api(
     rtt_steps: int = typer.Option(5000, help="single-env steps timed for the round-trip median"),
     batch_steps: int = typer.Option(300, help="batched steps of the 64-env vector (each side)"),
     ppo_steps: int = typer.Option(20_000, help="PPO timesteps (each side); e.g. 4096 for a quick run"),
-    quick: bool = typer.Option(False, "--quick", help="small budgets: 2000 RTT steps, 100 batches, 4096 PPO steps"),
+    ppo_rounds: int = typer.Option(5, min=1, help="interleaved PPO runs of each headline side (best one kept)"),
+    quick: bool = typer.Option(False, "--quick",
+                               help="small budgets: 2000 RTT steps, 100 batches, 4096 PPO steps, 2 PPO rounds"),
 ) -> None:
     """CartPole-v1 through the Environments API vs in-process, side by side: RTT, 64-env batch, SB3 PPO."""
     from ldm_core.bench.env_api import run_env_api_bench
 
     if quick:
-        rtt_steps, batch_steps, ppo_steps = 2000, 100, 4096
-    print_json_line(run_env_api_bench(rtt_steps, batch_steps, ppo_steps, log=console.print))
+        rtt_steps, batch_steps, ppo_steps, ppo_rounds = 2000, 100, 4096, 2
+    print_json_line(run_env_api_bench(rtt_steps, batch_steps, ppo_steps, ppo_rounds, log=console.print))
 
 
 def register(app: typer.Typer) -> None:

@@ -21,7 +21,18 @@ from ldm_core.envs import protocol
 
 DEFAULT_TIMEOUT_S = float(os.environ.get("LDM_ENV_TIMEOUT", "60"))
 STARTUP_TIMEOUT_S = float(os.environ.get("LDM_ENV_STARTUP_TIMEOUT", "300"))
-SPIN_ENV = "LDM_ENV_SPIN_US"  # µs a client receive polls before it blocks (protocol.FramedSocket); default 0: off
+SPIN_ENV = "LDM_ENV_SPIN_US"  # µs to poll before blocking, both ends (protocol.FramedSocket); "auto" or unset: auto
+
+
+def spin_from_env() -> float | None:
+    """$LDM_ENV_SPIN_US as µs, or None for ``auto`` / unset (see ldm_core.envs.launch for what auto picks)."""
+    value = os.environ.get(SPIN_ENV, "").strip().lower()
+    if value in ("", "auto"):
+        return None
+    try:
+        return max(float(value), 0.0)
+    except ValueError:
+        raise ValueError(f"{SPIN_ENV} must be a number of µs or 'auto', got {value!r}") from None
 
 
 class EnvServerError(RuntimeError):
@@ -100,15 +111,20 @@ class Connection:
 class SocketConnection(Connection):
     """A connection over a stream socket (socketpair to a child process, or TCP to a sidecar).
 
-    `spin_us`: how long a receive polls before it blocks (default $LDM_ENV_SPIN_US, else 0; see FramedSocket).
+    `spin_us`: how long a receive polls before it blocks (default: $LDM_ENV_SPIN_US if a number, else 0 — a
+    remote server's reply crosses a network, see FramedSocket). `mailboxes`: a shared mapping with a child
+    server; the frames then go through it and the socket only rings (protocol.SharedChannel).
     """
 
     def __init__(self, sock: Any, name: str, timeout: float | None = None,
                  on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None,
-                 spin_us: float | None = None) -> None:
+                 spin_us: float | None = None, mailboxes: Any = None) -> None:
         super().__init__(name, timeout)
-        spin = float(os.environ.get(SPIN_ENV) or 0) if spin_us is None else spin_us
-        self.framed = protocol.FramedSocket(sock, self.timeout, spin * 1e-6)
+        spin = (spin_from_env() or 0.0) if spin_us is None else spin_us
+        if mailboxes is not None:
+            self.framed: Any = protocol.SharedChannel(sock, mailboxes, 0, self.timeout, spin * 1e-6)
+        else:
+            self.framed = protocol.FramedSocket(sock, self.timeout, spin * 1e-6)
         self._on_close = on_close
         self._describe = describe
 

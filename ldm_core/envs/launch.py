@@ -6,32 +6,45 @@ Isolation modes (``EnvLibrary.spec.isolation``, overridable per call or by ``$LD
 * ``subprocess`` — ``server.py`` in a child process of this interpreter, over a socketpair.
 * ``venv`` — ``server.py`` in a child process of the library's own virtualenv (see `ldm_core.envs.venvs`).
 
+A child server's frames go through two shared-memory mailboxes, the socketpair only rings and tells a peer's
+death (protocol.SharedChannel; Linux x86-64); ``$LDM_ENV_TRANSPORT=socket`` sends them over the socket instead.
+
 If ``$LDM_ENV_SERVER=tcp://host:port`` is set (the Kubernetes sidecar), factories connect there instead,
 unless ``isolation`` is passed explicitly.
+
+Waiting for a reply (``$LDM_ENV_SPIN_US``): both ends of a child server's connection may poll for up to N µs before
+they block, so neither sleeps between the requests of a busy loop and no message has to wake a halted CPU (on a
+VM that wake-up goes through the hypervisor: tens of µs per message). A number sets N for both ends (0: never
+poll); ``auto`` (default) polls for AUTO_SPIN_US µs when the caller may use at least two CPUs, the server is not
+pinned beside it, and no other connection of this process polls already — one busy trainer and its server,
+each on its own CPU — and otherwise not at all. Polling never takes turns with real work: it does not start
+while the machine has more runnable tasks than CPUs and stops once another task wants its CPU
+(protocol.poll_until).
 
 CPU placement of a child server (``pin`` argument, else ``$LDM_ENV_PIN``): ``off`` (default) — the server
 inherits the caller's CPU affinity and the kernel places it; ``same`` — the calling thread *and* the server are
 pinned to the CPU the calling thread runs on at that moment (pinning the server alone does not help: the caller
-then runs on another CPU). On a VM whose idle vCPUs halt, every request that wakes a peer on another vCPU goes
-through the hypervisor (tens of µs); on one CPU it is a local context switch. Opt-in only, because it changes the
+then runs on another CPU); every request is then a local context switch. Opt-in only, because it changes the
 caller's affinity (threads it starts later inherit it) and because several trainers that happen to run on one
-CPU when they start would all stack there; a process pool should rather give each worker its own CPU set
-(``taskset``/cpusets), which its servers inherit. Measurements: docs/benchmarks.md.
+CPU when they start would all stack there; a process pool should rather give each worker its own CPU set, which
+its servers inherit (ldm_core.pipeline.local does). Measurements: docs/benchmarks.md.
 """
 
 from __future__ import annotations
 
 import functools
+import mmap
 import os
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import weakref
 from pathlib import Path
 from typing import Any
 
-from ldm_core.envs import client, server
+from ldm_core.envs import client, protocol, server
 from ldm_core.envs.client import Connection, EnvServerError, LoopbackConnection, RemoteEnv, RemoteVectorEnv
 from ldm_core.envs.libraries import get_library
 from ldm_core.specs import EnvLibrary
@@ -39,6 +52,9 @@ from ldm_core.specs import EnvLibrary
 SERVER_FILE = Path(server.__file__).resolve()
 ISOLATION_MODES = ("inprocess", "subprocess", "venv")
 PIN_MODES = ("off", "same")
+AUTO_SPIN_US = 2000.0  # covers a trainer's policy forward between two steps and the step of a small vector
+TRANSPORTS = ("auto", "socket")
+MAILBOX_BYTES = 1 << 30  # each way; the file is sparse, so only the pages a frame touches take memory
 # Runs server.py as a file without putting its directory on sys.path (whose module names would shadow others).
 _BOOTSTRAP = "import runpy, sys; sys.argv = sys.argv[1:]; runpy.run_path(sys.argv[0], run_name='__main__')"
 
@@ -48,20 +64,27 @@ class ServerProcess:
 
     def __init__(self, python: str, lib: EnvLibrary, cpus: set[int] | None = None) -> None:
         self.name = lib.metadata.name
+        shared = _shared_memory()  # the settings first: a bad one raises before anything is opened
+        self.spin_us, self._spin_slot = _spin_for_child(pinned=cpus is not None)
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         self.log = tempfile.TemporaryFile(mode="w+b")
         spec = lib.spec
         cmd = [python, "-c", _BOOTSTRAP, str(SERVER_FILE), "--fd", str(child.fileno()), "--api", spec.api,
-               "--imports", ",".join(spec.imports)]
+               "--imports", ",".join(spec.imports), "--spin-us", str(self.spin_us)]
+        fds = [child.fileno()]
+        self.mailboxes = _mailboxes(fds, cmd) if shared else None
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.pop("LDM_ENV_SERVER", None)
         try:
-            self.proc = subprocess.Popen(cmd, pass_fds=(child.fileno(),), stdin=subprocess.DEVNULL,
+            self.proc = subprocess.Popen(cmd, pass_fds=fds, stdin=subprocess.DEVNULL,
                                          stdout=self.log, stderr=self.log, env=env, close_fds=True)
         except OSError as exc:
             parent.close()
+            self._release_spin()
             raise EnvServerError(f"cannot start the env server of {self.name} with {python}: {exc}") from None
         finally:
+            for fd in fds[1:]:
+                os.close(fd)
             child.close()
         self._sock: socket.socket | None = parent
         self.cpus = cpus
@@ -83,8 +106,16 @@ class ServerProcess:
         state = "still running" if code is None else f"exit code {code}"
         return f" [server pid {self.proc.pid}, {state}" + ("; stderr: " + " | ".join(tail) if tail else "") + "]"
 
+    def _release_spin(self) -> None:
+        global _auto_spinners
+        if self._spin_slot:
+            self._spin_slot = False
+            with _spin_lock:
+                _auto_spinners -= 1
+
     def stop(self, graceful: bool) -> None:
         """After the socket closed: give a `graceful` server a few seconds to exit, else kill it now."""
+        self._release_spin()
         if self.proc.returncode is not None:
             return
         try:
@@ -92,6 +123,51 @@ class ServerProcess:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
+
+
+def _mailboxes(fds: list[int], cmd: list[str]) -> mmap.mmap | None:
+    """A sparse shared-memory file for a child server's two mailboxes, mapped here; its fd is appended to `fds`
+    and named on the command line. None (the socket carries the frames) where the kernel refuses one."""
+    try:
+        shm = os.memfd_create("ldm-env-mailboxes", os.MFD_CLOEXEC)
+    except OSError:
+        return None
+    try:
+        os.ftruncate(shm, 2 * MAILBOX_BYTES)
+        mailboxes = mmap.mmap(shm, 2 * MAILBOX_BYTES)
+    except OSError:
+        os.close(shm)
+        return None
+    fds.append(shm)
+    cmd += ["--shm-fd", str(shm)]
+    return mailboxes
+
+
+def _shared_memory() -> bool:
+    """Whether a new child server talks through shared memory: $LDM_ENV_TRANSPORT (auto: where supported)."""
+    mode = (os.environ.get("LDM_ENV_TRANSPORT") or "auto").strip().lower()
+    if mode not in TRANSPORTS:
+        raise ValueError(f"LDM_ENV_TRANSPORT must be one of {', '.join(TRANSPORTS)}, got {mode!r}")
+    return mode == "auto" and protocol.SHARED_MEMORY and hasattr(os, "memfd_create")
+
+
+_spin_lock = threading.Lock()
+_auto_spinners = 0  # live child-server connections of this process that poll under "auto"
+
+
+def _spin_for_child(pinned: bool) -> tuple[float, bool]:
+    """(µs both ends of a new child server's socket poll, whether it took this process's one "auto" slot)."""
+    global _auto_spinners
+    explicit = client.spin_from_env()
+    if explicit is not None:
+        return explicit, False
+    if pinned or len(os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ()) < 2:
+        return 0.0, False
+    with _spin_lock:
+        if _auto_spinners:
+            return 0.0, False
+        _auto_spinners += 1
+    return AUTO_SPIN_US, True
 
 
 def resolve_isolation(lib: EnvLibrary, isolation: str | None) -> str:
@@ -139,9 +215,9 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
 
                 python = str(ensure_venv(lib))
             proc = ServerProcess(python, lib, server_cpus(pin))
-            # on one CPU with its server, a polling client only delays the answer it waits for
             conn = client.SocketConnection(proc.take_socket(), lib.metadata.name, timeout, on_close=proc.stop,
-                                           describe=proc.describe, spin_us=0.0 if proc.cpus else None)
+                                           describe=proc.describe, spin_us=proc.spin_us,
+                                           mailboxes=proc.mailboxes)
             weakref.finalize(conn, proc.stop, False)  # an env dropped without close(): its server goes too
     try:
         conn.hello()
@@ -206,15 +282,12 @@ def make_sb3_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed
                      pin: str | None = None, **make_kwargs: Any) -> Any:
     """An SB3 `VecEnv` over `make_vec_env` (one round trip per step for all sub-envs).
 
-    With `monitor` (default) it is wrapped in SB3's `VecMonitor`, so `info["episode"]` and the ep_rew_mean logs work.
+    With `monitor` (default) it records episodes like SB3's `VecMonitor` (`info["episode"]`, the ep_rew_mean logs).
     """
     from ldm_core.envs.sb3 import RemoteSB3VecEnv
 
-    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, pin, **make_kwargs))
+    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, pin, **make_kwargs),
+                           monitor=monitor)
     if seed is not None:
         venv.seed(seed)
-    if monitor:
-        from stable_baselines3.common.vec_env import VecMonitor
-
-        return VecMonitor(venv)
     return venv

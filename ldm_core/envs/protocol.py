@@ -6,13 +6,18 @@ by path inside foreign virtual environments, so it must never import anything fr
 A frame is ``<II`` (header length, payload length) + a UTF-8 JSON header + the payload (raw array buffers back to
 back). The header is ``{"op": ..., "a": TREE, "b": [[dtype, shape], ...]}`` where TREE is any JSON value in which
 numpy arrays and numpy scalars are replaced by ``{"__nd__": i}`` (the i-th buffer) and tuples by ``{"__tuple__": [..]}``.
-Nothing is ever pickled.
+Nothing is ever pickled. Frames travel over a stream socket (`FramedSocket`) or, to a child server on Linux
+x86-64, through shared-memory mailboxes with the socket as doorbell (`SharedChannel`); both may poll before they
+block (`poll_until`).
 """
 
 import json
 import os
+import platform
 import socket
 import struct
+import sys
+import threading
 import time
 
 import numpy as np
@@ -48,7 +53,24 @@ except (AttributeError, TypeError):  # pure-Python json (not CPython)
     _dumps = _ENCODER.encode
 _DECODER = json.JSONDecoder()
 _DTYPES = {}
+_HEADERS = {}  # (op, dtypes, shapes) → prefix + header bytes (encode_frame)
+_PARSED = {}  # header bytes → (op, tree, array layout) (decode_frame)
+_CACHE_SIZE = 256
+_CACHEABLE_HEADER = 1024
 _CAN_SPIN = hasattr(socket, "MSG_DONTWAIT") and hasattr(os, "sched_yield")
+# SharedChannel relies on x86-64's store and load order (see there); elsewhere child servers use the socket
+SHARED_MEMORY = sys.platform.startswith("linux") and platform.machine().lower() in ("x86_64", "amd64")
+_BOX_HEAD = 64
+_FENCE = threading.Lock()
+YIELD_BUSY_S = 20e-6  # a sched_yield() this long let something else run
+_LOADAVG = None  # fd of /proc/loadavg once opened, -1 if it cannot be
+_SPARE = [True, -1.0]  # the last verdict of _cpus_to_spare and when it was taken
+try:
+    import resource
+
+    _RUSAGE_THREAD = getattr(resource, "RUSAGE_THREAD", None)
+except ImportError:  # not Unix
+    _RUSAGE_THREAD = None
 
 
 def _encode(x, bufs):
@@ -107,7 +129,55 @@ def _decode(x, arrays):
 
 
 def encode_frame(op, value=None):
-    """Encode one message; returns the list of buffers to send (prefix + header first, then the array buffers)."""
+    """Encode one message; returns the list of buffers to send (prefix + header first, then the array buffers).
+
+    A hot loop sends the same shape of message again and again (a step's actions; its reply of observation,
+    reward, terminated and truncated arrays with no infos), so a value that is an array, or a list of arrays and
+    empty containers, looks its prefix + header up by (op, dtypes, shapes) instead of building it.
+    """
+    key = _shape_key(op, value)
+    if key is not None:
+        head = _HEADERS.get(key)
+        if head is not None:
+            if type(value) is np.ndarray:
+                return [head, memoryview(value).cast("B")] if value.nbytes else [head]
+            return [head] + [memoryview(a).cast("B") for a in value if type(a) is np.ndarray and a.nbytes]
+    parts = _encode_frame(op, value)
+    if key is not None:
+        _remember(_HEADERS, key, parts[0])
+    return parts
+
+
+def _shape_key(op, value):
+    """(op, the dtype and shape of each array / the type of each empty container) for a value whose header is fixed
+    by those alone; None for any other value (it goes the general way). Arrays must be C-contiguous."""
+    t = type(value)
+    if t is np.ndarray:
+        return (op, value.dtype.str, value.shape) if value.flags.c_contiguous else None
+    if t is not list:
+        return None
+    key = [op]
+    for x in value:
+        tx = type(x)
+        if tx is np.ndarray:
+            if not x.flags.c_contiguous:
+                return None
+            key.append(x.dtype.str)
+            key.append(x.shape)
+        elif (tx is list or tx is dict) and not x:
+            key.append(tx)
+        else:
+            return None
+    return tuple(key)
+
+
+def _remember(cache, key, item):
+    if len(cache) >= _CACHE_SIZE:  # a stream of ever-new shapes must not grow it without bound
+        cache.clear()
+    cache[key] = item
+
+
+def _encode_frame(op, value):
     bufs = []
     tree = _encode(value, bufs)
     if bufs:
@@ -128,6 +198,64 @@ def encode_frame(op, value=None):
     return [PREFIX.pack(len(head), 0) + head]
 
 
+def poll_until(ready, budget):
+    """Call `ready()` until it returns True (→ True), yielding the CPU between calls, for up to `budget` seconds.
+
+    Gives up (→ False) when the budget is spent or when this CPU is wanted: a poller must not take turns with real
+    work, because a yield to a busy task costs a whole time slice while a blocked receiver is woken at once. So
+    it does not start while the machine has more runnable tasks than CPUs, and it stops when a yield that took
+    longer than YIELD_BUSY_S ran another task (not an interrupt: this thread's context-switch count grew since
+    the previous long yield).
+    """
+    if not _cpus_to_spare():
+        return False
+    clock = time.perf_counter
+    deadline = clock() + budget
+    switches = None
+    while not ready():
+        before = clock()
+        if before > deadline:
+            return False
+        os.sched_yield()
+        if clock() - before > YIELD_BUSY_S:
+            now = _context_switches()
+            if now is None or (switches is not None and now > switches):
+                return False
+            switches = now
+    return True
+
+
+def _cpus_to_spare():
+    """Whether every runnable task on this machine has a CPU now (Linux: /proc/loadavg's running count, which
+    includes the caller; read at most every millisecond). True where that cannot be read."""
+    global _LOADAVG
+    now = time.perf_counter()
+    if now - _SPARE[1] < 1e-3:
+        return _SPARE[0]
+    if _LOADAVG is None:
+        try:
+            _LOADAVG = os.open("/proc/loadavg", os.O_RDONLY)
+        except OSError:
+            _LOADAVG = -1
+    verdict = True
+    if _LOADAVG >= 0:
+        try:
+            running = int(os.pread(_LOADAVG, 128, 0).split()[3].split(b"/")[0])
+            verdict = running <= (os.cpu_count() or 1)
+        except (OSError, ValueError, IndexError):
+            pass
+    _SPARE[:] = [verdict, now]
+    return verdict
+
+
+def _context_switches():
+    """Context switches of this thread so far (Linux), else None."""
+    if _RUSAGE_THREAD is None:
+        return None
+    usage = resource.getrusage(_RUSAGE_THREAD)
+    return usage.ru_nvcsw + usage.ru_nivcsw
+
+
 def _dtype(name):
     dt = _DTYPES.get(name)
     if dt is None:
@@ -139,29 +267,53 @@ def _dtype(name):
 
 
 def decode_frame(head, payload):
-    """Decode a header (str or UTF-8 bytes) and its payload (a writable bytes-like object) into ``(op, value)``."""
+    """Decode a header (UTF-8 bytes or str) and its payload (a writable bytes-like object) into ``(op, value)``.
+
+    A header seen before is not parsed again: its op, value tree and array layout come from a cache keyed by the
+    header's bytes (the decoded tree is never handed out itself, `_decode` builds fresh containers).
+    """
+    if type(head) is not str and type(head) is not bytes:
+        head = bytes(head)
+    parsed = _PARSED.get(head)
+    if parsed is None:
+        parsed = _parse_header(head)
+        if len(head) <= _CACHEABLE_HEADER:
+            _remember(_PARSED, head, parsed)
+    op, tree, layout, end = parsed
+    if layout is None:
+        return op, _decode(tree, ())
+    if end > len(payload):
+        raise ProtocolError("frame payload shorter than its arrays")
+    arrays = []
+    for dt, count, shape, pos in layout:
+        arr = np.frombuffer(payload, dt, count, pos)
+        arrays.append(arr if len(shape) == 1 else arr.reshape(shape))
+    return op, _decode(tree, arrays)
+
+
+def _parse_header(head):
+    """(op, value tree, [(dtype, count, shape, offset), ...] or None, payload size) of a frame header, checked."""
     try:
         header = _DECODER.raw_decode(head if type(head) is str else head.decode("utf-8"))[0]
         op = header["op"]
+        meta = header.get("b")
+        if not meta:
+            return op, header.get("a"), None, 0
+        layout = []
+        pos = 0
+        for dtype, shape in meta:
+            dt = _dtype(dtype)
+            shape = tuple(shape)
+            count = 1
+            for dim in shape:
+                if type(dim) is not int or dim < 0:
+                    raise ProtocolError("malformed frame header: array shape %r" % (shape,))
+                count *= dim
+            layout.append((dt, count, shape, pos))
+            pos += count * dt.itemsize
     except (ValueError, KeyError, TypeError) as exc:
         raise ProtocolError("malformed frame header: %s" % exc)
-    meta = header.get("b")
-    if not meta:
-        return op, _decode(header.get("a"), ())
-    arrays = []
-    pos = 0
-    for dtype, shape in meta:
-        dt = _dtype(dtype)
-        count = 1
-        for dim in shape:
-            count *= dim
-        end = pos + count * dt.itemsize
-        if end > len(payload) or count < 0:
-            raise ProtocolError("frame payload shorter than its arrays")
-        arr = np.frombuffer(payload, dt, count, pos)
-        arrays.append(arr if len(shape) == 1 else arr.reshape(shape))
-        pos = end
-    return op, _decode(header.get("a"), arrays)
+    return op, header.get("a"), layout, pos
 
 
 class FramedSocket:
@@ -170,7 +322,7 @@ class FramedSocket:
     Receives go through one reusable buffer, so a small frame costs a single recv system call. With `spin` > 0
     (seconds), a receive first polls without blocking for up to that long, yielding the CPU between polls, and
     only then blocks: a thread that never sleeps is not parked, so the peer's answer needs no wake-up of an idle
-    CPU (on a VM: no trip through the hypervisor).
+    CPU (on a VM: no trip through the hypervisor). Polling gives way to real work (see poll_until).
     """
 
     def __init__(self, sock, timeout=None, spin=0.0):
@@ -188,13 +340,7 @@ class FramedSocket:
         The socket itself stays blocking, so a receive is one system call (no poll on the hot path).
         """
         self.timeout = timeout
-        self.sock.setblocking(True)
-        sec = 0 if timeout is None else int(timeout)
-        usec = 0 if timeout is None else max(int((timeout - sec) * 1e6), 0 if sec else 1)
-        try:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
-        except (OSError, AttributeError, struct.error):  # platform without SO_RCVTIMEO: fall back to a timeout
-            self.sock.settimeout(timeout)
+        _set_receive_timeout(self.sock, timeout)
 
     def send(self, op, value=None):
         """Send one message."""
@@ -234,21 +380,20 @@ class FramedSocket:
             self._end += k
 
     def _poll(self, need):
-        """Non-blocking receives for up to self.spin seconds (or until `need` bytes are there, or the peer closed)."""
-        deadline = time.perf_counter() + self.spin
-        while self._end - self._start < need:
+        """Non-blocking receives while polling (see poll_until): until `need` bytes are there or the peer closed."""
+        def ready():
             try:
                 k = self.sock.recv_into(self._view[self._end:], 0, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
-                if time.perf_counter() > deadline:
-                    return
-                os.sched_yield()  # let anything else runnable on this CPU go first
-                continue
+                return False
             except OSError:
-                return  # the blocking receive reports it
+                return True  # the blocking receive reports it
             if k == 0:
-                return
+                return True
             self._end += k
+            return self._end - self._start >= need
+
+        poll_until(ready, self.spin)
 
     def recv(self):
         """Receive one message as ``(op, value)``; its arrays are fresh, writable copies."""
@@ -271,6 +416,144 @@ class FramedSocket:
             self.sock.close()
         except OSError:
             pass
+
+
+class SharedChannel:
+    """FramedSocket's interface over two mailboxes in shared memory (a child server's transport, Linux x86-64).
+
+    `mm` is a shared mapping split in two equal halves: the client (`side` 0) writes frames into the first and
+    reads the second, the server (`side` 1) the other way round. A mailbox is a 64-byte head — the frame count
+    published so far, the current frame's length, and a flag "its reader sleeps" — then the frame bytes, exactly
+    as on a socket. A writer copies the frame in, sets its length, then bumps the count; on x86-64 other CPUs see
+    stores in that order and a reader loads in the reverse order, so a reader that sees the new count sees the
+    whole frame. The protocol is strict request/reply, so a mailbox is never rewritten before its frame was read.
+
+    The socket stays as the doorbell and the lifeline: a reader that has polled for `spin` seconds (see
+    poll_until) raises its flag and blocks on the socket; a writer that finds the flag raised sends one byte. The
+    flag and the count form Dekker's pattern, so each side puts a full memory barrier (a lock's atomic
+    operation) between its store and its load; a blocked reader also re-checks every RECHECK_S. A peer that dies
+    closes the socket, which wakes the reader with an error.
+    """
+
+    RECHECK_S = 0.1
+
+    def __init__(self, sock, mm, side, timeout=None, spin=0.0):
+        self.sock = sock
+        self.mm = mm
+        half = len(mm) // 2
+        out_at, in_at = (0, half) if side == 0 else (half, 0)
+        self._out = np.frombuffer(mm, np.uint64, 3, out_at)  # frames published, frame length, reader sleeps
+        self._in = np.frombuffer(mm, np.uint64, 3, in_at)
+        view = memoryview(mm)
+        self._out_data = view[out_at + _BOX_HEAD:out_at + half]
+        self._in_data = view[in_at + _BOX_HEAD:in_at + half]
+        self._sent = 0
+        self._seen = 0
+        self._bell = bytearray(64)
+        self.spin = spin if hasattr(os, "sched_yield") else 0.0
+        self.set_timeout(timeout)
+
+    def set_timeout(self, timeout):
+        """Bound every receive by `timeout` seconds (None: wait forever)."""
+        self.timeout = timeout
+        _set_receive_timeout(self.sock, self.RECHECK_S)
+
+    def send(self, op, value=None):
+        """Send one message: into the mailbox, then the doorbell if the reader sleeps."""
+        parts = encode_frame(op, value)
+        data = self._out_data
+        pos = 0
+        for part in parts:
+            end = pos + len(part)
+            if end > len(data):
+                raise ProtocolError("a frame of more than %d bytes does not fit the shared mailbox (%d bytes); "
+                                    "set LDM_ENV_TRANSPORT=socket" % (end, len(data)))
+            data[pos:end] = part
+            pos = end
+        box = self._out
+        box[1] = pos
+        self._sent += 1
+        box[0] = self._sent
+        _fence()
+        if box[2]:
+            self.sock.sendall(b"\x01")
+
+    def recv(self):
+        """Receive one message as ``(op, value)``; its arrays are fresh, writable copies."""
+        want = self._seen + 1
+        if self._in[0] != want:
+            self._wait(want)
+        self._seen = want
+        length = int(self._in[1])
+        data = self._in_data
+        head_len, payload_len = PREFIX.unpack_from(data, 0)
+        end = PREFIX.size + head_len + payload_len
+        if end != length or end > len(data):
+            raise ProtocolError("mailbox frame of %d bytes announces %d" % (length, end))
+        head = str(data[PREFIX.size:PREFIX.size + head_len], "utf-8")
+        payload = bytearray(data[PREFIX.size + head_len:end]) if payload_len else b""
+        return decode_frame(head, payload)
+
+    def _wait(self, want):
+        box = self._in
+        if self.spin and poll_until(lambda: box[0] == want, self.spin):
+            return
+        deadline = None if self.timeout is None else time.perf_counter() + self.timeout
+        while not self._sleep(want):
+            if deadline is not None and time.perf_counter() > deadline:
+                raise ConnectionLost("no answer within %ss" % self.timeout)
+
+    def _sleep(self, want):
+        """Block until frame `want` is published (→ True), at most RECHECK_S (→ False)."""
+        box = self._in
+        box[2] = 1
+        _fence()
+        if box[0] == want:
+            box[2] = 0
+            return True
+        try:
+            rang = self.sock.recv_into(self._bell)
+        except (socket.timeout, BlockingIOError, InterruptedError):
+            rang = None
+        except OSError as exc:
+            box[2] = 0
+            raise ConnectionLost("connection error: %s" % exc)
+        box[2] = 0
+        if box[0] == want:
+            return True
+        if rang == 0:
+            raise ConnectionLost("connection closed by peer")
+        return False
+
+    def close(self):
+        """Close the socket and unmap the mailboxes (idempotent)."""
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+        self._out = self._in = self._out_data = self._in_data = None
+        try:
+            self.mm.close()
+        except (BufferError, ValueError):  # a view of it is still referenced: the mapping goes with that
+            pass
+
+
+def _set_receive_timeout(sock, timeout):
+    """A kernel-level SO_RCVTIMEO of `timeout` seconds (None: none) on a blocking socket, so that a receive stays
+    one system call (no poll on the hot path)."""
+    sock.setblocking(True)
+    sec = 0 if timeout is None else int(timeout)
+    usec = 0 if timeout is None else max(int((timeout - sec) * 1e6), 0 if sec else 1)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", sec, usec))
+    except (OSError, AttributeError, struct.error):  # platform without SO_RCVTIMEO: fall back to a timeout
+        sock.settimeout(timeout)
+
+
+def _fence():
+    """A full memory barrier: an uncontended lock's acquire is an atomic read-modify-write (on x86-64: lock cmpxchg)."""
+    _FENCE.acquire()
+    _FENCE.release()
 
 
 # ---------------------------------------------------------------------------------------------- spaces as JSON

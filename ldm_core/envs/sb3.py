@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any, Sequence
 
 import numpy as np
@@ -15,13 +16,24 @@ class RemoteSB3VecEnv(VecEnv):
 
     As in SB3's DummyVecEnv, every info carries ``TimeLimit.truncated`` (truncated and not terminated), an ended
     sub-env's info carries ``terminal_observation``, and the returned observation is the reset one.
+
+    With `monitor`, an ended sub-env's info also carries ``episode`` = {r, l, t} exactly as SB3's `VecMonitor`
+    writes it, and `env_is_wrapped(Monitor)` says so (SB3's evaluate_policy then reads it). It is done here, not
+    by wrapping a VecMonitor, because a wrapper's per-step Python costs as much as the rest of the adapter.
     """
 
-    def __init__(self, venv: RemoteVectorEnv) -> None:
+    def __init__(self, venv: RemoteVectorEnv, monitor: bool = False) -> None:
         self.venv = venv
         self.render_mode = venv.render_mode
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
         self._actions: Any = None
+        self.monitor = monitor
+        self.t_start = time.time()
+        self._reset_episodes()
+
+    def _reset_episodes(self) -> None:
+        self.episode_returns = np.zeros(self.num_envs, dtype=np.float32)
+        self.episode_lengths = np.zeros(self.num_envs, dtype=np.int32)
 
     def reset(self) -> VecEnvObs:
         """Reset every sub-env with the seeds/options set by `seed()` / `set_options()` (then cleared)."""
@@ -33,6 +45,7 @@ class RemoteSB3VecEnv(VecEnv):
             self.reset_infos[i] = info
         self._reset_seeds()
         self._reset_options()
+        self._reset_episodes()
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -42,6 +55,12 @@ class RemoteSB3VecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         """One batched step through the env server."""
         obs, rewards, terminated, truncated, sparse = self.venv.step_raw(self._actions)
+        rewards = rewards.astype(np.float32)
+        if self.monitor:
+            self.episode_returns += rewards
+            self.episode_lengths += 1
+        if not sparse:  # the common step: an ended sub-env always has an info (its final_obs), so none ended
+            return obs, rewards, terminated, [{"TimeLimit.truncated": False} for _ in range(self.num_envs)]
         dones = terminated | truncated
         time_limited = (truncated & ~terminated).tolist()
         infos: list[dict[str, Any]] = [{"TimeLimit.truncated": t} for t in time_limited]
@@ -49,10 +68,19 @@ class RemoteSB3VecEnv(VecEnv):
             if dones[i]:
                 self.reset_infos[i] = {k: v for k, v in info.items() if k not in ("final_obs", "final_info")}
                 infos[i] = dict(info.get("final_info") or {}, terminal_observation=info["final_obs"])
+                if self.monitor:
+                    infos[i]["episode"] = self._end_episode(i)
             else:
                 infos[i] = dict(info)
             infos[i]["TimeLimit.truncated"] = time_limited[i]
-        return obs, rewards.astype(np.float32), dones, infos
+        return obs, rewards, dones, infos
+
+    def _end_episode(self, i: int) -> dict[str, Any]:
+        episode = {"r": self.episode_returns[i], "l": self.episode_lengths[i],
+                   "t": round(time.time() - self.t_start, 6)}
+        self.episode_returns[i] = 0
+        self.episode_lengths[i] = 0
+        return episode
 
     def close(self) -> None:
         """Close the sub-envs and their server."""
@@ -79,5 +107,7 @@ class RemoteSB3VecEnv(VecEnv):
         raise AttributeError(f"cannot call {method_name!r} on remote sub-envs")
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
-        """Remote sub-envs are never wrapped by client-side wrappers."""
-        return [False] * len(self._get_indices(indices))
+        """Remote sub-envs have no client-side wrappers; with `monitor`, they count as wrapped by SB3's Monitor."""
+        from stable_baselines3.common.monitor import Monitor
+
+        return [self.monitor and wrapper_class is Monitor] * len(self._get_indices(indices))

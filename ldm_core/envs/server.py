@@ -7,11 +7,14 @@ path, so it never imports ``ldm_core``. Legacy gym APIs (0.21: ``done`` + ``seed
 client only ever sees Gymnasium 1.x semantics.
 
 Usage: ``server.py --fd N`` (serve one connection on an inherited socket) or ``server.py --listen tcp://HOST:PORT``
-(serve any number of connections, one thread each: the Kubernetes sidecar).
+(serve any number of connections, one thread each: the Kubernetes sidecar). ``--shm-fd M`` (with ``--fd``): the
+frames go through shared memory, the socket only rings (protocol.SharedChannel). ``--spin-us N``: after each reply,
+poll for the next request for up to N µs before blocking (docs/env-protocol.md, "Waiting for a reply").
 """
 
 import argparse
 import importlib
+import mmap
 import os
 import re
 import socket
@@ -369,7 +372,7 @@ def serve_connection(framed, defaults=None):
         framed.close()
 
 
-def _tcp_server(address, defaults):
+def _tcp_server(address, defaults, spin):
     host, _, port = address[len("tcp://"):].rpartition(":")
     listener = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -380,9 +383,16 @@ def _tcp_server(address, defaults):
     while True:
         conn, _ = listener.accept()
         conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        worker = threading.Thread(target=serve_connection, args=(protocol.FramedSocket(conn), defaults))
+        worker = threading.Thread(target=serve_connection, args=(protocol.FramedSocket(conn, None, spin), defaults))
         worker.daemon = True
         worker.start()
+
+
+def _spin_from_env():
+    try:
+        return float(os.environ.get("LDM_ENV_SPIN_US") or 0)
+    except ValueError:  # "auto" is the client launcher's choice; a standalone server does not poll
+        return 0.0
 
 
 def main(argv=None):
@@ -394,13 +404,24 @@ def main(argv=None):
                         choices=["gymnasium", "gym26", "gym21"], help="the hosted library's API")
     parser.add_argument("--imports", default=os.environ.get("LDM_ENV_IMPORTS", ""),
                         help="comma-separated modules to import (they register the envs)")
+    parser.add_argument("--shm-fd", type=int, help="with --fd: frames go through this shared-memory file's two "
+                                                   "mailboxes, the socket is the doorbell (protocol.SharedChannel)")
+    parser.add_argument("--spin-us", type=float, default=_spin_from_env(),
+                        help="µs to poll for the next request before blocking (default: $LDM_ENV_SPIN_US if a "
+                             "number, else 0)")
     args = parser.parse_args(argv)
     defaults = {"api": args.api, "imports": [m for m in args.imports.split(",") if m]}
+    spin = max(args.spin_us, 0.0) * 1e-6
     if args.fd is not None:
         sock = socket.socket(fileno=args.fd)
-        serve_connection(protocol.FramedSocket(sock), defaults)
+        if args.shm_fd is not None:
+            mailboxes = mmap.mmap(args.shm_fd, 0)
+            os.close(args.shm_fd)
+            serve_connection(protocol.SharedChannel(sock, mailboxes, 1, None, spin), defaults)
+        else:
+            serve_connection(protocol.FramedSocket(sock, None, spin), defaults)
     elif args.listen:
-        _tcp_server(args.listen, defaults)
+        _tcp_server(args.listen, defaults, spin)
     else:
         parser.error("one of --fd or --listen is required")
 

@@ -3,6 +3,10 @@
 Each work unit runs in its own (spawned) process, at most `parallelism` at once (default: one per core),
 so a unit that crashes — even hard, e.g. a segfaulting env — fails alone: its reason is recorded and shown,
 and the rest goes on. Every unit writes its result to storage itself; re-running skips what is there.
+
+When several units run at once, each gets its own share of the CPUs (Linux affinity), which its env server
+inherits: a trainer and its server then take turns on their own CPUs instead of waking each other across the
+machine, and no unit's server polls on a CPU another unit needs (see ldm_core.envs.launch).
 """
 
 from __future__ import annotations
@@ -111,7 +115,10 @@ def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> Non
     store_of(StorageRef.model_validate(storage)).put_json(key, record)
 
 
-def _child(target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None) -> None:
+def _child(target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None,
+           cpus: set[int] | None) -> None:
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
     try:
         target(*args)
     except BaseException as exc:
@@ -130,10 +137,25 @@ class Job:
     failure: tuple[dict[str, Any], str] | None = None
 
 
+def cpu_shares(width: int) -> list[set[int]] | None:
+    """`width` CPU sets that split this process's CPUs evenly (several per set when there are more CPUs than
+    slots, one CPU shared by several slots when there are fewer); None where affinity is unavailable or there is
+    only one slot."""
+    if width < 2 or not hasattr(os, "sched_setaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < width:
+        return [{cpus[k % len(cpus)]} for k in range(width)]
+    size = len(cpus) // width
+    return [set(cpus[k * size:(k + 1) * size]) for k in range(width)]
+
+
 def run_jobs(jobs: Sequence[Job], parallelism: int | None, title: str) -> dict[str, str]:
-    """Run `jobs`, at most `parallelism` processes at once, with a progress bar → {label: error} of failures."""
+    """Run `jobs`, at most `parallelism` processes at once (each on its CPU share), with a progress bar →
+    {label: error} of failures."""
     ctx = mp.get_context("spawn")
-    width = parallelism or os.cpu_count() or 1
+    width = min(parallelism or os.cpu_count() or 1, max(len(jobs), 1))
+    shares = cpu_shares(width)
     queue, running, failed = list(jobs), {}, {}
     with Progress(TextColumn(f"[bold]{title}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.description}"), console=console, transient=False) as progress:
@@ -141,12 +163,14 @@ def run_jobs(jobs: Sequence[Job], parallelism: int | None, title: str) -> dict[s
         while queue or running:
             while queue and len(running) < width:
                 job = queue.pop(0)
-                proc = ctx.Process(target=_child, args=(job.target, job.args, job.failure), daemon=False)
+                slot = min(set(range(width)) - {slot for _, slot in running.values()})
+                proc = ctx.Process(target=_child, args=(job.target, job.args, job.failure,
+                                                        shares[slot] if shares else None), daemon=False)
                 proc.start()
-                running[proc] = job
+                running[proc] = job, slot
             for proc in [p for p in running if not p.is_alive()]:
                 proc.join()
-                job = running.pop(proc)
+                job, _ = running.pop(proc)
                 if proc.exitcode != 0:
                     failed[job.label] = _failure_reason(job, proc.exitcode)
                     console.print(f"[red]failed[/] {job.label}: {failed[job.label]}", highlight=False)

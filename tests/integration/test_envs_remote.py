@@ -170,6 +170,33 @@ def test_sb3_adapter_matches_dummy_vec_env():
         remote.close()
 
 
+@pytest.mark.parametrize("monitor", [True, False])
+def test_sb3_adapter_monitors_episodes_like_vec_monitor(monitor):
+    """Built-in monitoring: SB3's evaluate_policy takes the adapter as Monitor-wrapped and reads its episodes;
+    without it, SB3 sees an unmonitored env."""
+    import warnings
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    venv = make_sb3_vec_env("classic-control", "CartPole-v1", 2, seed=3, monitor=monitor)
+    try:
+        assert venv.env_is_wrapped(Monitor) == [monitor, monitor]
+        model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0, device="cpu")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            returns, lengths = evaluate_policy(model, venv, n_eval_episodes=4, return_episode_rewards=True)
+        assert len(returns) == 4 and returns == [float(x) for x in lengths]  # CartPole: +1 per step
+        assert any("not wrapped with a ``Monitor``" in str(w.message) for w in caught) is not monitor
+        if monitor:
+            with pytest.warns(UserWarning, match="already wrapped with a `Monitor`"):
+                VecMonitor(venv)
+    finally:
+        venv.close()
+
+
 def test_sb3_terminal_observation_and_truncation_flags():
     venv = make_sb3_vec_env("classic-control", "MountainCar-v0", 2, seed=1, monitor=False)
     try:
@@ -213,4 +240,94 @@ def test_pin_off_by_default_and_bad_pin_named(monkeypatch):
         env.close()
     monkeypatch.setenv("LDM_ENV_PIN", "core7")
     with pytest.raises(ValueError, match="LDM_ENV_PIN"):
+        make_env("classic-control", "CartPole-v1", isolation="subprocess")
+
+
+def _server_spin_us(env) -> float:
+    """The --spin-us the child server was started with (from its command line)."""
+    with open(f"/proc/{env.connection.server_info['pid']}/cmdline", "rb") as f:
+        args = f.read().decode().split("\0")
+    return float(args[args.index("--spin-us") + 1])
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/cmdline") or not hasattr(os, "sched_setaffinity"),
+                    reason="reads a child's command line from /proc and sets CPU affinity (Linux)")
+def test_auto_polling_is_one_connection_per_process_with_a_spare_cpu(monkeypatch):
+    from ldm_core.envs.launch import AUTO_SPIN_US
+
+    monkeypatch.delenv("LDM_ENV_SPIN_US", raising=False)
+    monkeypatch.delenv("LDM_ENV_PIN", raising=False)
+    saved = os.sched_getaffinity(0)
+    if len(saved) < 2:
+        pytest.skip("needs two CPUs")
+    first = make_vec_env("classic-control", "CartPole-v1", 2, isolation="subprocess")
+    second = make_env("classic-control", "CartPole-v1", isolation="subprocess")
+    try:
+        assert first.connection.framed.spin == pytest.approx(AUTO_SPIN_US * 1e-6)
+        assert _server_spin_us(first) == AUTO_SPIN_US
+        assert second.connection.framed.spin == 0.0 and _server_spin_us(second) == 0.0  # the slot is taken
+        first.close()
+        third = make_env("classic-control", "CartPole-v1", isolation="subprocess")  # the slot is free again
+        assert _server_spin_us(third) == AUTO_SPIN_US
+        third.close()
+        os.sched_setaffinity(0, {min(saved)})
+        one_cpu = make_env("classic-control", "CartPole-v1", isolation="subprocess")  # no spare CPU: no polling
+        assert one_cpu.connection.framed.spin == 0.0 and _server_spin_us(one_cpu) == 0.0
+        one_cpu.reset(seed=0)
+        assert one_cpu.step(1)[0].shape == (4,)
+        one_cpu.close()
+    finally:
+        os.sched_setaffinity(0, saved)
+        first.close()
+        second.close()
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/cmdline"), reason="reads a child's command line from /proc")
+def test_ldm_env_spin_us_sets_both_ends_and_rejects_garbage(monkeypatch):
+    monkeypatch.setenv("LDM_ENV_SPIN_US", "0")
+    env = make_env("classic-control", "CartPole-v1", isolation="subprocess")
+    try:
+        assert env.connection.framed.spin == 0.0 and _server_spin_us(env) == 0.0
+    finally:
+        env.close()
+    monkeypatch.setenv("LDM_ENV_SPIN_US", "150")
+    saved = os.sched_getaffinity(0)
+    env = make_env("classic-control", "CartPole-v1", isolation="subprocess", pin="same")  # explicit wins
+    try:
+        assert env.connection.framed.spin == pytest.approx(150e-6) and _server_spin_us(env) == 150.0
+        env.reset(seed=0)
+        assert env.step(0)[0].shape == (4,)
+    finally:
+        env.close()
+        os.sched_setaffinity(0, saved)
+    monkeypatch.setenv("LDM_ENV_SPIN_US", "fast")
+    with pytest.raises(ValueError, match="LDM_ENV_SPIN_US must be a number of µs or 'auto'"):
+        make_env("classic-control", "CartPole-v1", isolation="subprocess")
+
+
+@pytest.mark.parametrize("transport", ["auto", "socket"])
+def test_child_servers_talk_through_shared_memory_unless_told_otherwise(monkeypatch, transport):
+    from ldm_core.envs import protocol
+
+    monkeypatch.setenv("LDM_ENV_TRANSPORT", transport)
+    shared = transport == "auto" and protocol.SHARED_MEMORY and hasattr(os, "memfd_create")
+    local = gym.make("CartPole-v1")
+    remote = make_env("classic-control", "CartPole-v1", isolation="subprocess")
+    try:
+        assert isinstance(remote.connection.framed, protocol.SharedChannel if shared else protocol.FramedSocket)
+        np.testing.assert_array_equal(local.reset(seed=3)[0], remote.reset(seed=3)[0])
+        for t in range(60):
+            a, b = local.step(t % 2), remote.step(t % 2)
+            np.testing.assert_array_equal(a[0], b[0])
+            assert a[1:4] == b[1:4]
+            if a[2] or a[3]:
+                break
+    finally:
+        local.close()
+        remote.close()
+
+
+def test_an_unknown_transport_is_named(monkeypatch):
+    monkeypatch.setenv("LDM_ENV_TRANSPORT", "pipe")
+    with pytest.raises(ValueError, match="LDM_ENV_TRANSPORT must be one of auto, socket"):
         make_env("classic-control", "CartPole-v1", isolation="subprocess")

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -158,13 +161,56 @@ def test_spinning_receive_still_reports_a_closed_peer():
     client.close()
 
 
-def test_client_polling_is_off_unless_ldm_env_spin_us_is_set(monkeypatch):
+@pytest.mark.parametrize("value,spin", [(None, 0.0), ("auto", 0.0), ("250", 250e-6)])
+def test_a_plain_connection_polls_only_when_ldm_env_spin_us_is_a_number(monkeypatch, value, spin):
+    """A connection of its own (the TCP sidecar's) never polls on auto: only child servers do (launch)."""
     from ldm_core.envs.client import SocketConnection
 
-    monkeypatch.delenv("LDM_ENV_SPIN_US", raising=False)
+    if value is None:
+        monkeypatch.delenv("LDM_ENV_SPIN_US", raising=False)
+    else:
+        monkeypatch.setenv("LDM_ENV_SPIN_US", value)
     a, b = socket.socketpair()
-    assert SocketConnection(a, "t").framed.spin == 0.0
-    monkeypatch.setenv("LDM_ENV_SPIN_US", "250")
-    assert SocketConnection(b, "t").framed.spin == pytest.approx(250e-6)
+    assert SocketConnection(a, "t").framed.spin == pytest.approx(spin)
     a.close()
     b.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or protocol._RUSAGE_THREAD is None,
+                    reason="pins a competitor to this CPU and reads thread context switches (Linux)")
+def test_a_poller_blocks_once_another_task_wants_its_cpu():
+    """With a busy process on the same CPU, a receive with a long polling budget soon blocks instead of taking
+    turns with it (a poller that kept yielding would be switched out once per time slice of the competitor)."""
+    import resource
+
+    saved = os.sched_getaffinity(0)
+    cpu = {min(saved)}
+    os.sched_setaffinity(0, cpu)
+    busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    a, b = socket.socketpair()
+    try:
+        os.sched_setaffinity(busy.pid, cpu)
+        time.sleep(0.2)  # the competitor is running
+        client = protocol.FramedSocket(a, timeout=5, spin=10.0)
+        timer = threading.Timer(0.5, lambda: protocol.FramedSocket(b).send("ok", 1))
+        timer.start()
+        before = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw
+        assert client.recv() == ("ok", 1)
+        switched_out = resource.getrusage(resource.RUSAGE_THREAD).ru_nivcsw - before
+        assert switched_out <= 5
+        timer.join()
+    finally:
+        busy.kill()
+        busy.wait()
+        os.sched_setaffinity(0, saved)
+        a.close()
+        b.close()
+
+
+def test_no_polling_while_the_machine_has_more_runnable_tasks_than_cpus(monkeypatch):
+    calls = []
+    monkeypatch.setattr(protocol, "_cpus_to_spare", lambda: False)
+    assert protocol.poll_until(lambda: calls.append(1) or False, 1.0) is False
+    assert calls == []  # gave up before the first poll: blocking is the answer under load
+    monkeypatch.setattr(protocol, "_cpus_to_spare", lambda: True)
+    assert protocol.poll_until(lambda: calls.append(1) or len(calls) == 3, 1.0) is True
