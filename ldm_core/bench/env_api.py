@@ -8,7 +8,7 @@
   of the per-round ratios is given beside it (``ppo_overhead_paired_median``) as a reading of the noise.
 
 The headline fields use the defaults (no pinning, ``$LDM_ENV_SPIN_US`` unset: both ends poll before they block,
-see ldm_core.envs.launch and protocol.FramedSocket). ``no_polling`` repeats all three with
+see ldm_core.envs.launch and protocol.poll_until). ``no_polling`` repeats all three with
 ``LDM_ENV_SPIN_US=0`` and ``pin_same`` with ``pin="same"`` (this thread and the server pinned to one CPU,
 polling then off). Context fields, so a
 reader sees the machine's own floor: ``socketpair_rtt_us`` — a bare 32-byte round trip between this process and
@@ -29,7 +29,7 @@ from typing import Any, Callable
 import gymnasium as gym
 import numpy as np
 
-from ldm_core.envs.client import SPIN_ENV
+from ldm_core.envs.protocol import SPIN_ENV
 from ldm_core.envs.launch import current_cpu, make_env, make_sb3_vec_env, make_vec_env
 
 ENV_ID = "CartPole-v1"

@@ -21,18 +21,6 @@ from ldm_core.envs import protocol
 
 DEFAULT_TIMEOUT_S = float(os.environ.get("LDM_ENV_TIMEOUT", "60"))
 STARTUP_TIMEOUT_S = float(os.environ.get("LDM_ENV_STARTUP_TIMEOUT", "300"))
-SPIN_ENV = "LDM_ENV_SPIN_US"  # µs to poll before blocking, both ends (protocol.FramedSocket); "auto" or unset: auto
-
-
-def spin_from_env() -> float | None:
-    """$LDM_ENV_SPIN_US as µs, or None for ``auto`` / unset (see ldm_core.envs.launch for what auto picks)."""
-    value = os.environ.get(SPIN_ENV, "").strip().lower()
-    if value in ("", "auto"):
-        return None
-    try:
-        return max(float(value), 0.0)
-    except ValueError:
-        raise ValueError(f"{SPIN_ENV} must be a number of µs or 'auto', got {value!r}") from None
 
 
 class EnvServerError(RuntimeError):
@@ -120,7 +108,7 @@ class SocketConnection(Connection):
                  on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None,
                  spin_us: float | None = None, mailboxes: Any = None) -> None:
         super().__init__(name, timeout)
-        spin = (spin_from_env() or 0.0) if spin_us is None else spin_us
+        spin = (protocol.spin_from_env() or 0.0) if spin_us is None else spin_us
         if mailboxes is not None:
             self.framed: Any = protocol.SharedChannel(sock, mailboxes, 0, self.timeout, spin * 1e-6)
         else:

@@ -158,7 +158,7 @@ _auto_spinners = 0  # live child-server connections of this process that poll un
 def _spin_for_child(pinned: bool) -> tuple[float, bool]:
     """(µs both ends of a new child server's socket poll, whether it took this process's one "auto" slot)."""
     global _auto_spinners
-    explicit = client.spin_from_env()
+    explicit = protocol.spin_from_env()
     if explicit is not None:
         return explicit, False
     if pinned or len(os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else ()) < 2:

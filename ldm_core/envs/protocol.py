@@ -58,6 +58,7 @@ _PARSED = {}  # header bytes → (op, tree, array layout) (decode_frame)
 _CACHE_SIZE = 256
 _CACHEABLE_HEADER = 1024
 _CAN_SPIN = hasattr(socket, "MSG_DONTWAIT") and hasattr(os, "sched_yield")
+SPIN_ENV = "LDM_ENV_SPIN_US"  # µs to poll before blocking, both ends; "auto" or unset: the launcher decides
 # SharedChannel relies on x86-64's store and load order (see there); elsewhere child servers use the socket
 SHARED_MEMORY = sys.platform.startswith("linux") and platform.machine().lower() in ("x86_64", "amd64")
 _BOX_HEAD = 64
@@ -196,6 +197,17 @@ def _encode_frame(op, value):
         return parts
     head = _dumps({"op": op, "a": tree}).encode("utf-8")
     return [PREFIX.pack(len(head), 0) + head]
+
+
+def spin_from_env():
+    """$LDM_ENV_SPIN_US as µs, or None for ``auto`` / unset; ValueError for anything else."""
+    value = os.environ.get(SPIN_ENV, "").strip().lower()
+    if value in ("", "auto"):
+        return None
+    try:
+        return max(float(value), 0.0)
+    except ValueError:
+        raise ValueError("%s must be a number of µs or 'auto', got %r" % (SPIN_ENV, value))
 
 
 def poll_until(ready, budget):
@@ -450,13 +462,13 @@ class SharedChannel:
         self._sent = 0
         self._seen = 0
         self._bell = bytearray(64)
-        self.spin = spin if hasattr(os, "sched_yield") else 0.0
-        self.set_timeout(timeout)
+        self.spin = spin
+        self.timeout = timeout
+        _set_receive_timeout(sock, self.RECHECK_S)  # a sleeping reader re-checks this often, whatever `timeout`
 
     def set_timeout(self, timeout):
         """Bound every receive by `timeout` seconds (None: wait forever)."""
         self.timeout = timeout
-        _set_receive_timeout(self.sock, self.RECHECK_S)
 
     def send(self, op, value=None):
         """Send one message: into the mailbox, then the doorbell if the reader sleeps."""

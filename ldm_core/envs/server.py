@@ -390,8 +390,8 @@ def _tcp_server(address, defaults, spin):
 
 def _spin_from_env():
     try:
-        return float(os.environ.get("LDM_ENV_SPIN_US") or 0)
-    except ValueError:  # "auto" is the client launcher's choice; a standalone server does not poll
+        return protocol.spin_from_env() or 0.0  # "auto" is the client launcher's choice: a lone server does not poll
+    except ValueError:
         return 0.0
 
 
