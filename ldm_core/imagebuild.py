@@ -21,7 +21,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ldm_core.images import ENV_SERVER_DIR, ENV_SERVER_FILES, envlib_containerfile, envlib_image_ref
+from ldm_core.images import (
+    ENV_SERVER_DIR,
+    ENV_SERVER_FILES,
+    PIP_SOURCE_KEYS,
+    envlib_containerfile,
+    envlib_image_ref,
+    pip_variable,
+)
 from ldm_core.specs import EnvLibrary
 
 ENGINES = ("podman", "docker", "buildah")
@@ -41,8 +48,6 @@ CPU_TORCH_INDEX = "https://download.pytorch.org/whl/cpu"
 LOCAL_BASE = "localhost/ldm-base:bookworm"
 LOCAL_ROOTFS = "localhost/ldm-rootfs:bookworm"
 DEBIAN_SUITE = "bookworm"
-# pip options that say where packages come from; each becomes a PIP_* build argument of the same meaning.
-PIP_SOURCE_KEYS = ("index-url", "extra-index-url", "find-links", "cert", "default-timeout")
 
 
 class BuildError(RuntimeError):
@@ -103,7 +108,7 @@ def host_pip_settings(engine: str) -> BuildSettings:
                                                               values):
             values[match.group(2)] = match.group(3)
     for key in PIP_SOURCE_KEYS:
-        env_value = os.environ.get("PIP_" + key.upper().replace("-", "_"))
+        env_value = os.environ.get(pip_variable(key))
         if env_value:
             values[key] = env_value
     settings = BuildSettings()
@@ -119,7 +124,7 @@ def host_pip_settings(engine: str) -> BuildSettings:
                 settings.mount(os.path.dirname(local.rstrip("/")) if key.endswith("index-url") else local)
                 kept.append(item)
         if kept:
-            settings.args["PIP_" + key.upper().replace("-", "_")] = " ".join(kept)
+            settings.args[pip_variable(key)] = " ".join(kept)
     return settings
 
 

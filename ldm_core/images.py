@@ -38,6 +38,27 @@ ENVLIB_UID = 10001
 # Compilers for libraries that ship sdists only (box2d-py needs swig and a C++ compiler): installed in the build
 # stage when pip finds no wheel, never in the runtime image.
 BUILD_STAGE_APT = ("build-essential", "swig")
+# pip options that say where packages come from: the builder (ldm_core.imagebuild) passes the host's as PIP_*
+# build arguments, and every build stage that runs pip declares them (PIP_BUILD_STAGE), never baking one into a
+# layer. default-timeout gets a default there: a slow mirror must not fail a long build.
+PIP_SOURCE_KEYS = ("index-url", "extra-index-url", "find-links", "cert", "default-timeout")
+PIP_SOURCE_DEFAULTS = {"default-timeout": "120"}
+
+
+def pip_variable(key: str) -> str:
+    """The PIP_* variable (and build argument) of a pip option: "index-url" → "PIP_INDEX_URL"."""
+    return "PIP_" + key.upper().replace("-", "_")
+
+
+# The pip settings of a build stage, the same lines in every Containerfile that installs packages: the generated
+# env-library one below and images/{operator,trainer}/Containerfile, which are built as they are and so cannot
+# include it; tests/unit/test_envlib_containerfile.py checks that they hold it verbatim.
+PIP_BUILD_STAGE = "\n".join([
+    "# Build-time only (never in the runtime stage): where pip finds packages and which CA bundle it trusts.",
+    *(f"ARG {pip_variable(key)}" + (f"={PIP_SOURCE_DEFAULTS[key]}" if key in PIP_SOURCE_DEFAULTS else "")
+      for key in PIP_SOURCE_KEYS),
+    "ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive",
+])
 
 _CONTAINERFILE = """\
 # syntax=docker/dockerfile:1
@@ -46,13 +67,7 @@ _CONTAINERFILE = """\
 ARG BASE=python:{python}-slim
 
 FROM ${{BASE}} AS build
-# Build-time only (never in the runtime stage): where pip finds packages and which CA bundle it trusts.
-ARG PIP_INDEX_URL
-ARG PIP_EXTRA_INDEX_URL
-ARG PIP_FIND_LINKS
-ARG PIP_CERT
-ARG PIP_DEFAULT_TIMEOUT=120
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive
+{pip_build_stage}
 RUN python3 -c "import sys; assert sys.version_info[:2] == {python_tuple}, \\
 'base image has Python %d.%d, the EnvLibrary needs {python} (spec.python)' % sys.version_info[:2]" \\
     && python3 -m venv /opt/venv && /opt/venv/bin/pip install -q --upgrade pip
@@ -97,6 +112,7 @@ def _render(library: EnvLibrary, tag: str) -> str:
     requirements = ["numpy", *spec.packages] if not any(_is_numpy(p) for p in spec.packages) else list(spec.packages)
     return _CONTAINERFILE.format(
         name=library.metadata.name, name_json=json.dumps(library.metadata.name), python=spec.python,
+        pip_build_stage=PIP_BUILD_STAGE,
         python_tuple=f"({major}, {minor})", build_apt=" ".join(BUILD_STAGE_APT),
         requirements=" ".join(_quote_requirement(r) for r in requirements), uid=ENVLIB_UID,
         server_copies=_server_copies(), install_dir=SERVER_INSTALL_DIR,

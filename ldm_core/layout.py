@@ -30,7 +30,7 @@ evaluations live in its output store (`spec.output`, by default `<store>/models/
     eval/<name>/failed.json                         why the last evaluation attempt failed
     compare/<name>.{png,csv,md}                     overlays of several evaluations
     progress/step-<step>/model/, …/eval/<name>/…     snapshot of an intermediate checkpoint and its evaluation
-    progress/report/progress.{png,csv,json}         envs ≥ 80% / ≥ 100% of reference against transitions
+    progress/report/progress.{png,csv,json}         envs ≥ 80% / ≥ 100% of reference against transitions (json last)
     failed/<unit>.json                              why the last attempt of a pretraining unit failed
   in either store:
     leases/<done key>.lease.json                    lease of a unit being run (owner, expiry; see ldm_core.leases)
@@ -217,6 +217,26 @@ def progress_step(key: str) -> int | None:
     if len(parts) > 2 and parts[0] + "/" == PROGRESS and parts[1].startswith("step-") and parts[1][5:].isdigit():
         return int(parts[1][5:])
     return None
+
+
+def progress_evaluation_name(step: int) -> str:
+    """Name of the evaluation of the snapshot of `step` (inside its `progress/step-…/` prefix)."""
+    return f"step-{step:08d}"
+
+
+def progress_model_config_key(step: int) -> str:
+    """The config of the snapshot of `step` (written last of the snapshot: it exists once the weights do)."""
+    return progress_prefix(step) + MODEL_CONFIG
+
+
+def progress_evaluation_key(step: int) -> str:
+    """The evaluation record of the snapshot of `step` (written last: the snapshot is evaluated iff it exists)."""
+    return progress_prefix(step) + evaluation_key(progress_evaluation_name(step))
+
+
+def progress_evaluation_failure_key(step: int) -> str:
+    """Record of the last failed attempt of the evaluation of the snapshot of `step`."""
+    return progress_prefix(step) + evaluation_failure_key(progress_evaluation_name(step))
 
 
 def progress_report_key(ext: str) -> str:

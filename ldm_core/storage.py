@@ -156,10 +156,11 @@ class LocalStore(Store):
         return self._file(key).is_file()
 
     def list(self, prefix: str = "") -> list[str]:
-        if not self.root.exists():
+        folder = self._file(prefix.rpartition("/")[0])  # walk only the prefix's folder, not the whole store
+        if not folder.is_dir():
             return []
         keys = []
-        for p in self.root.rglob("*"):
+        for p in folder.rglob("*"):
             if p.is_file() and not p.name.endswith(".tmp"):
                 k = p.relative_to(self.root).as_posix()
                 if k.startswith(prefix):

@@ -15,6 +15,7 @@ images:
     digest: ""
   # An EnvLibrary without spec.image runs in <envlibRegistry>/ldm-envlib-<library>:<tag>, the image
   # `ldmctl library build --registry <envlibRegistry> --push` makes for it (the tag is a digest of the spec).
+  # "": no registry prefix, ldm-envlib-<library>:<tag> (local images already on the nodes, e.g. `kind load`).
   envlibRegistry: ghcr.io/ldm-project
   pullPolicy: IfNotPresent
 # Pull secrets of the operator pod and of every work-unit pod (each must exist in that pod's namespace).
@@ -65,6 +66,8 @@ kueue:
   queueName: ""
 
 operator:
+  # The operator is event-driven; this is how often it re-reads a Running PretrainJob's progress from storage
+  # (a write to storage sends no event), and the timer of the LDM_OPERATOR_MODE=poll baseline.
   reconcileIntervalSeconds: 10
   maxRetries: 2
   retryBackoffSeconds: 30

@@ -55,6 +55,7 @@ def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int |
     from ldm_core.autorl.relabel import reference_of  # SB3 / torch: only where a run really trains
     from ldm_core.autorl.teacher import evaluate_final_policy, save_policy
     from ldm_core.autorl.trial import train
+    from ldm_core.envs.libraries import get_library
     from ldm_core.envs.wire import space_to_json
 
     run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget, spec.numEnvs)
@@ -89,6 +90,7 @@ def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int |
         transitions=sum(s.transitions for s in streams), streams=streams, stats=stats,
         episode_returns_key=returns_key, created=datetime.now(UTC).isoformat(),
         final_policy=final, policy_key=policy_key, versions=run_versions(library or spec.library),
+        learner_wrappers=[w.model_dump() for w in get_library(library or spec.library).spec.learnerWrappers],
     )
     # python-mode dump: layouts may hold infinite Box bounds, which JSON mode would turn into null
     store.put_json(manifest_key(run_id), manifest.model_dump())

@@ -3,8 +3,10 @@
 * `save_policy` / `load_policy`: the final model is stored as SB3's own zip (`layout.run_policy_key`). SB3
   cloudpickles a few entries of that zip (spaces, schedules, policy class, buffers); `load_policy` never
   unpickles them: it reads only the weights (SB3 uses ``torch.load(weights_only=True)``) and rebuilds the policy
-  from what the run manifest and the candidate table already say (spaces, the candidate's policy class alias and
-  policy kwargs). The policy only predicts, so optimiser state and schedules are not needed.
+  from what the run manifest and the candidate table already say (spaces, learner wrappers, the candidate's policy
+  class alias and policy kwargs). The space it is rebuilt on is the one SB3 built it on (`policy_observation_space`:
+  the learner view, images channel-first), checked against the shape SB3 writes in clear beside the pickled space.
+  The policy only predicts, so optimiser state and schedules are not needed.
 * `TeacherPolicy`: the `ldm_core.model.policy.Policy` interface (`reset` / `act`) over SB3 models, one per env,
   acting with ``predict(obs, deterministic=True)`` on the raw observation — exactly the call that relabels
   (`ldm_core.autorl.relabel`); for a library with learner wrappers, on the learner's view of it
@@ -20,7 +22,7 @@ import io
 import json
 import zipfile
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium import spaces
@@ -56,36 +58,84 @@ def _constant(value: float = 0.0) -> Any:
     return lambda _progress: value
 
 
+def policy_observation_space(observation_space: spaces.Space, learner_wrappers: Sequence[Any] = ()) -> spaces.Space:
+    """The observation space an SB3 policy trained on an env of `observation_space` was built on: the learner
+    view's (`ldm_core.autorl.learner`: e.g. ALE's 84x84 grey frames, 4 stacked) when the library declares learner
+    wrappers, with channel-last images made channel-first as SB3 does before the policy (`VecTransposeImage`,
+    which the algorithm wraps around such an env; `predict` transposes channel-last input itself)."""
+    from stable_baselines3.common.preprocessing import is_image_space, is_image_space_channels_first
+    from stable_baselines3.common.vec_env import VecTransposeImage
+
+    from ldm_core.autorl.learner import LearnerView
+
+    def channel_last(s: spaces.Space) -> bool:
+        return is_image_space(s) and not is_image_space_channels_first(s)  # type: ignore[arg-type]
+
+    space = LearnerView(learner_wrappers, observation_space, 1).space if learner_wrappers else observation_space
+    if isinstance(space, spaces.Dict):
+        if not any(channel_last(s) for s in space.spaces.values()):
+            return space
+        return spaces.Dict({k: VecTransposeImage.transpose_space(cast(spaces.Box, s), k) if is_image_space(s) else s
+                            for k, s in space.spaces.items()})
+    return VecTransposeImage.transpose_space(cast(spaces.Box, space)) if channel_last(space) else space
+
+
+def _saved_shape(blob: bytes) -> list[int] | None:
+    """The observation shape SB3 wrote beside its pickled space in the zip's `data` JSON (None if absent)."""
+    with zipfile.ZipFile(io.BytesIO(blob)) as z:
+        shape = json.loads(z.read("data").decode()).get("observation_space", {}).get("_shape")
+    return list(shape) if isinstance(shape, list) else None
+
+
 def load_policy(store: Store, run_id: str, candidate: str, observation_space: spaces.Space,
-                action_space: spaces.Space) -> Any:
+                action_space: spaces.Space, learner_wrappers: Sequence[Any] = ()) -> Any:
     """The run's final SB3 policy (an SB3 `BasePolicy`: `predict(obs, deterministic=True)` as the algorithm's),
-    loaded without unpickling anything (see the module docstring)."""
+    loaded without unpickling anything (see the module docstring).
+
+    `observation_space`: the env's own (as the run manifest records it); `learner_wrappers`: its library's, which
+    the policy trained behind (`policy_observation_space`)."""
     from stable_baselines3.common.save_util import load_from_zip_file
 
     from ldm_core.autorl.candidates import get_candidate, policy_class
 
     blob = store.get_bytes(run_policy_key(run_id))
     cand = get_candidate(candidate)
+    trained_space = policy_observation_space(observation_space, learner_wrappers)
+    saved = _saved_shape(blob)
+    if saved is not None and trained_space.shape is not None and saved != list(trained_space.shape):
+        raise ValueError(f"policy of run {run_id}: trained on observations of shape {tuple(saved)}, but the env's "
+                         f"space {observation_space} with learner wrappers {list(learner_wrappers)} gives "
+                         f"{trained_space.shape}")
     # every pickled entry of `data` is replaced (by None: the policy is rebuilt from the candidate table below)
     _, params, _ = load_from_zip_file(io.BytesIO(blob), device="cpu",
                                       custom_objects={k: None for k in _serialized_keys(blob)})
-    cls = cand.algorithm_class().policy_aliases[policy_class(observation_space)]
+    cls = cand.algorithm_class().policy_aliases[policy_class(trained_space)]
     kwargs = dict(cand.kwargs.get("policy_kwargs") or {})
     if "lr_schedule" in inspect.signature(cls).parameters:  # ARS's policy has no optimiser
         kwargs["lr_schedule"] = _constant()
-    policy = cls(observation_space, action_space, **kwargs)
+    policy = cls(trained_space, action_space, **kwargs)
     # SB3 annotates `params` as name -> Tensor; each entry is in fact a module's state dict
     policy.load_state_dict(params["policy"])  # type: ignore[arg-type]
     policy.set_training_mode(False)
     return policy
 
 
+def run_learner_wrappers(manifest: Any) -> list[Any]:
+    """The learner wrappers a run's policy trained behind: as its manifest records them, or (a manifest from
+    before they were recorded) the built-in catalog's for its library."""
+    from ldm_core.autorl.learner import library_wrappers
+
+    if manifest.learner_wrappers is not None:
+        return list(manifest.learner_wrappers)
+    return library_wrappers(f"{manifest.library}/{manifest.env_id}")
+
+
 def load_run_policy(store: Store, manifest: Any) -> Any:
-    """`load_policy` for a `RunManifest` (spaces and candidate from the manifest)."""
+    """`load_policy` for a `RunManifest` (spaces, candidate and learner wrappers from the manifest)."""
     from ldm_core.envs.wire import space_from_json
 
     return load_policy(store, manifest.run_id, manifest.candidate, space_from_json(manifest.observation_space),
-                       space_from_json(manifest.action_space))
+                       space_from_json(manifest.action_space), run_learner_wrappers(manifest))
 
 
 def _stack(obs: Sequence[Any]) -> Any:
@@ -103,14 +153,18 @@ class TeacherPolicy:
     one env are predicted in one batch.
     """
 
-    def __init__(self, models: Mapping[str, Any]) -> None:
+    def __init__(self, models: Mapping[str, Any], wrappers: Mapping[str, Sequence[Any]] | None = None) -> None:
+        """`models`: env key → SB3 model; `wrappers`: env key → the learner wrappers its model trained behind
+        (default, and for keys not in it: the built-in catalog's for the key's library)."""
         from ldm_core.autorl.learner import SlotViews, library_wrappers
 
         self.models = dict(models)
         self.keys: list[str] = []
         self.specs: list[tuple[spaces.Space, spaces.Space]] = []
+        wrappers = wrappers or {}
         # envs whose library trains on a learner view (e.g. ALE's stacked grey frames): the teacher sees that view
-        self.views = {key: SlotViews(w) for key in self.models if (w := library_wrappers(key))}
+        self.views = {key: SlotViews(w) for key in self.models
+                      if (w := list(wrappers[key]) if key in wrappers else library_wrappers(key))}
 
     def bind(self, keys: Sequence[str]) -> None:
         """Slot i belongs to env `keys[i]` ('library/env_id')."""
@@ -150,11 +204,12 @@ def evaluate_final_policy(model: Any, library: Any, env_id: str, rollouts: int =
 
     `library`: a built-in library's name or the resolved `EnvLibrary` (a user library travels resolved)."""
     from ldm_core.envs.launch import make_env
+    from ldm_core.envs.libraries import get_library
     from ldm_core.evaluate.rollout import run_rollouts
 
     name = library if isinstance(library, str) else library.metadata.name
     key = f"{name}/{env_id}"
-    teacher = TeacherPolicy({key: model})
+    teacher = TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers})
     (res,) = run_rollouts(teacher, [(name, env_id)], rollouts, episodes, seed, max_steps, on_slots=teacher.bind,
                           make_env=lambda _name, env, env_seed: make_env(library, env, seed=env_seed))
     if res.error is not None:

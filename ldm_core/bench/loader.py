@@ -19,7 +19,9 @@ Each figure is measured in a fresh child process so that its peak RSS (`VmHWM`) 
 * streaming, images: the same on the image dataset (context 512, batch 8), image columns decoded lazily;
 * baseline: `WindowDataset` + `WindowSampler` (load whole, then slice) on a subset that fits in memory.
 
-The temporary data is removed at the end (also on failure). `rss_growth` compares two streaming runs whose
+Each figure also gives its process CPU seconds (all threads: reads, decoding, assembly) per million transitions,
+which a shared machine's load distorts far less than transitions/s; the load average before and after is in the
+JSON. The temporary data is removed at the end (also on failure). `rss_growth` compares two streaming runs whose
 buffers are both full: memory is set by `loaderBufferMB`, not by the dataset.
 """
 
@@ -167,14 +169,16 @@ def _measure_streaming(uri: str, endpoint: str | None, context: int, batch: int,
     while len(w.units_read) < 2 * first_fill and time.perf_counter() - t0 < 20 * seconds:
         next(feed)
     stats0 = (w.source.stats.hits, w.source.stats.misses, w.source.stats.read_bytes)
-    n, t1 = 0, time.perf_counter()
+    n, t1, cpu1 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - t1 < seconds:
         _, _, b, state = next(feed)
         n += int(b.valid.sum())
     rate = n / (time.perf_counter() - t1)
+    cpu = time.process_time() - cpu1  # every thread of the process: reads, decoding, assembly, this loop
     feed.close()
     hits, misses = w.source.stats.hits - stats0[0], w.source.stats.misses - stats0[1]
-    out = {"transitions_per_s": rate, "startup_s": startup, "warmup_s": t1 - t0, "peak_rss_mb": _peak_rss_mb(),
+    out = {"transitions_per_s": rate, "cpu_s_per_million": cpu / max(n, 1) * 1e6, "startup_s": startup,
+           "warmup_s": t1 - t0, "peak_rss_mb": _peak_rss_mb(),
            "cache_hit_rate": hits / (hits + misses) if (hits + misses) and cache_dir else None,
            "bytes_per_transition": (w.source.stats.read_bytes - stats0[2]) / max(n, 1),
            "epochs": w.epoch, "units_read": len(w.units_read)}
@@ -194,11 +198,12 @@ def _measure_in_memory(uri: str, context: int, batch: int, seconds: float) -> di
     ds = WindowDataset.load(uri, context)
     sampler = WindowSampler(ds, batch_size=batch, micro_batch=batch, seed=0)
     sampler.batch(0, 0)
-    n, step, t0 = 0, 1, time.perf_counter()
+    n, step, t0, cpu0 = 0, 1, time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds:
         n += int(sampler.batch(step, 0).valid.sum())
         step += 1
-    return {"transitions_per_s": n / (time.perf_counter() - t0), "peak_rss_mb": _peak_rss_mb()}
+    return {"transitions_per_s": n / (time.perf_counter() - t0),
+            "cpu_s_per_million": (time.process_time() - cpu0) / max(n, 1) * 1e6, "peak_rss_mb": _peak_rss_mb()}
 
 
 def _child(fn: Any, args: tuple) -> dict[str, Any]:
@@ -255,6 +260,7 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
             cache_dir = str(tmp / "cache") if s3 else None
             cache_gb = dataset_gb / 2  # S3: the cache holds half the dataset, so it evicts and refetches
             common = (seconds, cache_dir, cache_gb, buffer_mb)
+            load_before = os.getloadavg()[0]
             big = _child(_measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common,
                                               True))
             ref = _child(_measure_streaming, (ref_uri, endpoint, context, batch, *common, False))
@@ -270,6 +276,7 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
                         base_store.put_bytes(key, store.get_bytes(key))
             base_uri = write_dataset_manifest(base_store, "bench-base", manifests[:base_runs])
             base = _child(_measure_in_memory, (base_uri, context, batch, seconds))
+            load_after = os.getloadavg()[0]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {
@@ -283,6 +290,12 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
         "resume_exact": big["resume_exact"],
         "baseline_in_memory_transitions_per_s": round(base["transitions_per_s"]),
         "loader_goal_ratio": round(big["transitions_per_s"] / LOADER_GOAL, 3),
+        # process CPU seconds (all threads) per million transitions: what a figure costs, less load-sensitive
+        # than transitions/s on a shared machine (1 / this = transitions/s per fully available core)
+        "cpu_s_per_million_transitions": round(big["cpu_s_per_million"], 3),
+        "baseline_cpu_s_per_million_transitions": round(base["cpu_s_per_million"], 3),
+        "cpu_s_per_million_transitions_reuse4": round(reused["cpu_s_per_million"], 3),
+        "load_average": [round(load_before, 2), round(load_after, 2)], "cpus": os.cpu_count(),
         "loader_transitions_per_s_reuse4": round(reused["transitions_per_s"]),
         "bytes_per_transition_reuse4": round(reused["bytes_per_transition"], 1),
         "ratio_vs_in_memory": round(big["transitions_per_s"] / base["transitions_per_s"], 3),

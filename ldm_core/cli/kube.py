@@ -108,6 +108,10 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def crds(out_dir: Path = typer.Option(None, "--out", help="write one file per CRD here (charts/ldm/crds)")) -> None:
         """Print the CRDs generated from the specs (or write them into --out)."""
-        from ldm_core.kube.crds import main
+        from ldm_core.kube.crds import render_all, write_crds
 
-        main(["--out", str(out_dir)] if out_dir else [])
+        if out_dir is None:
+            print(render_all(), end="")
+            return
+        for path in write_crds(out_dir):
+            print(path)

@@ -18,6 +18,7 @@ checks each shard's sha256 once per process.
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import os
 import tempfile
 import threading
@@ -169,25 +170,28 @@ class InPlaceShards:
     def __init__(self, store: LocalStore) -> None:
         self.store = store
         self.stats = CacheStats()
-        self._checked: set[str] = set()
+        self._checked: dict[str, Path] = {}  # key → its file, once checked (resolving a key costs a realpath)
         self._lock = threading.Lock()
 
     def path(self, shard: ShardInfo) -> Path:
         """The store's own file of `shard` (checked on first use)."""
-        path = self.store.local_path(shard.key)
         with self._lock:
-            checked = shard.key in self._checked
-        if not checked:
-            try:
-                data = path.read_bytes()
-            except FileNotFoundError:
-                raise ShardError(f"shard {self.store.url(shard.key)} is missing") from None
-            check_digest(self.store, shard, data)
-            with self._lock:
-                self._checked.add(shard.key)
-                self.stats.read_bytes += len(data)
-        with self._lock:
+            path = self._checked.get(shard.key)
             self.stats.hits += 1
+        if path is not None:
+            return path
+        path = self.store.local_path(shard.key)
+        try:
+            with path.open("rb") as fh:  # hashed in chunks: a 65,536-row image shard is ~800 MB
+                digest = hashlib.file_digest(fh, "sha256").hexdigest()
+                size = fh.tell()
+        except FileNotFoundError:
+            raise ShardError(f"shard {self.store.url(shard.key)} is missing") from None
+        if digest != shard.sha256:
+            check_digest(self.store, shard, path.read_bytes())  # raises ShardError naming the object
+        with self._lock:
+            self._checked[shard.key] = path
+            self.stats.read_bytes += size
         return path
 
 

@@ -82,6 +82,9 @@ class RunManifest(_Model):
     final_policy: FinalPolicyEval | None = Field(default=None, description="the teacher's own evaluation")
     policy_key: str | None = Field(default=None, description="key of the final SB3 policy (SB3 zip)")
     versions: dict[str, str] = Field(default_factory=dict, description="versions of the packages that trained it")
+    learner_wrappers: list[dict[str, Any]] | None = Field(
+        default=None, description="the library's learner wrappers its policy trained behind (ldm_core.autorl.learner); "
+        "None: written before they were recorded (the built-in catalog's apply)")
 
 
 class DatasetRun(_Model):

@@ -127,7 +127,10 @@ def _encode(table: pa.Table) -> bytes:
     # Image shards get row groups of IMAGE_ROW_GROUP rows: the streaming loader decodes only the row groups a
     # window covers (~9 ms for 1,024 images vs ~53 ms for 4,096 in one group; a 65,536-row group is 800 MiB).
     rows = IMAGE_ROW_GROUP if "image" in table.column_names else None
-    pq.write_table(table, sink, compression=COMPRESSION, row_group_size=rows)
+    # No dictionary pages: the float and binary columns are high-cardinality, so Parquet tries a dictionary,
+    # gives up and falls back to plain, and the reader pays for both (a 65,536-row vector shard: 21.5 → 11.6 ms
+    # to read, 7.8 → 7.3 MB with zstd; docs/benchmarks.md, loader).
+    pq.write_table(table, sink, compression=COMPRESSION, row_group_size=rows, use_dictionary=False)
     return sink.getvalue()
 
 

@@ -51,7 +51,15 @@ from ldm_core.data.batch import Batch
 from ldm_core.data.cache import ShardSource
 from ldm_core.data.schema import IMAGE_BYTES, RunManifest, StreamInfo
 from ldm_core.data.shards import StreamArrays, fixed_values, to_arrays, with_empty_obs
-from ldm_core.data.windows import DatasetError, RunLayout, RunTables, Sampling, assemble_windows, stream_weights
+from ldm_core.data.windows import (
+    BatchBuffers,
+    DatasetError,
+    RunLayout,
+    RunTables,
+    Sampling,
+    assemble_windows,
+    stream_weights,
+)
 from ldm_core.envs.spaces import IMAGE_SHAPE
 from ldm_core.storage import StorageError
 
@@ -194,16 +202,17 @@ class RowGroupCache:
 class LazyImages:
     """The image column of a unit, decoded on slicing: `images[a:e]` decodes only the row groups it covers."""
 
-    def __init__(self, pieces: list[tuple[pq.ParquetFile, str, int, int]], cache: RowGroupCache) -> None:
+    def __init__(self, pieces: list[tuple[pq.ParquetFile, str, int, int]], cache: RowGroupCache,
+                 offset: int = 0) -> None:
         # piece: (file, cache name, first row of the piece in the unit, rows used); a piece starts at file row 0
-        self.pieces, self.cache = pieces, cache
+        self.pieces, self.cache, self.offset = pieces, cache, offset  # row i here = row offset + i of the unit
         self.groups = []
         for pf, _, _, _ in pieces:
             sizes = [pf.metadata.row_group(g).num_rows for g in range(pf.metadata.num_row_groups)]
             self.groups.append(np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
 
     def __getitem__(self, sl: slice) -> np.ndarray:
-        a, e = sl.start, sl.stop
+        a, e = sl.start + self.offset, sl.stop + self.offset
         out = np.empty((e - a, *IMAGE_SHAPE), np.uint8)
         for (pf, name, base, used), bounds in zip(self.pieces, self.groups, strict=True):
             lo, hi = max(a, base), min(e, base + used)
@@ -221,10 +230,24 @@ class LazyImages:
 
 @dataclass
 class UnitData:
-    """A loaded unit: its vector columns decoded, its image column (if any) lazy, its open files."""
+    """A loaded unit: its vector columns decoded, its image column (if any) lazy, its open files.
+
+    `arrays` is the unit's own shard, viewing the decoded Arrow buffers (no copy); `tail`, when the unit reads
+    rows of the next shard(s), is rows [tail_start, end) of the unit — the shard's last context − 1 rows and the
+    rows after it — so a window crossing the shard boundary is a slice of `tail`, and the unit's columns are never
+    concatenated whole (a copy of every row for the ~3% of windows that cross).
+    """
 
     arrays: StreamArrays
     files: list[Any]
+    tail: StreamArrays | None = None
+    tail_start: int = 0
+
+    def window(self, start: int, context: int) -> tuple[StreamArrays, int]:
+        """The arrays holding the window of `context` rows at unit row `start`, and its start in them."""
+        if self.tail is None or start + context <= len(self.arrays):
+            return self.arrays, start
+        return self.tail, start - self.tail_start
 
     def close(self) -> None:
         """Close the unit's files (a cache may then evict them)."""
@@ -270,8 +293,9 @@ def load_unit(catalog: Catalog, unit: Unit, source: ShardSource, images: RowGrou
             else:
                 fh.close()
                 files.pop()
-        table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
-        arrays = to_arrays(table)
+        arrays = to_arrays(tables[0])  # the unit's own shard: read whole (see Catalog)
+        tail_start = max(0, tables[0].num_rows - catalog.context + 1)
+        tail = to_arrays(pa.concat_tables([tables[0].slice(tail_start), *tables[1:]])) if len(tables) > 1 else None
     except (StorageError, OSError, pa.ArrowException, ValueError) as exc:
         for fh in files:
             fh.close()
@@ -279,7 +303,9 @@ def load_unit(catalog: Catalog, unit: Unit, source: ShardSource, images: RowGrou
         raise DatasetError(f"{run.name} stream {s.info.index} shard {unit.shard}: {exc}") from exc
     if s.image:
         arrays.image = LazyImages(pieces, images)  # type: ignore[assignment]
-    return UnitData(arrays, files)
+        if tail is not None:
+            tail.image = LazyImages(pieces, images, tail_start)  # type: ignore[assignment]
+    return UnitData(arrays, files, tail, tail_start)
 
 
 class StreamingWindows:
@@ -292,6 +318,7 @@ class StreamingWindows:
         self.micro, self.seed, self.rank, self.world = micro_batch, seed, rank, world
         self.buffer_bytes, self.prefetch = buffer_bytes, prefetch
         self.images = RowGroupCache(image_cache_bytes)
+        self.buffers = BatchBuffers()
         self._draw_key = _key(seed, "draw", rank, world)
         self._plans: OrderedDict[int, list[tuple[int, int]]] = OrderedDict()
         self._pool = ThreadPoolExecutor(max_workers=max(1, prefetch), thread_name_prefix="ldm-unit")
@@ -370,8 +397,9 @@ class StreamingWindows:
         not depend on what was drawn before (a numpy Generator per draw would cost an os.urandom call each)."""
         return _splitmix(self._draw_key, 2 * n), _splitmix(self._draw_key, 2 * n + 1)
 
-    def _draw(self) -> tuple[StreamArrays, int, int]:
-        """One window: (its unit's arrays, unit id, start inside the unit); a spent unit leaves the buffer."""
+    def _draw(self) -> tuple[StreamArrays, int, int, int]:
+        """One window: (arrays holding it, unit id, start inside the unit, start inside the arrays); a spent unit
+        leaves the buffer."""
         self._admit()
         u = self._uniforms(self.draws)
         cdf = np.cumsum([r[2] for r in self.resident], dtype=np.float64)
@@ -380,23 +408,23 @@ class StreamingWindows:
         uid = self.plan(epoch)[pos][0]
         unit = self.catalog.units[uid]
         start = min(int(u[1] * unit.starts), unit.starts - 1)
-        arrays = self._get(epoch, pos).arrays
+        arrays, local = self._get(epoch, pos).window(start, self.catalog.context)
         self.resident[i][2] -= 1
         self.draws += 1
         if self.resident[i][2] <= 0:  # spent: leaves the buffer; its files close once the batch is assembled
             del self.resident[i]
             self._resident_bytes -= unit.nbytes
             self._spent.append(self._data.pop((epoch, pos)))
-        return arrays, uid, start
+        return arrays, uid, start, local
 
     def next_batch(self) -> Batch:
         """This rank's next micro-batch of `micro` windows."""
         picks = [self._draw() for _ in range(self.micro)]
-        units = [self.catalog.units[u] for _, u, _ in picks]
-        self.last_windows = [(u.stream, u.first_row + start) for u, (_, _, start) in zip(units, picks, strict=True)]
+        units = [self.catalog.units[u] for _, u, _, _ in picks]
+        self.last_windows = [(u.stream, u.first_row + start) for u, (_, _, start, _) in zip(units, picks, strict=True)]
         run = np.array([self.catalog.streams[u.stream].run for u in units], np.int64)
-        batch = assemble_windows([a for a, _, _ in picks], run, np.array([s for _, _, s in picks], np.int64),
-                                 self.catalog.context, self.catalog.tables)
+        batch = assemble_windows([a for a, _, _, _ in picks], run, np.array([s for _, _, _, s in picks], np.int64),
+                                 self.catalog.context, self.catalog.tables, self.buffers)
         for data in self._spent:
             data.close()
         self._spent.clear()

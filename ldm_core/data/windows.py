@@ -24,6 +24,8 @@ Inside a run a stream is drawn proportionally to its length, and a window start 
 from __future__ import annotations
 
 import posixpath
+import sys
+import threading
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -145,60 +147,141 @@ class RunTables:
         self.has_image = np.array([r.image for r in runs], dtype=bool)
 
 
+class BatchBuffers:
+    """Batch arrays that `assemble_windows` refills instead of allocating (for one assembling thread).
+
+    A fresh zeroed batch costs a page fault and a zeroed page for every 4 KiB of it (24 MiB at context 2048 ×
+    batch 16, mostly the padding of `MAX_OBS_DIMS` / `MAX_ACT_DIMS`). A set of arrays here is refilled once nothing
+    else references it — the tensors of a `Batch`, and every view of them, hold their array (`torch.from_numpy`),
+    so a batch the trainer still holds keeps its set busy and another set is used — and refilling writes the
+    windows' rows and zeroes only the cells the set's previous batch wrote that this one does not. Consumers must
+    not write into batch tensors (nothing does: the model reads them). At most `keep` sets are kept; beyond that a
+    batch gets arrays of its own. A set taken stays reserved until its batch's tensors hold it (`release`), so two
+    threads assembling at once never share one.
+    """
+
+    def __init__(self, keep: int = 6) -> None:
+        self.keep = keep
+        self._sets: list[_BatchArrays] = []
+        self._lock = threading.Lock()
+
+    def take(self, b: int, t: int) -> _BatchArrays:
+        """A free set of arrays for `b` windows of `t` steps, reserved until `release`."""
+        with self._lock:
+            for s in self._sets:
+                if not s.reserved and s.shape == (b, t) and s.free():
+                    s.reserved = True
+                    return s
+            s = _BatchArrays(b, t)
+            s.reserved = True
+            if len(self._sets) < self.keep:
+                self._sets.append(s)
+            return s
+
+    def release(self, arrays: _BatchArrays) -> None:
+        """The batch built from `arrays` exists (its tensors now keep the set busy while anyone holds them)."""
+        with self._lock:
+            arrays.reserved = False
+
+
+_BATCH_ARRAYS = ("obs", "prev_action", "target", "prev_reward", "prev_term", "prev_trunc", "valid", "first", "image")
+
+
+class _BatchArrays:
+    """The arrays of one batch, and per window what its last fill wrote (valid rows, obs dims, action dims)."""
+
+    def __init__(self, b: int, t: int) -> None:
+        self.shape = (b, t)
+        self.obs = np.zeros((b, t, MAX_OBS_DIMS), np.float32)
+        self.prev_action = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
+        self.target = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
+        self.prev_reward = np.zeros((b, t), np.float32)
+        self.prev_term = np.zeros((b, t), bool)
+        self.prev_trunc = np.zeros((b, t), bool)
+        self.valid = np.zeros((b, t), bool)
+        self.first = np.zeros((b, t), bool)
+        self.first[:, 0] = True
+        self.image: np.ndarray | None = None  # allocated on the first batch with images; every fill writes it all
+        self.reserved = False
+        self.rows, self.obs_w, self.act_w = [0] * b, [0] * b, [0] * b
+
+    def free(self) -> bool:
+        """Nothing outside this set references its arrays (2 = the attribute + getrefcount's argument)."""
+        return all(sys.getrefcount(getattr(self, name)) <= 2 for name in _BATCH_ARRAYS
+                   if getattr(self, name) is not None)
+
+    def clear_stale(self, i: int, n: int, d: int, na: int) -> None:
+        """Zero the cells of window i that the last fill wrote (rows < rows[i], dims < obs_w/act_w[i]) and the
+        next one (rows < n, dims < d / na) will not."""
+        pn, pd, pa = self.rows[i], self.obs_w[i], self.act_w[i]
+        both = min(n, pn)
+        if pd > d:
+            self.obs[i, :both, d:pd] = 0
+        if pa > na:
+            self.target[i, :both, na:pa] = 0
+            self.prev_action[i, :both, na:pa] = 0
+        if pn > n:
+            self.obs[i, n:pn, :pd] = 0
+            self.target[i, n:pn, :pa] = 0
+            self.prev_action[i, n:pn, :pa] = 0
+            for flags in (self.prev_reward, self.prev_term, self.prev_trunc, self.valid):
+                flags[i, n:pn] = 0
+        self.rows[i], self.obs_w[i], self.act_w[i] = n, d, na
+
+
 def assemble_windows(streams: Sequence[StreamArrays], run: np.ndarray, starts: np.ndarray, context: int,
-                     tables: RunTables) -> Batch:
+                     tables: RunTables, buffers: BatchBuffers | None = None) -> Batch:
     """Window i = rows [starts[i], starts[i] + context) of `streams[i]` (a stream of run `run[i]`), as a `Batch`.
 
     `streams[i].image` only needs `[a:e]` slicing, so a lazily decoded image column works as well as an array.
+    With `buffers`, the batch's arrays are refilled ones (`BatchBuffers`); the values are the same.
     """
     b, t = len(streams), context
+    out = buffers.take(b, t) if buffers is not None else _BatchArrays(b, t)
     any_image = bool(tables.has_image[run].any())
-    obs = np.zeros((b, t, MAX_OBS_DIMS), np.float32)
-    # uninitialised: every image row is either copied or zeroed below (saves a pass over the largest array)
-    image = np.empty((b, t, *IMAGE_SHAPE), np.uint8) if any_image else None
-    prev_action = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
-    target = np.zeros((b, t, MAX_ACT_DIMS), np.float32)
-    prev_reward = np.zeros((b, t), np.float32)
-    prev_term = np.zeros((b, t), bool)
-    prev_trunc = np.zeros((b, t), bool)
-    valid = np.zeros((b, t), bool)
+    if any_image and out.image is None:
+        # uninitialised: every image row is either copied or zeroed below (saves a pass over the largest array)
+        out.image = np.empty((b, t, *IMAGE_SHAPE), np.uint8)
+    image = out.image if any_image else None
     for i, (s, a) in enumerate(zip(streams, starts.tolist(), strict=True)):
         e = min(a + t, len(s))
         n = e - a
         d = s.obs.shape[1]
         na = s.action.shape[1]
-        obs[i, :n, :d] = s.obs[a:e]
+        out.clear_stale(i, n, d, na)
+        out.obs[i, :n, :d] = s.obs[a:e]
         if image is not None:
             if s.image is not None:
                 image[i, :n] = s.image[a:e]
                 image[i, n:] = 0
             else:
                 image[i] = 0
-        target[i, :n, :na] = s.ref_action[a:e]
-        prev_action[i, 1:n, :na] = s.action[a : e - 1]
-        prev_reward[i, 1:n] = s.reward[a : e - 1]
-        prev_term[i, 1:n] = s.terminated[a : e - 1]
-        prev_trunc[i, 1:n] = s.truncated[a : e - 1]
-        valid[i, :n] = True
-    first = np.zeros((b, t), bool)
-    first[:, 0] = True
-    return Batch(
-        obs=torch.from_numpy(obs),
+        out.target[i, :n, :na] = s.ref_action[a:e]
+        out.prev_action[i, 1:n, :na] = s.action[a : e - 1]
+        out.prev_reward[i, 1:n] = s.reward[a : e - 1]
+        out.prev_term[i, 1:n] = s.terminated[a : e - 1]
+        out.prev_trunc[i, 1:n] = s.truncated[a : e - 1]
+        out.valid[i, :n] = True
+    batch = Batch(
+        obs=torch.from_numpy(out.obs),
         obs_sizes=torch.from_numpy(tables.obs_sizes[run]),
         image=torch.from_numpy(image) if image is not None else None,
         has_image=torch.from_numpy(tables.has_image[run]),
-        prev_action=torch.from_numpy(prev_action),
-        prev_reward=torch.from_numpy(prev_reward),
-        prev_terminated=torch.from_numpy(prev_term),
-        prev_truncated=torch.from_numpy(prev_trunc),
-        first=torch.from_numpy(first),
+        prev_action=torch.from_numpy(out.prev_action),
+        prev_reward=torch.from_numpy(out.prev_reward),
+        prev_terminated=torch.from_numpy(out.prev_term),
+        prev_truncated=torch.from_numpy(out.prev_trunc),
+        first=torch.from_numpy(out.first),
         act_sizes=torch.from_numpy(tables.act_sizes[run]),
         act_low=torch.from_numpy(tables.act_low[run]),
         act_high=torch.from_numpy(tables.act_high[run]),
-        target=torch.from_numpy(target),
-        valid=torch.from_numpy(valid),
+        target=torch.from_numpy(out.target),
+        valid=torch.from_numpy(out.valid),
         env_index=torch.from_numpy(tables.env_index[run]),
     )
+    if buffers is not None:
+        buffers.release(out)
+    return batch
 
 
 class WindowDataset:
@@ -214,6 +297,7 @@ class WindowDataset:
         self.tables = RunTables(runs)
         self.stream_run = np.array(stream_run, dtype=np.int64)
         self.stream_len = np.array([len(s) for s in streams], dtype=np.int64)
+        self.buffers = BatchBuffers()
 
     @classmethod
     def load(
@@ -259,7 +343,7 @@ class WindowDataset:
     def assemble(self, stream_idx: np.ndarray, starts: np.ndarray) -> Batch:
         """The windows [start, start + context) of the given streams, as one `Batch`."""
         return assemble_windows([self.streams[k] for k in stream_idx.tolist()], self.stream_run[stream_idx],
-                                starts, self.context, self.tables)
+                                starts, self.context, self.tables, self.buffers)
 
 
 class WindowSampler:

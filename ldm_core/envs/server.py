@@ -13,7 +13,12 @@ each reply, poll for the next request for up to N µs before blocking (docs/env-
 reply"). Limits against a hostile or broken peer (docs/env-protocol.md, "Limits"): ``--max-frame-mb``, and for TCP
 ``--frame-timeout-s``, ``--idle-timeout-s``, ``--max-connections``. No request, however malformed, ends the
 server: it gets an error reply, and only a frame that loses the stream (over the limit, incomplete) closes its
-connection.
+connection. Its options are parsed with the standard library's argparse, not the Typer app of ``ldmctl``
+(``ldm_core.cli``): neither Typer nor any other dependency of ldm_core is installed where the server runs.
+
+Stopping: SIGTERM or SIGINT closes every hosted env and exits with status 0 within a few seconds, also where the
+server is PID 1 of its container (the env-library image's ENTRYPOINT), which Linux sends no signal it has no
+handler for (docs/env-protocol.md, "Stopping").
 """
 
 import argparse
@@ -21,6 +26,7 @@ import importlib
 import mmap
 import os
 import re
+import signal
 import socket
 import sys
 import threading
@@ -50,6 +56,9 @@ MAX_CONNECTIONS_ENV = "LDM_ENV_MAX_CONNECTIONS"  # TCP connections served at onc
 DEFAULT_FRAME_TIMEOUT_S = 30.0
 DEFAULT_IDLE_TIMEOUT_S = 600.0
 DEFAULT_MAX_CONNECTIONS = 16
+STOP_SIGNALS = ("SIGTERM", "SIGINT")
+STOP_EXIT_CODE = 0  # a stop that was asked for and done (envs closed): a success, whichever signal asked
+STOP_GRACE_S = 3.0  # s a stopping TCP server gives its connections to close their envs
 
 
 class EnvCallError(Exception):
@@ -447,6 +456,75 @@ def _send_quietly(framed, op, value):
         return False
 
 
+class StopServer(BaseException):
+    """Raised in the main thread by SIGTERM or SIGINT (install_stop_handlers). A BaseException, like
+    KeyboardInterrupt, so that no `except Exception` on its way (a request's error reply, an env's own code)
+    turns the stop into something else."""
+
+
+def install_stop_handlers():
+    """Make SIGTERM and SIGINT stop the server: the first raises StopServer in the main thread, which closes the
+    envs on its way out, and the process exits with STOP_EXIT_CODE; a second one during that cleanup exits at once.
+
+    Explicit handlers, because in its container the server is PID 1, and Linux delivers to PID 1 no signal whose
+    action is the default one: without a handler SIGTERM is ignored there, and a pod deletion waits out its whole
+    grace period for the SIGKILL.
+    """
+    stopping = []
+
+    def stop(signum, frame):
+        if stopping:
+            os._exit(STOP_EXIT_CODE)
+        stopping.append(signum)
+        raise StopServer(signum)
+
+    for name in STOP_SIGNALS:
+        signal.signal(getattr(signal, name), stop)
+
+
+def _signal_name(signum):
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return "signal %s" % signum
+
+
+class _Connections:
+    """The TCP connections being served (framed socket → its worker thread), so that a stop can end them."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._open = {}
+
+    def add(self, framed, worker):
+        """Track a connection before its worker starts."""
+        with self._lock:
+            self._open[framed] = worker
+
+    def discard(self, framed):
+        """Forget a connection whose worker is done."""
+        with self._lock:
+            self._open.pop(framed, None)
+
+    def stop(self, grace):
+        """End every connection and wait up to `grace` seconds for their workers → how many there were.
+
+        A socket shut down ends its worker's wait for the next request (or its reply to the current one); the
+        worker then closes its envs itself, so no env is closed while another thread steps it."""
+        with self._lock:
+            serving = list(self._open.items())
+        for framed, _ in serving:
+            try:
+                framed.sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+        deadline = time.monotonic() + grace
+        for _, worker in serving:
+            if worker.is_alive():
+                worker.join(max(0.0, deadline - time.monotonic()))
+        return len(serving)
+
+
 class TcpLimits:
     """What a TCP connection may take: its largest frame (bytes), how long a frame may take to arrive once begun
     and how long the connection may wait for its next one (seconds), and how many connections are served at once."""
@@ -468,6 +546,18 @@ def _tcp_server(address, defaults, spin, limits):
                      % (address, limits.max_connections, limits.max_frame))
     sys.stderr.flush()
     slots = threading.BoundedSemaphore(limits.max_connections)
+    connections = _Connections()
+    try:
+        _accept_forever(listener, defaults, spin, limits, slots, connections)
+    except StopServer:
+        listener.close()
+        ended = connections.stop(STOP_GRACE_S)
+        sys.stderr.write("ldm env server: %d connection(s) ended\n" % ended)
+        raise
+
+
+def _accept_forever(listener, defaults, spin, limits, slots, connections):
+    """Accept connections and serve each on a thread of its own, at most `limits.max_connections` at once."""
     while True:
         try:
             conn, _ = listener.accept()
@@ -488,20 +578,23 @@ def _tcp_server(address, defaults, spin, limits):
                                             % limits.max_connections})
             framed.close()
             continue
-        worker = threading.Thread(target=_serve_slot, args=(framed, defaults, slots))
+        worker = threading.Thread(target=_serve_slot, args=(framed, defaults, slots, connections))
         worker.daemon = True
+        connections.add(framed, worker)
         try:
             worker.start()
         except RuntimeError as exc:  # the system refuses another thread
+            connections.discard(framed)
             slots.release()
             _send_quietly(framed, "error", {"type": "ServerBusy", "traceback": "", "message": str(exc)})
             framed.close()
 
 
-def _serve_slot(framed, defaults, slots):
+def _serve_slot(framed, defaults, slots, connections):
     try:
         serve_connection(framed, defaults)
     finally:
+        connections.discard(framed)
         slots.release()
 
 
@@ -560,6 +653,17 @@ def main(argv=None):
                         help="TCP: connections served at once; one more gets a ServerBusy error (default: $%s, "
                              "else %s)" % (MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS))
     args = parser.parse_args(argv)
+    install_stop_handlers()
+    try:
+        _serve(parser, args)
+    except StopServer as stop:  # the envs are closed: the serving code's cleanup ran on the way out
+        sys.stderr.write("ldm env server: stopped by %s\n" % _signal_name(stop.args[0]))
+        sys.stderr.flush()
+        sys.exit(STOP_EXIT_CODE)
+
+
+def _serve(parser, args):
+    """Serve what the command line says: one inherited connection (--fd) or a TCP listener (--listen)."""
     defaults = {"api": args.api, "imports": [m for m in args.imports.split(",") if m]}
     spin = max(args.spin_us, 0.0) * 1e-6
     max_frame = wire.max_frame_bytes(args.max_frame_mb)

@@ -186,16 +186,17 @@ def evaluate_with_teachers(policy: Any, envs: Sequence[tuple[str, str]], teacher
                            **rollout_kw: Any) -> tuple[list[Any], dict[str, Any]]:
     """The evaluation's LDM rollouts (teacher shadowing) and the teacher-driven pass → (the LDM's `EnvReturns`,
     'library/env_id' → `Diagnosis` for the envs with a teacher)."""
-    from ldm_core.autorl.teacher import TeacherPolicy
+    from ldm_core.autorl.teacher import TeacherPolicy, run_learner_wrappers
     from ldm_core.evaluate.result import Diagnosis
     from ldm_core.evaluate.rollout import run_rollouts
 
     models = {k: t.model for k, t in teachers.items()}
-    model_pass = ShadowPolicy(policy, TeacherPolicy(models), model_drives=True)
+    wrappers = {k: run_learner_wrappers(t.manifest) for k, t in teachers.items()}
+    model_pass = ShadowPolicy(policy, TeacherPolicy(models, wrappers), model_drives=True)
     returns = run_rollouts(model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind,
                            **rollout_kw)
     with_teacher = [e for e in envs if f"{e[0]}/{e[1]}" in teachers]
-    teacher_pass = ShadowPolicy(TeacherPolicy(models), policy, model_drives=False)
+    teacher_pass = ShadowPolicy(TeacherPolicy(models, wrappers), policy, model_drives=False)
     teacher_returns = {f"{r.library}/{r.env_id}": r for r in run_rollouts(
         teacher_pass, with_teacher, rollouts, episodes, seed, max_steps, on_slots=teacher_pass.bind, **rollout_kw)
     } if with_teacher else {}

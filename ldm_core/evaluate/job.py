@@ -152,21 +152,3 @@ def report_summary(store: Store, result: EvaluationResult) -> dict[str, Any]:
     return {**store.get_json(prefix + "summary.json"), "report": store.url(prefix + "report.md"),
             "html": store.url(prefix + "report.html"), "png": store.url(prefix + "threshold.png")}
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the evaluation work unit (`python jobs/evaluate.py --resource pretrain.json`)."""
-    import argparse
-    import json
-
-    from ldm_core.train.job import load_resource
-
-    parser = argparse.ArgumentParser(description="Evaluate a trained PretrainJob by its spec.evaluation.")
-    parser.add_argument("--resource", required=True, help="the PretrainJob as a YAML/JSON file or a JSON string")
-    parser.add_argument("--device", default="cpu", help="torch device")
-    parser.add_argument("--force", action="store_true", help="re-run even if the evaluation is stored")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    summary = run_evaluation(load_resource(args.resource), device=args.device, force=args.force,
-                             progress=not args.no_progress)
-    print(json.dumps(summary, default=str), flush=True)
-    return 0

@@ -1,7 +1,7 @@
 """Evaluation during training (`PretrainJob.spec.evaluateEvery`) and the training-progress figure.
 
 Every `evaluateEvery` optimiser steps, at a checkpoint, rank 0 saves a snapshot of the model under
-`progress/step-<step>/model/` of the job's output store and starts `python -m ldm_core.evaluate.progress` in a
+`progress/step-<step>/model/` of the job's output store and starts `ldmctl internal progress-eval` in a
 separate process (training goes on): the paper's protocol (`spec.evaluation`, defaults when absent) on the
 dataset's envs, recorded as `progress/step-<step>/eval/step-<step>/evaluation.json` with its report beside it.
 A finished step is not evaluated twice (its record exists). When training ends the trainer waits for them and
@@ -9,16 +9,18 @@ writes `progress/report/progress.{png,csv,json}`: envs ≥ 80% and ≥ 100% of r
 processed (the valid transitions of `metrics.jsonl` up to the step). `compare_progress` overlays several jobs
 (the paper's model-size figure); `ldmctl report --progress [--compare]` draws both.
 
-On a cluster the same entry point runs as a Job per snapshot (what the operator must create: see
-docs/pretraining.md).
+On a cluster the trainer only saves the snapshots (`SNAPSHOTS_ONLY_ENV`, set in the PyTorchJob's container): the
+planner (`ldm_core.pipeline.machine`) sees each snapshot without its evaluation in storage and plans a `progress`
+unit for it — a Job on the cluster, `evaluate_snapshot` inside — and after training one that writes the report
+(docs/pretraining.md).
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -28,10 +30,11 @@ from pathlib import Path
 from typing import Any, cast
 
 from ldm_core.layout import (
-    EVALUATIONS,
     MODEL,
     PROGRESS,
     compare_key,
+    progress_evaluation_key,
+    progress_evaluation_name,
     progress_prefix,
     progress_report_key,
     progress_step,
@@ -39,11 +42,14 @@ from ldm_core.layout import (
 from ldm_core.storage import ObjectNotFound, Store, open_store
 
 HEADLINES = (80, 100)
+# Set to "1" in the trainer's environment when the executor evaluates the snapshots (a cluster: one Job each,
+# planned by `ldm_core.pipeline.machine`) and writes the report: the trainer then only saves them.
+SNAPSHOTS_ONLY_ENV = "LDM_PROGRESS_SNAPSHOTS_ONLY"
 
 
-def evaluation_name(step: int) -> str:
-    """Name of the evaluation of the snapshot of `step` (inside its `progress/step-…/` prefix)."""
-    return f"step-{step:08d}"
+def snapshots_only() -> bool:
+    """Whether this trainer leaves the evaluation of its snapshots and the report to the executor."""
+    return os.environ.get(SNAPSHOTS_ONLY_ENV, "") == "1"
 
 
 def is_due(every: int | None, step: int) -> bool:
@@ -75,29 +81,46 @@ def resource_json(spec: Any, name: str) -> str:
                        "spec": spec.model_dump(mode="json", exclude_none=True)})
 
 
-def launch(resource_json: str, model: Any, store: Store, step: int) -> RunningEvaluation:
-    """Save the snapshot of `step` and start its evaluation in a separate process."""
+def save_snapshot(model: Any, store: Store, step: int) -> None:
+    """Save the model as the snapshot of `step` (its config last: `layout.progress_model_config_key`)."""
     from ldm_core.model.checkpoint import save_model
 
     save_model(model, store.sub(progress_prefix(step) + MODEL))
+
+
+def launch(resource_json: str, model: Any, store: Store, step: int) -> RunningEvaluation:
+    """Save the snapshot of `step` and start its evaluation in a separate process."""
+    save_snapshot(model, store, step)
     log = Path(tempfile.mkstemp(prefix=f"ldm-progress-{step:08d}-", suffix=".log")[1])
     with log.open("wb") as fh:
-        proc = subprocess.Popen([sys.executable, "-m", "ldm_core.evaluate.progress", "--resource", resource_json,
-                                 "--step", str(step)], stdout=subprocess.DEVNULL, stderr=fh)
+        # `python -m ldm_core.cli` is `ldmctl` in this very interpreter (whose scripts may not be on PATH).
+        proc = subprocess.Popen([sys.executable, "-m", "ldm_core.cli", *eval_command(resource_json, step)],
+                                stdout=subprocess.DEVNULL, stderr=fh)
     return RunningEvaluation(step, proc, log)
 
 
+def eval_command(resource_json: str, step: int) -> list[str]:
+    """The `ldmctl` arguments that evaluate the snapshot of `step` (ldm_core.cli.internal)."""
+    return ["internal", "progress-eval", "--resource", resource_json, "--step", str(step)]
+
+
 def evaluate_step(resource_json: str, step: int, device: str = "cpu") -> dict[str, Any]:
-    """Evaluate the snapshot of `step` of the PretrainJob (JSON); returns its headline counts."""
-    from ldm_core.evaluate.job import evaluate_model
-    from ldm_core.specs.pretrain import EvaluationSpec
+    """Evaluate the snapshot of `step` of the PretrainJob (a YAML/JSON file or JSON string); its headline counts."""
     from ldm_core.train.job import load_resource
 
-    spec = load_resource(resource_json).spec
+    return evaluate_snapshot(load_resource(resource_json).spec, step, device)
+
+
+def evaluate_snapshot(spec: Any, step: int, device: str = "cpu", make_env: Any = None) -> dict[str, Any]:
+    """Evaluate the snapshot of `step` of the job `spec` (a PretrainJobSpec) by its `evaluation` (defaults when
+    absent) → its headline counts. `make_env(library, env_id, seed)` opens an env (default: the library by name)."""
+    from ldm_core.evaluate.job import evaluate_model
+    from ldm_core.specs.pretrain import EvaluationSpec
+
     store = open_store(spec.output, endpoint=spec.storage.endpoint, region=spec.storage.region)
     sub = store.sub(progress_prefix(step))
     result = evaluate_model(sub.url(MODEL), spec.dataset, spec.evaluation or EvaluationSpec(), sub,
-                            evaluation_name(step), device=device, progress=False)
+                            progress_evaluation_name(step), device=device, progress=False, make_env=make_env)
     return {"step": step, **headline_counts(result.scores)}
 
 
@@ -131,7 +154,7 @@ def training_progress(store: Store) -> list[dict[str, Any]]:
     rows = []
     for key in store.list(PROGRESS):
         step = progress_step(key)
-        if step is None or key != f"{progress_prefix(step)}{EVALUATIONS}/{evaluation_name(step)}/evaluation.json":
+        if step is None or key != progress_evaluation_key(step):
             continue
         result = EvaluationResult.model_validate(store.get_json(key))
         rows.append({"step": step, "transitions": transitions.get(step), **headline_counts(result.scores)})
@@ -204,17 +227,3 @@ def compare_progress(out: Store, jobs: Sequence[tuple[str, Store]], name: str = 
         out.put_bytes(compare_key(f"{name}-progress", ext), data)
     return {ext: out.url(compare_key(f"{name}-progress", ext)) for ext in files}
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point: evaluate one snapshot (`python -m ldm_core.evaluate.progress --resource job.json --step N`)."""
-    parser = argparse.ArgumentParser(description="Evaluate the snapshot of one step of a PretrainJob.")
-    parser.add_argument("--resource", required=True, help="the PretrainJob as a YAML/JSON file or a JSON string")
-    parser.add_argument("--step", required=True, type=int, help="the step whose snapshot is evaluated")
-    parser.add_argument("--device", default="cpu", help="torch device")
-    args = parser.parse_args(argv)
-    print(json.dumps(evaluate_step(args.resource, args.step, args.device)), flush=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -178,6 +178,11 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
     if missing:
         notes.append(f"{len(missing)} env(s) without a teacher return (no saved policy, or its rollouts failed): "
                      f"no teacher-normalised score: {', '.join(missing)}.")
+    below = [e.key for e in result.envs if e.key not in missing and e.diagnosis is not None
+             and e.diagnosis.teacher_return is not None and e.diagnosis.teacher_return <= e.poor]
+    if below:
+        notes.append(f"{len(below)} env(s) whose teacher does no better than the poor anchor: no teacher-normalised "
+                     f"score: {', '.join(below)}.")
     degenerate = [e.key for e in result.envs if e.error is None and e.anchors.degenerate]
     if degenerate:
         notes.append(f"{len(degenerate)} env(s) with reference == poor are listed but not scored (the ratio is "

@@ -84,9 +84,10 @@ class EnvResult(_Model):
     def teacher_score(self) -> float | None:
         """Teacher-normalised score (LDM − poor) / (teacher − poor), the teacher being the anchor run's final
         deterministic policy under the same protocol (JAT's "fraction of expert"); None without a teacher return,
-        when the env failed, or when teacher == poor."""
+        when the env failed, or when the teacher does no better than poor (the ratio's sign would flip: a model
+        worse than such a teacher would score above 100%)."""
         m, d = self.mean_return, self.diagnosis
-        if m is None or d is None or d.teacher_return is None:
+        if m is None or d is None or d.teacher_return is None or d.teacher_return <= self.poor:
             return None
         return normalized_score(m, Anchors(self.poor, d.teacher_return))
 

@@ -85,6 +85,20 @@ def decide(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
     return Decision("create", n + 1, reason, state="Running")
 
 
+def retry_due_s(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
+                now: dt.datetime | None = None) -> float | None:
+    """Seconds until `decide` turns a unit's backoff wait into a retry (None when it is not waiting one out)."""
+    if not attempts:
+        return None
+    latest = max(attempts, key=attempt_of)
+    n = attempt_of(latest)
+    failed_at = _time(latest)
+    if child_state(latest) != "Failed" or n >= max_retries or failed_at is None:
+        return None
+    now = now or dt.datetime.now(dt.UTC)
+    return max(0.0, backoff_s * 2 ** n - (now - failed_at).total_seconds())
+
+
 def set_condition(conditions: list[dict[str, Any]], type_: str, status: bool, reason: str = "",
                   message: str = "", now: str | None = None) -> list[dict[str, Any]]:
     """Return `conditions` with `type_` set; lastTransitionTime changes only when the status flips."""

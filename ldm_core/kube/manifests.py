@@ -12,6 +12,7 @@ import json
 import posixpath
 from typing import Any, TypeVar, cast
 
+from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import GROUP_VERSION, EnvLibrary, PretrainJob, Resource, Scheduling, SpecError, StorageRef
 from ldm_core.specs.common import dns_slug, short_digest
@@ -19,12 +20,15 @@ from ldm_core.specs.common import dns_slug, short_digest
 MANAGED_BY = "ldm-operator"
 LABEL_KIND = "ldm.dev/owner-kind"
 LABEL_OWNER = "ldm.dev/owner"
+LABEL_OWNER_UID = "ldm.dev/owner-uid"  # the owner's uid: the operator's watches select children by it
 LABEL_UNIT = "ldm.dev/unit"
 LABEL_ATTEMPT = "ldm.dev/attempt"
 QUEUE_LABEL = "kueue.x-k8s.io/queue-name"
 READ_ONLY_ROOT_ANNOTATION = "ldm.dev/read-only-root-filesystem"
 LABEL_ENV_SERVER = "ldm.dev/env-server"
 APP_DIR = "/app"
+# The command of every LDM container: the hidden `ldmctl internal …` entry points (ldm_core/cli/internal.py).
+LDMCTL = "ldmctl"
 DEFAULT_STORE = StorageRef().uri
 # The prefix of every child's name: the owner's kind, so that an EnvLibrary and a CandidateSweep of the same
 # name never make the same child (and the name starts with a letter, as DNS-1035 requires).
@@ -112,6 +116,7 @@ def child_metadata(owner: dict[str, Any], unit_key: str, attempt: int, schedulin
     if meta.get("namespace"):
         out["namespace"] = meta["namespace"]
     if meta.get("uid"):
+        labels[LABEL_OWNER_UID] = meta["uid"]
         out["ownerReferences"] = [owner_reference(owner)]
     return out
 
@@ -281,9 +286,9 @@ def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict
     }
 
 
-def trainer_container(script: str, resource: Resource, args: list[str], settings: ClusterSettings,
+def trainer_container(command: list[str], resource: Resource, args: list[str], settings: ClusterSettings,
                       image: str | None = None, name: str = "trainer") -> dict[str, Any]:
-    """The LDM container running `python jobs/<script>.py --resource <json> …`."""
+    """The LDM container running `ldmctl <command…> --resource <json> <args…>`."""
     env, env_from = storage_env(resource.spec.storage, settings)
     env += [{"name": "HOME", "value": "/tmp"}, {"name": "MPLCONFIGDIR", "value": "/tmp/matplotlib"},
             {"name": "PYTHONUNBUFFERED", "value": "1"}]
@@ -292,7 +297,7 @@ def trainer_container(script: str, resource: Resource, args: list[str], settings
         "image": image or settings.trainer_image,
         "imagePullPolicy": settings.image_pull_policy,
         "workingDir": APP_DIR,
-        "command": ["python", f"{APP_DIR}/jobs/{script}.py"],
+        "command": [LDMCTL, *command],
         "args": ["--resource", resource_arg(resource), *args],
         "env": env,
         "resources": _resources(resource.spec.scheduling, settings.trainer_resources),
@@ -304,9 +309,10 @@ def trainer_container(script: str, resource: Resource, args: list[str], settings
     return container
 
 
-def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: int, script: str,
+def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: int, kind: str,
              args: list[str], settings: ClusterSettings, library: EnvLibrary | None = None) -> dict[str, Any]:
-    """A batch/v1 Job for one work unit; with `library`, the library's env server rides along as sidecar.
+    """A batch/v1 Job for one work unit of `kind` (`ldmctl internal unit <kind> …`); with `library`, the
+    library's env server rides along as sidecar.
 
     The Job itself never retries a failure of its code (backoffLimit 0): the operator retries with backoff
     as a new attempt, so every attempt and its failure reason stay visible. A pod lost to a disruption
@@ -314,7 +320,7 @@ def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: 
     Job fails as DeadlineExceeded instead of running (or pending) forever.
     """
     resource = for_cluster(resource, settings)
-    trainer = trainer_container(script, resource, args, settings)
+    trainer = trainer_container(["internal", "unit", kind], resource, args, settings)
     sidecars = []
     meta = child_metadata(owner, unit_key, attempt, resource.spec.scheduling, settings)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
@@ -339,26 +345,25 @@ def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: 
     }
 
 
-# Unit kind (ldm_core.pipeline.units) → the script under jobs/ that runs it in a container.
-UNIT_SCRIPTS = {"probe": "probe", "trial": "trial", "rank": "rank", "refrun": "refpolicy", "curate": "curate",
-                "evaluate": "evaluate"}
-
-
 def unit_manifest(owner: dict[str, Any], resource: Resource, unit: Any, attempt: int,
                   settings: ClusterSettings) -> dict[str, Any]:
     """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): a PyTorchJob for pretraining,
-    else a Job running `jobs/<script>.py --unit <json>`, with the unit's library's env server as its sidecar."""
+    else a Job running `ldmctl internal unit <kind> --unit <json>`, with the unit's library's env server as its
+    sidecar."""
     if unit.kind == "pretrain":
         return pytorchjob(owner, resource, attempt, settings)  # type: ignore[arg-type]
     lib_doc = unit.args.get("library")
     library = EnvLibrary.model_validate(lib_doc) if lib_doc else None
-    return unit_job(owner, resource, unit.id, attempt, UNIT_SCRIPTS[unit.kind], ["--unit", unit.arg()], settings,
+    return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings,
                     library=library)
 
 
 def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
-    """The EnvLibrary's probe: `jobs/probe.py` against the library's own env server in its image."""
-    return unit_job(owner, library, "probe", attempt, "probe", [], settings, library=library)
+    """The EnvLibrary's probe Job (the planner's probe unit) against the library's own env server in its image."""
+    from ldm_core.pipeline.units import probe_unit
+
+    library = for_cluster(library, settings)
+    return unit_manifest(owner, library, probe_unit(library, library.spec.storage), attempt, settings)
 
 
 def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
@@ -378,12 +383,16 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     if gpus:
         for part in ("requests", "limits"):
             resources.setdefault(part, {})["nvidia.com/gpu"] = str(gpus)
-    container = trainer_container("pretrain", job, [], settings, image=spec.image or settings.pretrain_image,
+    container = trainer_container(["internal", "pretrain"], job, [], settings,
+                                  image=spec.image or settings.pretrain_image,
                                   name="pytorch")  # the training operator requires this container name
     # torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* set by the training operator.
-    container["command"] = ["torchrun", f"{APP_DIR}/jobs/pretrain.py"]
+    container["command"] = ["torchrun", "--no-python", *container["command"]]  # each worker runs ldmctl itself
     container["resources"] = resources
     container["env"] += [{"name": k, "value": v} for k, v in NCCL_ENV]
+    # Rank 0 only saves the `evaluateEvery` snapshots: each is evaluated by its own Job, which the planner plans
+    # (ldm_core.pipeline.machine), and not inside this GPU pod.
+    container["env"].append({"name": SNAPSHOTS_ONLY_ENV, "value": "1"})
     container["volumeMounts"].append({"name": "dshm", "mountPath": "/dev/shm"})
     container["ports"] = [{"name": "pytorchjob-port", "containerPort": 23456, "protocol": "TCP"}]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, PYTORCHJOB_NAME_LIMIT)
@@ -424,6 +433,7 @@ def owned_resource(owner: dict[str, Any], resource: Resource) -> dict[str, Any]:
     meta.setdefault("labels", {}).update({"app.kubernetes.io/managed-by": MANAGED_BY, LABEL_KIND: owner["kind"],
                                           LABEL_OWNER: dns_slug(owner["metadata"]["name"], 63)})
     if owner["metadata"].get("uid"):
+        meta["labels"][LABEL_OWNER_UID] = owner["metadata"]["uid"]
         meta["ownerReferences"] = [owner_reference(owner)]
     doc["apiVersion"] = GROUP_VERSION
     return doc

@@ -1,29 +1,35 @@
 """Cluster-side settings of the operator and `ldmctl`: images, default storage, resources, retries, timeouts.
 
 The Helm chart sets them as `LDM_*` environment variables of the operator Deployment; pydantic-settings reads
-them (`LDM_<FIELD_IN_UPPER_CASE>`, JSON for the lists and dicts; empty values keep the default).
+them (`LDM_<FIELD_IN_UPPER_CASE>`, JSON for the lists and dicts; empty values keep the default, except for the
+fields of EMPTY_IS_A_VALUE, where "" means something of its own).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
 ENV_PREFIX = "LDM_"
+# Fields whose empty variable is a value, not "unset": envlib_registry "" = local env-library images, named without
+# a registry prefix (`ldm_core.images.envlib_image_ref`). The chart always sets the variable, so without this an
+# empty images.envlibRegistry would silently mean the default registry.
+EMPTY_IS_A_VALUE = frozenset({"envlib_registry"})
 
 
 class ClusterSettings(BaseSettings):
     """Everything the manifest builders need that is a property of the cluster, not of one resource."""
 
-    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, frozen=True, extra="ignore", env_ignore_empty=True)
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, frozen=True, extra="ignore")  # empties: _EnvSource
 
     trainer_image: str = "ghcr.io/ldm-project/ldm-trainer:0.1.0"
     pretrain_image: str = "ghcr.io/ldm-project/ldm-pretrain:0.1.0"
     # Registry of the generated env-library images (`ldm_core.images.envlib_image_ref`), used when an
-    # EnvLibrary names no image of its own.
+    # EnvLibrary names no image of its own; "" = local images, no registry prefix (EMPTY_IS_A_VALUE).
     envlib_registry: str = "ghcr.io/ldm-project"
     image_pull_policy: str = "IfNotPresent"
     image_pull_secrets: list[str] = Field(default_factory=list)  # passed to every work-unit pod
@@ -46,7 +52,12 @@ class ClusterSettings(BaseSettings):
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).
     run_as_user: int | None = None
     unit_deadline_s: int = 0  # activeDeadlineSeconds of every work-unit Job; 0 = none
-    operator_interval: float = 10.0  # seconds between two reconcile passes of one resource
+    # "events": passes triggered by watch events (ldm_operator.watch); "poll": one timer per resource every
+    # operator_interval, LISTing its children each pass (the old design, kept as `ldmctl bench operator`'s baseline)
+    operator_mode: Literal["events", "poll"] = "events"
+    operator_interval: float = 10.0  # poll mode: seconds between two reconcile passes of one resource
+    operator_resync_s: float = 600.0  # events mode: a safety-net pass of every unfinished resource this often
+    operator_workers: int = Field(default=4, ge=1)  # events mode: passes running at once (distinct resources)
     api_timeout_s: float = 30.0  # every Kubernetes API call the operator and ldmctl make
     stuck_after_s: float = 60.0  # a child unready this long has its pods checked for a waiting reason
 
@@ -57,21 +68,24 @@ class ClusterSettings(BaseSettings):
                                    file_secret_settings: PydanticBaseSettingsSource,
                                    ) -> tuple[PydanticBaseSettingsSource, ...]:
         """Keyword arguments, then the process environment (no .env file, no secrets directory)."""
-        return init_settings, env_settings
+        return init_settings, _EnvSource(settings_cls)
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] | None = None) -> ClusterSettings:
         """Settings from `environ` (default: the process environment) with the same parsing as the operator."""
         if environ is None:
             return cls()
-        return cls(**_MappingSource(cls, environ)())
+        return cls(**_EnvSource(cls, environ)())
 
 
-class _MappingSource(EnvSettingsSource):
-    """pydantic-settings' environment source over a given mapping instead of `os.environ`."""
+class _EnvSource(EnvSettingsSource):
+    """pydantic-settings' environment source over `environ` (default: the process environment), where an empty
+    variable is left out (its field keeps the default) unless its field is one of EMPTY_IS_A_VALUE."""
 
-    def __init__(self, settings_cls: type[BaseSettings], environ: Mapping[str, str]) -> None:
-        self._environ = {k.lower(): v for k, v in environ.items() if v != ""}
+    def __init__(self, settings_cls: type[BaseSettings], environ: Mapping[str, str] | None = None) -> None:
+        keep = {f"{ENV_PREFIX}{name}".lower() for name in EMPTY_IS_A_VALUE}
+        given = os.environ if environ is None else environ
+        self._environ = {k.lower(): v for k, v in given.items() if v != "" or k.lower() in keep}
         super().__init__(settings_cls)
 
     def _load_env_vars(self) -> Mapping[str, str | None]:

@@ -17,15 +17,13 @@ machine, and no unit's server polls on a CPU another unit needs (see ldm_core.en
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -33,23 +31,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from ldm_core import layout, procs
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import EXIT_DETERMINISTIC, Unit, exit_code, run_unit, store_of
-from ldm_core.specs import EnvLibrary, Resource, SpecError, load_documents, parse_document
+from ldm_core.specs import EnvLibrary, Resource, SpecError
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun
 from ldm_core.specs.sweep import CandidateSweep
 from ldm_core.storage import ObjectNotFound, Store
 
 console = Console(stderr=True)
-R = TypeVar("R")
-
-
-def load_resource(value: str, kind: type[R]) -> R:
-    """The one resource of type `kind` in a YAML file path or an inline JSON document (for `jobs/`)."""
-    docs = load_documents(value) if Path(value).is_file() else [parse_document(json.loads(value), "--resource")]
-    found = [d for d in docs if isinstance(d, kind)]
-    if len(found) != 1:
-        raise SpecError(f"--resource: expected one {kind.__name__}, found {len(found)}")
-    return found[0]
 
 
 def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> None:
@@ -245,9 +233,10 @@ class LocalExecutor:
                 states[uid] = machine.UnitState("exhausted", a.exhausted)
             elif (o, uid) in self.in_flight or a.retry_at > time.monotonic():
                 states[uid] = machine.UnitState("running")
+        # a local trainer evaluates its own snapshots in processes (ldm_core.evaluate.progress)
         return machine.Observed(self.open_store, self.library, states,
                                 {k: s.phase for k, s in self.steps.items()}, self.items,
-                                default_parallelism=self.pool.width)
+                                default_parallelism=self.pool.width, evaluate_snapshots=False)
 
     def _apply(self, owner: tuple[str, str], step: machine.Step) -> bool:
         moved = False

@@ -19,6 +19,9 @@ reason, never retried; a transient one is retried by the executor with backoff u
 
 `spec.parallelism` caps the units (trials; then reference runs) of a sweep in flight at once, on both executors;
 without it the executor's default applies (local: one per core; cluster: unlimited).
+A PretrainJob's `evaluateEvery` snapshots are evaluated as units (`progress`, at most `spec.evaluateParallelism`
+in flight) where the trainer only saves them (a cluster); where the trainer evaluates its own, the executor says so
+(`Observed.evaluate_snapshots`, false for the local one) and the planner plans none.
 
 Importing this module and stepping any resource is light (no gymnasium, scipy, pyarrow, torch): env spaces
 are the probe catalog's JSON descriptions, and heavy work — the ranking's Welch tests included — is a unit.
@@ -26,8 +29,9 @@ are the probe catalog's JSON descriptions, and heavy work — the ranking's Welc
 
 from __future__ import annotations
 
+import functools
 import posixpath
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Container, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -100,6 +104,9 @@ class Observed:
     phases: Mapping[tuple[str, str], str] = field(default_factory=dict)  # (kind, name) → phase of other resources
     resources: Mapping[tuple[str, str], Any] = field(default_factory=dict)  # (kind, name) → those resources
     default_parallelism: int | None = None
+    # Whether the snapshots of a PretrainJob's `evaluateEvery` are evaluated as units planned here (a cluster: the
+    # trainer only saves them); False where the trainer evaluates its own in processes (the local executor).
+    evaluate_snapshots: bool = True
 
 
 # --- unit bookkeeping ---------------------------------------------------------------------------------------
@@ -128,8 +135,8 @@ class Tally:
         return f"{what} {len(self.done)}/{total}"
 
 
-def _failure(store: Store, unit: U.Unit) -> dict[str, Any] | None:
-    if not unit.failure_key:
+def _failure(store: Store, unit: U.Unit, present: Container[str] | None = None) -> dict[str, Any] | None:
+    if not unit.failure_key or (present is not None and unit.failure_key not in present):
         return None
     try:
         return store.get_json(unit.failure_key)
@@ -137,14 +144,26 @@ def _failure(store: Store, unit: U.Unit) -> dict[str, Any] | None:
         return None
 
 
+def listed_keys(unit_list: Sequence[U.Unit], store: Store) -> set[str] | None:
+    """The keys under the common folder of many units' records, listed once (one LIST per 1,000 keys on S3 instead
+    of a HEAD and a GET per unit on every pass: a sweep of 10,000 trials); None for a single unit or records
+    without a common folder (never the whole store)."""
+    keys = [k for u in unit_list for k in (u.done_key, u.failure_key) if k]
+    if len(unit_list) < 2 or not keys:
+        return None
+    folder = posixpath.commonprefix(keys).rpartition("/")[0]
+    return set(store.list(folder + "/")) if folder else None
+
+
 def tally(unit_list: Sequence[U.Unit], store: Store, obs: Observed) -> Tally:
     """Sort `unit_list`: done (its result is in storage), finally failed, in flight, or still to run."""
     out = Tally()
+    present = listed_keys(unit_list, store)
     for u in unit_list:
-        if U.is_done(u, store):
+        if U.is_done(u, store, present):
             out.done.append(u)
             continue
-        record = _failure(store, u)
+        record = _failure(store, u, present)
         state = obs.units.get(u.id)
         if record is not None and record.get("deterministic"):
             out.failed[u.id] = record.get("error", "failed")
@@ -341,9 +360,84 @@ def _curation_of(sweeps: Sequence[str], obs: Observed) -> dict[str, Any]:
             "finalPolicyTolerance": specs[0].finalPolicyTolerance}
 
 
+def _dataset_libraries(ds_ref: StorageRef, ds_key: str, obs: Observed) -> dict[str, EnvLibrary]:
+    """The libraries of the included runs of the job's dataset, resolved (what an evaluation unit carries)."""
+    manifest = obs.open_store(ds_ref).get_json(ds_key)
+    return {lib: obs.library(lib) for lib in sorted({r["library"] for r in manifest.get("runs", [])
+                                                      if r.get("included")})}
+
+
+def snapshot_steps(out_store: Store) -> tuple[list[int], set[int]]:
+    """(the steps of the snapshots in a job's output store, those of them evaluated), from one listing."""
+    saved, evaluated = set(), set()
+    for key in out_store.list(layout.PROGRESS):
+        step = layout.progress_step(key)
+        if step is None:
+            continue
+        if key == layout.progress_model_config_key(step):
+            saved.add(step)
+        elif key == layout.progress_evaluation_key(step):
+            evaluated.add(step)
+    return sorted(saved), evaluated & saved
+
+
+def _snapshot_stage(job: PretrainJob, out_store: Store, libraries: Callable[[], dict[str, EnvLibrary]],
+                    obs: Observed, training_done: bool) -> Step | None:
+    """Evaluation during training (`spec.evaluateEvery`) as units: one per snapshot without its evaluation, at
+    most `spec.evaluateParallelism` in flight; once training is done and every snapshot is evaluated, the unit
+    that writes the progress report. None where the trainer evaluates its own (`obs.evaluate_snapshots` false)
+    or there is no `evaluateEvery`; Succeeded when nothing is left to do for now. A snapshot whose evaluation
+    failed finally fails the job once training is done (as the local trainer does), not while it still trains."""
+    if not (obs.evaluate_snapshots and job.spec.evaluateEvery):
+        return None
+    saved, evaluated = snapshot_steps(out_store)
+    todo = [s for s in saved if s not in evaluated]
+    t = tally([U.progress_unit(job, s, libraries()) for s in todo], out_store, obs) if todo else Tally()
+    progress = f"snapshots {len(evaluated) + len(t.done)}/{len(saved)}"
+    status: dict[str, Any] = {"snapshots": {"saved": len(saved), "evaluated": len(evaluated) + len(t.done)}}
+    if t.failed and training_done:
+        uid, why = next(iter(t.failed.items()))
+        return Step("Failed", "ProgressEvaluationFailed", f"evaluation during training {uid}: {why}", progress,
+                    status=status)
+    if not t.settled:
+        failed = f", {len(t.failed)} failed" if t.failed else ""
+        return Step("Running", "EvaluatingSnapshots", f"{len(t.running)} snapshot evaluation(s) running{failed}",
+                    progress, t.launch(job.spec.evaluateParallelism), status)
+    if not training_done or not saved:
+        return Step("Succeeded", "NothingToDo", "", progress, status=status)
+    report = U.progress_report_unit(job)
+    pending = _unit_stage(tally([report], out_store, obs), "report")  # Failed: reason ReportFailed
+    if pending:
+        pending.progress, pending.status = f"{progress}, {pending.progress}", status
+        return pending
+    status["progressReport"] = out_store.url(report.done_key)
+    return Step("Succeeded", "Completed", "", progress, status=status)
+
+
+def _alongside(main: Step, snapshots: Step | None) -> Step:
+    """The step of a PretrainJob: `main` (training, or what follows it) with the snapshot evaluations beside it —
+    their actions added, their count in the progress and status; a failed one fails the job (unless `main`
+    failed first), and one still running keeps a finished `main` Running."""
+    if snapshots is None or main.phase == "Failed":
+        return main
+    status = {**main.status, **snapshots.status}
+    progress = f"{main.progress}, {snapshots.progress}"
+    if snapshots.phase == "Failed":
+        return Step("Failed", snapshots.reason, snapshots.message, progress, status=status)
+    if snapshots.phase == "Succeeded":
+        return Step(main.phase, main.reason, main.message, progress, main.actions, status)
+    if main.phase == "Succeeded":
+        return Step(snapshots.phase, snapshots.reason, snapshots.message, progress, snapshots.actions, status)
+    return Step(main.phase, main.reason, f"{main.message}; {snapshots.message}", progress,
+                main.actions + snapshots.actions, status)
+
+
 def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
     """PretrainJob: (its sweeps succeeded → curate its dataset) → pretrain (a PyTorchJob on a cluster) →
-    evaluate by `spec.evaluation` (report included) → Succeeded."""
+    evaluate by `spec.evaluation` (report included) → Succeeded.
+
+    With `spec.evaluateEvery` and `obs.evaluate_snapshots` the snapshots the trainer saves are evaluated while it
+    trains (`_snapshot_stage`), and go on beside the final evaluation after it; both finish before Succeeded."""
     name = job.metadata.name
     ds_ref, ds_key = dataset_location(job)
     if job.spec.sweeps:
@@ -367,25 +461,27 @@ def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
     # Without sweeps the dataset is the user's (`ldmctl dataset build`); the trainer names it if it is missing.
 
     out_store = obs.open_store(U.output_ref(job))
+    # the dataset's manifest is read once, and only when a unit needs its libraries
+    libraries = functools.cache(lambda: _dataset_libraries(ds_ref, ds_key, obs))
     train = U.pretrain_unit(job)
     pending = _unit_stage(tally([train], out_store, obs), "pretrain")
+    snapshots = None if pending is not None and pending.phase == "Failed" else \
+        _snapshot_stage(job, out_store, libraries, obs, training_done=pending is None)
     if pending:
-        return pending
+        return _alongside(pending, snapshots)
     status = {"model": out_store.url(layout.MODEL)}
     if job.spec.evaluation is None:
-        return Step("Succeeded", "Completed", "pretraining finished", "pretrain 1/1", status=status)
-    manifest = obs.open_store(ds_ref).get_json(ds_key)
-    libraries = {lib: obs.library(lib) for lib in sorted({r["library"] for r in manifest.get("runs", [])
-                                                          if r.get("included")})}
-    evaluation = U.evaluate_unit(job, libraries)
+        return _alongside(Step("Succeeded", "Completed", "pretraining finished", "pretrain 1/1", status=status),
+                          snapshots)
+    evaluation = U.evaluate_unit(job, libraries())
     pending = _unit_stage(tally([evaluation], out_store, obs), "evaluation")
     if pending:
         pending.status = status
-        return pending
+        return _alongside(pending, snapshots)
     status.update(evaluation=out_store.url(evaluation.done_key),
                   report=out_store.url(layout.report_prefix(name) + "report.md"))
-    return Step("Succeeded", "Completed", "pretrained and evaluated", "pretrain 1/1, evaluation 1/1",
-                status=status)
+    return _alongside(Step("Succeeded", "Completed", "pretrained and evaluated", "pretrain 1/1, evaluation 1/1",
+                           status=status), snapshots)
 
 
 STEPS: dict[str, Callable[[Any, Observed], Step]] = {

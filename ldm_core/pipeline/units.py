@@ -4,7 +4,8 @@ A unit carries everything it needs as JSON — the resolved EnvLibrary document 
 the storage it writes to, the key whose existence means it is done and the key where a failure is recorded —
 so a user library works in every unit, locally (its own venv) and in a pod (its image's env server sidecar).
 
-    run_unit(unit)   the single entry point: `jobs/*.py --unit JSON` and the local executor's workers call it
+    run_unit(unit)   the single entry point: `ldmctl internal unit KIND --unit JSON` (a Job's container) and the
+                     local executor's workers call it
 
 Importing this module is light (standard library, pydantic specs, layout, storage): the operator builds units
 without pyarrow, scipy, gymnasium or torch; each `_run_*` imports what its work needs.
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import json
 import traceback
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Container, Mapping
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -27,7 +28,7 @@ from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRun
 from ldm_core.specs.common import dns_slug, short_digest
 from ldm_core.storage import Store, open_store
 
-UNIT_KINDS = ("probe", "trial", "rank", "refrun", "curate", "pretrain", "evaluate")
+UNIT_KINDS = ("probe", "trial", "rank", "refrun", "curate", "pretrain", "evaluate", "progress")
 EXIT_TRANSIENT = 1
 EXIT_DETERMINISTIC = 2
 
@@ -184,6 +185,25 @@ def evaluate_unit(job: PretrainJob, libraries: Mapping[str, EnvLibrary]) -> Unit
     return Unit("evaluate", "evaluate", args, layout.evaluation_key(name), layout.evaluation_failure_key(name))
 
 
+PROGRESS_REPORT_ID = "progress-report"
+
+
+def progress_unit(job: PretrainJob, step: int, libraries: Mapping[str, EnvLibrary]) -> Unit:
+    """Evaluate the snapshot of `step` (evaluation during training, `spec.evaluateEvery`) by `spec.evaluation`
+    on the dataset's envs (`libraries` resolved), as `ldm_core.evaluate.progress` does locally."""
+    args = {"job": _job_doc(job), "step": step,
+            "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
+            "storage": _storage_doc(output_ref(job))}
+    return Unit("progress", f"progress-{step:08d}", args, layout.progress_evaluation_key(step),
+                layout.progress_evaluation_failure_key(step))
+
+
+def progress_report_unit(job: PretrainJob) -> Unit:
+    """Write the training-progress figure of the job (`progress/report/`) from its evaluated snapshots."""
+    return Unit("progress", PROGRESS_REPORT_ID, {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
+                layout.progress_report_key("json"), layout.pretrain_failure_key(PROGRESS_REPORT_ID))
+
+
 # --- running a unit ---------------------------------------------------------------------------------------
 def _library(doc: Mapping[str, Any]) -> EnvLibrary:
     return EnvLibrary.model_validate(doc)
@@ -251,12 +271,10 @@ def _run_pretrain(unit: Unit, store: Store) -> dict[str, Any]:
     return run_pretrain_job(PretrainJob.model_validate(unit.args["job"]))
 
 
-def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
+def _env_opener(unit: Unit) -> Callable[[str, str, int], Any]:
+    """`make_env(library, env_id, seed)` over the libraries an evaluation unit carries (resolved by the planner)."""
     from ldm_core.envs.launch import make_env
-    from ldm_core.evaluate.job import evaluate_model, report_summary, resolve_model
-    from ldm_core.specs import EvaluationSpec
 
-    job = PretrainJob.model_validate(unit.args["job"])
     libraries = {k: _library(v) for k, v in unit.args["libraries"].items()}
 
     def open_env(library: str, env_id: str, seed: int) -> Any:
@@ -264,26 +282,44 @@ def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
             raise DeterministicError(f"library {library!r} of the dataset was not resolved for the evaluation")
         return make_env(libraries[library], env_id, seed=seed)
 
+    return open_env
+
+
+def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
+    from ldm_core.evaluate.job import evaluate_model, report_summary, resolve_model
+    from ldm_core.specs import EvaluationSpec
+
+    job = PretrainJob.model_validate(unit.args["job"])
     model_uri, out = resolve_model(job.spec.output)
     result = evaluate_model(model_uri, job.spec.dataset, job.spec.evaluation or EvaluationSpec(), out,
-                            job.metadata.name, progress=False, make_env=open_env)
+                            job.metadata.name, progress=False, make_env=_env_opener(unit))
     return report_summary(out, result)
+
+
+def _run_progress(unit: Unit, store: Store) -> dict[str, Any]:
+    from ldm_core.evaluate.progress import evaluate_snapshot, write_progress_report
+
+    job = PretrainJob.model_validate(unit.args["job"])
+    if unit.id == PROGRESS_REPORT_ID:
+        return write_progress_report(store, job.metadata.name)
+    return evaluate_snapshot(job.spec, int(unit.args["step"]), make_env=_env_opener(unit))
 
 
 RUNNERS: dict[str, Callable[[Unit, Store], dict[str, Any]]] = {
     "probe": _run_probe, "trial": _run_trial, "rank": _run_rank, "refrun": _run_refrun, "curate": _run_curate,
-    "pretrain": _run_pretrain, "evaluate": _run_evaluate,
+    "pretrain": _run_pretrain, "evaluate": _run_evaluate, "progress": _run_progress,
 }
 
 
 _SELECTION = ("envIds", "envPrefix", "envRegex", "exclude", "maxEnvs", "storage")
 
 
-def is_done(unit: Unit, store: Store) -> bool:
-    """Whether the unit's result is in storage: its done key exists. For a probe, the catalog must be of the
-    same library definition (packages, API, kwargs, …) and cover the envs the unit asks for: its explicit
-    `envIds`, or the same env selection — so a changed library or selection is probed again."""
-    if not unit.done_key or not store.exists(unit.done_key):
+def is_done(unit: Unit, store: Store, present: Container[str] | None = None) -> bool:
+    """Whether the unit's result is in storage: its done key exists (in `present`, the keys listed once for many
+    units, when given). For a probe, the catalog must be of the same library definition (packages, API, kwargs,
+    …) and cover the envs the unit asks for: its explicit `envIds`, or the same env selection — so a changed
+    library or selection is probed again."""
+    if not unit.done_key or not (unit.done_key in present if present is not None else store.exists(unit.done_key)):
         return False
     if unit.kind != "probe":
         return True
@@ -356,27 +392,3 @@ def record_failure(store: Store, unit: Unit, exc: BaseException) -> None:
 def exit_code(exc: BaseException) -> int:
     """The exit status of a unit's process after `exc`: 2 when deterministic (not worth a retry), else 1."""
     return EXIT_DETERMINISTIC if is_deterministic(exc) else EXIT_TRANSIENT
-
-
-def main(kind: str, argv: list[str] | None = None) -> int:
-    """Entry point of `jobs/<kind>.py --unit JSON`: run the unit, print its summary as one JSON line.
-
-    `--resource` (the owning resource, which the Job's command line also carries) is accepted and ignored:
-    the unit holds everything. Exit status 0, 1 (transient failure), 2 (deterministic failure)."""
-    import argparse
-    import sys
-
-    parser = argparse.ArgumentParser(description=f"Run one {kind} work unit.")
-    parser.add_argument("--unit", required=True, help="the unit as JSON (ldm_core.pipeline.units.Unit)")
-    parser.add_argument("--resource", default=None, help="the owning resource (informational)")
-    args, _ = parser.parse_known_args(argv)
-    try:
-        unit = Unit.from_json(args.unit)
-        if unit.kind != kind:
-            raise DeterministicError(f"--unit: this entrypoint runs {kind} units, got a {unit.kind} unit")
-        summary = run_unit(unit)
-    except Exception as exc:
-        print(f"{kind} unit failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
-        return exit_code(exc)
-    print(json.dumps(summary, default=str), flush=True)
-    return 0

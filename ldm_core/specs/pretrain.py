@@ -63,6 +63,9 @@ class PretrainJobSpec(Strict):
     evaluateEvery: int | None = Field(
         default=None, ge=1, description="optimiser steps between evaluations of intermediate checkpoints by "
         "`evaluation` (in a separate process; training goes on); None: only the final model")
+    evaluateParallelism: int = Field(
+        default=2, ge=1, description="on a cluster, the most evaluations of intermediate checkpoints (one Job each) "
+        "running at once")
     compile: bool = False
     nodes: int = Field(default=1, ge=1)
     gpusPerNode: int = Field(default=0, ge=0, description="0: CPU (gloo)")

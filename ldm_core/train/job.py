@@ -3,12 +3,12 @@
 Locally the job runs as `processes(spec)` processes: `nodes × gpusPerNode` on GPUs, `nodes` CPU processes when
 gpusPerNode is 0 (each one a gloo rank, as the nodes of a cluster would be). One process runs in this
 interpreter; several are spawned with the torchrun variables set (`distributed.spawn_local`). On a cluster
-the operator turns the resource into a PyTorchJob whose workers run `jobs/pretrain.py`, i.e. `main()` here.
+the operator turns the resource into a PyTorchJob whose workers run `ldmctl internal pretrain`, i.e.
+`run_worker` here.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import tempfile
@@ -36,7 +36,9 @@ def tensorboard_dir(resource: PretrainJob) -> Path:
     return Path(tempfile.gettempdir()) / "ldm-tensorboard" / resource.metadata.name
 
 
-def _train(resource: PretrainJob, progress: bool | None) -> dict[str, Any]:
+def run_worker(resource: PretrainJob, progress: bool | None = None) -> dict[str, Any]:
+    """Run this process's part of the job: a rank of the DDP group the torchrun variables describe, or the
+    whole job alone without them → the summary."""
     summary = train(resource.spec, tensorboard_dir=tensorboard_dir(resource), progress=progress)
     summary["job"] = resource.metadata.name
     return summary
@@ -46,8 +48,8 @@ def run_pretrain_job(resource: PretrainJob, progress: bool | None = None) -> dic
     """Run (or resume) a PretrainJob on this machine; returns the summary (final loss, accuracy, model URI)."""
     n = processes(resource.spec)
     if n == 1 or "WORLD_SIZE" in os.environ:
-        return _train(resource, progress)
-    return spawn_local(_train, (resource, progress), n)
+        return run_worker(resource, progress)
+    return spawn_local(run_worker, (resource, progress), n)
 
 
 def load_resource(text_or_path: str) -> PretrainJob:
@@ -62,15 +64,3 @@ def load_resource(text_or_path: str) -> PretrainJob:
         raise ValueError(f"--resource must be a PretrainJob, got {resource.kind}")
     return resource
 
-
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of one training worker (`python jobs/pretrain.py --resource …`, under torchrun or alone)."""
-    parser = argparse.ArgumentParser(description="Run one PretrainJob worker (joins DDP from torchrun variables).")
-    parser.add_argument("--resource", required=True, help="the PretrainJob as a YAML/JSON file or a JSON string")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    args = parser.parse_args(argv)
-    resource = load_resource(args.resource)
-    summary = _train(resource, progress=False if args.no_progress else None)
-    if int(os.environ.get("RANK", "0")) == 0:
-        print(json.dumps(summary, default=str), flush=True)
-    return 0

@@ -8,7 +8,7 @@ loader position (= s, the sampler being a pure function of the step), so a resum
 A dataset larger than `loaderBufferMB` is streamed instead (`ldm_core.data.streaming`): each rank draws from its
 own shards, and the checkpoint holds every rank's loader state (`loader.ranks`), restored on resume. Every
 `evaluateEvery` steps rank 0 also starts the evaluation of a snapshot in another process
-(`ldm_core.evaluate.progress`).
+(`ldm_core.evaluate.progress`), or on a cluster only saves the snapshot for the executor to evaluate.
 """
 
 from __future__ import annotations
@@ -171,7 +171,9 @@ class Trainer:
                  "rng": _rng_state(self.ctx), "loader": loader,
                  "fingerprint": self._fingerprint()}
         save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
-        if progress.is_due(self.spec.evaluateEvery, self.step):  # evaluated in another process; training goes on
+        if progress.is_due(self.spec.evaluateEvery, self.step) and progress.snapshots_only():
+            progress.save_snapshot(self.model, self.store, self.step)  # the executor plans its evaluation
+        elif progress.is_due(self.spec.evaluateEvery, self.step):  # evaluated in another process; training goes on
             self.evaluations.append(progress.launch(progress.resource_json(self.spec, "progress"), self.model,
                                                     self.store, self.step))
 
@@ -262,7 +264,7 @@ class Trainer:
             if failed:
                 raise RuntimeError(f"evaluation during training failed at steps {sorted(failed)}: "
                                    f"{next(iter(failed.values()))}")
-            if self.evaluations or self.store.list(layout.PROGRESS):
+            if (self.evaluations or self.store.list(layout.PROGRESS)) and not progress.snapshots_only():
                 summary["progress"] = progress.write_progress_report(self.store,
                                                                      posixpath.basename(self.store.uri.rstrip("/")))
             summary["model"] = save_final_model(self.model, self.store)

@@ -1,7 +1,9 @@
-"""Kopf handlers: one timer per LDM kind runs a reconcile pass and writes phase, progress and conditions.
+"""Kopf handlers: the operator-wide settings, then the handlers of the mode `LDM_OPERATOR_MODE` picks.
 
-Timers (not one-shot create handlers) make the operator level-based: after a restart, or when a child
-changes, the next tick sees the cluster as it is and continues from there.
+`events` (the default, `ldm_operator.watch`): watches feed in-memory indexes and trigger passes. `poll` (the
+previous design, kept as the baseline of `ldmctl bench operator`): one Kopf timer per resource runs a pass
+every `LDM_OPERATOR_INTERVAL` seconds, LISTing its children each time, and writes status every tick. Both are
+level-based: after a restart, the first pass sees the cluster as it is and continues from there.
 """
 
 from __future__ import annotations
@@ -13,11 +15,10 @@ from typing import Any
 import kopf
 
 from ldm_core.kube.crds import KIND_INFO
-from ldm_core.kube.lifecycle import phase_conditions
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
 from ldm_operator.kube import FINALIZER
-from ldm_operator.reconcile import Outcome, run_pass
+from ldm_operator.reconcile import Outcome, run_pass, status_of
 
 TERMINAL = ("Succeeded", "Failed")
 SETTINGS = ClusterSettings.from_env()
@@ -32,8 +33,8 @@ def configure(settings: kopf.OperatorSettings, **_: Any) -> None:
     """Events at INFO and above, our own finalizer name, annotation progress storage, and timeouts on every
     API request Kopf makes (a stalled connection must not hang a watch or a patch forever).
 
-    The timers make Kopf put `FINALIZER` on every resource; `helm uninstall` releases it through the chart's
-    pre-delete hook (`ldm_operator.release`).
+    Poll mode's timers make Kopf put `FINALIZER` on every resource (events mode adds none); `helm uninstall`
+    releases it through the chart's pre-delete hook (`ldm_operator.release`).
     """
     settings.posting.level = logging.INFO
     settings.persistence.finalizer = FINALIZER
@@ -48,15 +49,8 @@ def configure(settings: kopf.OperatorSettings, **_: Any) -> None:
 
 def apply_outcome(body: kopf.Body, patch: kopf.Patch, outcome: Outcome, logger: kopf.Logger) -> None:
     """Write an outcome into status; emit an Event when the phase changes."""
-    status = body.get("status") or {}
-    old_phase = status.get("phase")
-    patch.status["phase"] = outcome.phase
-    if body.metadata.get("generation") is not None:
-        patch.status["observedGeneration"] = body.metadata["generation"]
-    patch.status["progress"] = outcome.progress
-    patch.status["conditions"] = phase_conditions(list(status.get("conditions") or []), outcome.phase,
-                                                  outcome.reason, outcome.message)
-    for key, value in outcome.extra.items():
+    old_phase = (body.get("status") or {}).get("phase")
+    for key, value in status_of(dict(body), outcome).items():
         patch.status[key] = value
     if old_phase != outcome.phase:
         kind = "Warning" if outcome.phase == "Failed" else "Normal"
@@ -74,6 +68,9 @@ def _reconcile(body: kopf.Body, patch: kopf.Patch, logger: kopf.Logger, **_: Any
     apply_outcome(body, patch, run_pass(dict(body), SETTINGS, event), logger)
 
 
-for _kind, _info in KIND_INFO.items():
-    kopf.timer(API_GROUP, API_VERSION, _info.plural, interval=INTERVAL_S, backoff=INTERVAL_S * 3,
-               timeout=PASS_TIMEOUT_S, id=f"reconcile-{_info.singular}")(_reconcile)
+if SETTINGS.operator_mode == "poll":
+    for _kind, _info in KIND_INFO.items():
+        kopf.timer(API_GROUP, API_VERSION, _info.plural, interval=INTERVAL_S, backoff=INTERVAL_S * 3,
+                   timeout=PASS_TIMEOUT_S, id=f"reconcile-{_info.singular}")(_reconcile)
+else:
+    from ldm_operator import watch  # noqa: F401  (registers the watch handlers)

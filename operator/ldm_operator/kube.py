@@ -10,6 +10,8 @@ threads, and a stalled connection without a timeout would pin one of them foreve
 
 from __future__ import annotations
 
+import datetime as dt
+import logging
 import threading
 import time
 from typing import Any, cast
@@ -18,10 +20,11 @@ import kubernetes
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.lifecycle import pod_problem, waiting_unready
-from ldm_core.kube.manifests import pod_selector
+from ldm_core.kube.manifests import LABEL_OWNER_UID, pod_selector
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
 
+log = logging.getLogger(__name__)
 FINALIZER = f"{API_GROUP}/operator"  # Kopf's finalizer on our resources (handlers.configure)
 
 _lock = threading.Lock()
@@ -74,7 +77,8 @@ def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
         if kind == "Job":
             # the stubs want a V1Job; the client serialises a dict body as it is (what we render)
             job = _batch().create_namespaced_job(ns, obj, _request_timeout=timeout())  # type: ignore[arg-type]
-            return api_client().sanitize_for_serialization(job), True
+            return {"kind": kind, "apiVersion": obj["apiVersion"], **api_client().sanitize_for_serialization(job)}, \
+                True
         group, version, plural = PLURALS[kind]
         created = _objects().create_namespaced_custom_object(group, version, ns, plural, obj,
                                                              _request_timeout=timeout())
@@ -82,7 +86,33 @@ def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
     except kubernetes.client.ApiException as exc:
         if exc.status != 409:
             raise
-        return get(kind, ns, name) or obj, False
+        existing = get(kind, ns, name) or obj
+        return _label_owner_uid(existing, obj), False
+
+
+def _label_owner_uid(existing: dict[str, Any], rendered: dict[str, Any]) -> dict[str, Any]:
+    """Give a child made by an older operator (no `ldm.dev/owner-uid` label: invisible to the watches) that label,
+    when its controller owner is the one `rendered` names; returns the child as it is now."""
+    uid = (rendered["metadata"].get("labels") or {}).get(LABEL_OWNER_UID)
+    meta = existing.get("metadata") or {}
+    if not uid or (meta.get("labels") or {}).get(LABEL_OWNER_UID) or \
+            not any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or []):
+        return existing
+    patch = {"metadata": {"labels": {LABEL_OWNER_UID: uid}}}
+    if existing["kind"] == "Job":
+        job = _batch().patch_namespaced_job(meta["name"], meta["namespace"], patch, _request_timeout=timeout())
+        return {"kind": "Job", "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
+    group, version, plural = PLURALS[existing["kind"]]
+    return cast(dict[str, Any], _objects().patch_namespaced_custom_object(
+        group, version, meta["namespace"], plural, meta["name"], patch, _request_timeout=timeout()))
+
+
+def patch_status(body: dict[str, Any], status: dict[str, Any]) -> dict[str, Any]:
+    """Merge-patch `status` into an LDM resource through its status subresource; returns the resource as stored."""
+    meta = body["metadata"]
+    return cast(dict[str, Any], _objects().patch_namespaced_custom_object_status(
+        API_GROUP, API_VERSION, meta["namespace"], KIND_INFO[body["kind"]].plural, meta["name"], {"status": status},
+        _request_timeout=timeout()))
 
 
 def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
@@ -90,7 +120,7 @@ def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
     try:
         if kind == "Job":
             job = _batch().read_namespaced_job(name, namespace, _request_timeout=timeout())
-            return api_client().sanitize_for_serialization(job)
+            return {"kind": kind, "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
         group, version, plural = PLURALS[kind]
         return cast(dict[str, Any], _objects().get_namespaced_custom_object(group, version, namespace, plural, name,
                                                                             _request_timeout=timeout()))
@@ -115,6 +145,36 @@ def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
     return [o for o in items
             if any(r.get("uid") == meta["uid"] and r.get("controller")
                    for r in o.get("metadata", {}).get("ownerReferences") or [])]
+
+
+def post_event(body: dict[str, Any], type_: str, reason: str, message: str) -> None:
+    """Post a core/v1 Event about an LDM resource (what `kubectl describe` shows), as Kopf's `kopf.event` would;
+    the event-driven passes run outside Kopf's handler context, where `kopf.event` has no queue to post to."""
+    meta = body["metadata"]
+    now = dt.datetime.now(dt.UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+    event = {
+        "apiVersion": "v1", "kind": "Event",
+        "metadata": {"generateName": "ldm-event-", "namespace": meta["namespace"]},
+        "involvedObject": {"apiVersion": body["apiVersion"], "kind": body["kind"], "name": meta["name"],
+                           "namespace": meta["namespace"], "uid": meta["uid"]},
+        "type": type_, "reason": reason, "message": message[:1024], "source": {"component": "ldm-operator"},
+        "firstTimestamp": now, "lastTimestamp": now, "eventTime": None, "count": 1, "reportingComponent": "",
+    }
+    core = kubernetes.client.CoreV1Api(api_client())
+    try:
+        core.create_namespaced_event(meta["namespace"], event, _request_timeout=timeout())  # type: ignore[arg-type]
+    except kubernetes.client.ApiException as exc:  # best effort, as Kopf's own events: never fails a pass
+        log.warning("event %s on %s/%s not posted: %s %s", reason, body["kind"], meta["name"], exc.status, exc.reason)
+
+
+class _Api:
+    """The `reconcile.Lookup` of poll mode: a LIST of the owner's kind of children, a GET per related resource."""
+
+    children = staticmethod(children)
+    get = staticmethod(get)
+
+
+API = _Api()
 
 
 def _matches(labels: dict[str, str] | None, selector: str) -> bool:

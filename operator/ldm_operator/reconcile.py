@@ -15,12 +15,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import kubernetes
 
 from ldm_core.kube import manifests
-from ldm_core.kube.lifecycle import attempt_of
+from ldm_core.kube.lifecycle import attempt_of, phase_conditions
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import Unit, store_of
@@ -42,6 +42,30 @@ class Outcome:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+class Lookup(Protocol):
+    """Where a pass finds a resource's children and the resources it refers to: the watch indexes
+    (`ldm_operator.watch`) or the API itself (`kube.API`, poll mode)."""
+
+    def children(self, kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
+        """Objects of `kind` whose controller owner is `owner`."""
+
+    def get(self, kind: str, namespace: str, name: str) -> dict[str, Any] | None:
+        """One LDM resource by name, or None."""
+
+
+def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
+    """The status fields a pass writes for `outcome` (conditions keep their lastTransitionTime unless they flip)."""
+    status = body.get("status") or {}
+    out: dict[str, Any] = {"phase": outcome.phase}
+    if body["metadata"].get("generation") is not None:
+        out["observedGeneration"] = body["metadata"]["generation"]
+    out["progress"] = outcome.progress
+    out["conditions"] = phase_conditions(list(status.get("conditions") or []), outcome.phase, outcome.reason,
+                                         outcome.message)
+    out.update(outcome.extra)
+    return out
+
+
 class Rejected(Exception):
     """The API server refused to create a child (4xx other than 409): deterministic."""
 
@@ -50,19 +74,20 @@ def _parse(body: dict[str, Any]) -> Any:
     return parse_document(body, f"{body['kind']}/{body['metadata']['name']}")
 
 
-def _related(body: dict[str, Any], resource: Any) -> tuple[dict[tuple[str, str], str], dict[tuple[str, str], Any]]:
+def _related(body: dict[str, Any], resource: Any, lookup: Lookup,
+             ) -> tuple[dict[tuple[str, str], str], dict[tuple[str, str], Any]]:
     """(kind, planned name) → phase, and → the resource, of what the planner looks at besides `resource`: the
-    owner's RefPolicyRuns, and the CandidateSweeps a PretrainJob curates (one GET each)."""
+    owner's RefPolicyRuns, and the CandidateSweeps a PretrainJob curates."""
     out: dict[tuple[str, str], str] = {}
     found: dict[tuple[str, str], Any] = {}
     if body["kind"] == "CandidateSweep":
-        for run in kube.children("RefPolicyRun", body):
+        for run in lookup.children("RefPolicyRun", body):
             meta = run["metadata"]
             name = (meta.get("annotations") or {}).get(PLANNED_NAME, meta["name"])
             out[("RefPolicyRun", name)] = (run.get("status") or {}).get("phase") or "Pending"
     if isinstance(resource, PretrainJob):
         for name in resource.spec.sweeps:
-            sweep = kube.get("CandidateSweep", body["metadata"]["namespace"], name)
+            sweep = lookup.get("CandidateSweep", body["metadata"]["namespace"], name)
             if sweep is not None:
                 out[("CandidateSweep", name)] = (sweep.get("status") or {}).get("phase") or "Pending"
                 found[("CandidateSweep", name)] = _parse(sweep)
@@ -84,33 +109,36 @@ def _unit_manifest(body: dict[str, Any], resource: Any, unit: Unit, attempt: int
     return manifests.unit_manifest(body, resource, unit, attempt, settings)
 
 
-def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn) -> Outcome:
-    """Reconcile once: observe, step the planner, apply its actions, return the status to write."""
+def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn, lookup: Lookup = kube.API,
+             created: Callable[[dict[str, Any], bool], None] = lambda obj, new: None) -> Outcome:
+    """Reconcile once: observe (through `lookup`), step the planner, apply its actions (`created(obj, new)` is
+    told of every child a create left existing, and whether this create made it), return the status to write."""
     try:
         resource = manifests.for_cluster(_parse(body), settings)
         namespace = body["metadata"]["namespace"]
-        pytorchjobs = kube.children("PyTorchJob", body) if isinstance(resource, PretrainJob) else []
-        children = kube.children("Job", body) + pytorchjobs
+        pytorchjobs = lookup.children("PyTorchJob", body) if isinstance(resource, PretrainJob) else []
+        children = lookup.children("Job", body) + pytorchjobs
         states = planning.UnitStates(children, settings)
-        phases, related = _related(body, resource)
+        phases, related = _related(body, resource, lookup)
         obs = machine.Observed(
             open_store=store_of,
-            library=lambda name: planning.resolve_library(name, kube.get("EnvLibrary", namespace, name)),
+            library=lambda name: planning.resolve_library(name, lookup.get("EnvLibrary", namespace, name)),
             units=states, phases=phases, resources=related, default_parallelism=None)
         step = machine.step(resource, obs)
         for action in step.actions:
             if isinstance(action, machine.WriteJSON):
                 store_of(action.storage).put_json(action.key, action.value)
             elif isinstance(action, machine.CreateResource):
-                _create(manifests.owned_resource(body, action.resource))
+                created(*_create(manifests.owned_resource(body, action.resource)))
             elif isinstance(action, machine.RunUnit):
                 decision = states.decision(action.unit.id)
                 attempt = 0 if decision is None else decision.attempt
-                obj, created = _create(_unit_manifest(body, resource, action.unit, attempt, settings))
-                if created and attempt:
+                obj, new = _create(_unit_manifest(body, resource, action.unit, attempt, settings))
+                created(obj, new)
+                if new and attempt:
                     event("Warning", "Retrying", f"unit {action.unit.id}: attempt {attempt + 1} after "
                                                  f"{decision.reason}")
-                elif created:
+                elif new:
                     event("Normal", "Created", f"{obj['kind']} {obj['metadata']['name']} for unit {action.unit.id}")
     except SpecError as exc:
         return Outcome("Failed", "", "InvalidSpec", str(exc))

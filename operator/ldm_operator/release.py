@@ -1,7 +1,9 @@
 """`python -m ldm_operator.release`: the chart's pre-delete hook.
 
-Kopf timers put the finalizer `ldm.dev/operator` on every LDM resource, and only the running operator removes
-it. After `helm uninstall` a resource deleted later (or a namespace) would stay Terminating forever. So before
+The event-driven operator (the default) adds no finalizer, but the poll design (`LDM_OPERATOR_MODE=poll`: Kopf
+timers) and installs before it put the finalizer `ldm.dev/operator` on every LDM resource, and only the running
+operator removes it. After `helm uninstall` such a resource deleted later (or a namespace) would stay Terminating
+forever. So before
 Helm deletes the operator, this hook stops it (Deployment scaled to 0, its pods gone: nothing re-adds the
 finalizer) and removes the finalizer from every LDM resource it watched. The resources themselves and their
 children stay; a later install adopts them again.

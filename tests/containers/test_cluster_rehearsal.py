@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import socket
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -23,6 +22,7 @@ from typing import Any
 import pytest
 import yaml
 from conftest import Images
+from helpers.tcp_proxy import TcpProxy
 from podrunner import PodResult, PodRunner, bridge_gateway
 
 from ldm_core.envs.libraries import get_library
@@ -46,44 +46,6 @@ def _kmock_helpers() -> Any:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
-
-
-class TcpRelay:
-    """Accepts on host:0 and pipes each connection to `target` (kmock listens on loopback only; pods on the
-    bridge reach the host's bridge address)."""
-
-    def __init__(self, host: str, target: tuple[str, int]) -> None:
-        self.target = target
-        self.sock = socket.create_server((host, 0))
-        self.port = self.sock.getsockname()[1]
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self.sock.accept()
-            except OSError:
-                return
-            upstream = socket.create_connection(self.target)
-            for a, b in ((client, upstream), (upstream, client)):
-                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
-
-    @staticmethod
-    def _pipe(src: socket.socket, dst: socket.socket) -> None:
-        try:
-            while data := src.recv(65536):
-                dst.sendall(data)
-        except OSError:
-            pass
-        finally:
-            for s in (src, dst):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 def rendered_deployment(images: Images, s3: dict[str, str], namespace: str) -> dict[str, Any]:
@@ -149,7 +111,7 @@ def test_operator_image_runs_a_cartpole_sweep_to_succeeded(images: Images, s3_en
                                                            tmp_path: Path) -> None:
     helpers = _kmock_helpers()
     cluster = helpers.Cluster()
-    relay = TcpRelay("0.0.0.0", ("127.0.0.1", int(cluster.url.rsplit(":", 1)[1])))
+    relay = TcpProxy(("127.0.0.1", int(cluster.url.rsplit(":", 1)[1])), host="0.0.0.0")
     ns = helpers.NS
     gateway = bridge_gateway()
     kubeconfig = json.dumps({

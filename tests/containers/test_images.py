@@ -58,13 +58,17 @@ def test_operator_entrypoint_starts_kopf(images: Images) -> None:
 
 def test_trainer_and_pretrain_images(images: Images) -> None:
     for image in (images.trainer, images.pretrain):
-        assert config(image)["User"] == "1000:1000"
-        for job in ("trial", "refpolicy", "probe", "evaluate", "pretrain"):
-            assert "usage" in run(image, f"/app/jobs/{job}.py", "--help", entrypoint="python").lower(), job
+        cfg = config(image)
+        assert cfg["User"] == "1000:1000" and cfg["Cmd"] == ["ldmctl", "--help"]
+        # the commands the operator renders (tests/unit/test_cli_internal.py), with the image's `ldmctl` on PATH
+        for command in ("unit", "pretrain", "progress-eval"):
+            assert "usage" in run(image, "internal", command, "--help", entrypoint="ldmctl").lower(), command
         versions = run(image, "-c", "import torch, stable_baselines3, os; print(torch.__version__, os.getuid())",
                        entrypoint="python").split()
         assert versions[0].split("+")[0] == pinned_torch() and versions[1] == "1000"
-    assert "usage" in run(images.pretrain, "--help", entrypoint="torchrun").lower()
+    # a PyTorchJob replica's command: torchrun starts `ldmctl` itself (--no-python)
+    out = run(images.pretrain, "--no-python", "ldmctl", "internal", "pretrain", "--help", entrypoint="torchrun")
+    assert "--resource" in out
 
 
 def test_envlib_image_serves_on_the_pod_address_read_only(images: Images, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -92,5 +96,11 @@ def test_envlib_image_serves_on_the_pod_address_read_only(images: Images, monkey
         _, reward, _, truncated, _ = env.step(env.action_space.sample())
         assert reward == 1.0 and not truncated
         env.close()
+        # The server is the container's PID 1, which Linux sends no signal it has no handler for: `podman stop`
+        # (SIGTERM, then SIGKILL after -t seconds, as a pod deletion) must end it at once, with status 0.
+        started = time.monotonic()
+        podman("stop", "-t", "20", name)
+        assert time.monotonic() - started < 10, "SIGTERM was ignored: stopped only by the SIGKILL"
+        assert podman("inspect", name, "--format", "{{.State.ExitCode}}").stdout.strip() == "0"
     finally:
         podman("rm", "-f", name, check=False)

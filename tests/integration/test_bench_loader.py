@@ -15,7 +15,8 @@ from typer.testing import CliRunner
 from ldm_core.cli import app
 
 KEYS = {"dataset_gb", "loader_transitions_per_s", "image_transitions_per_s", "peak_rss_mb", "rss_growth",
-        "cache_hit_rate", "bytes_per_transition", "resume_exact", "baseline_in_memory_transitions_per_s"}
+        "cache_hit_rate", "bytes_per_transition", "resume_exact", "baseline_in_memory_transitions_per_s",
+        "cpu_s_per_million_transitions", "baseline_cpu_s_per_million_transitions", "load_average"}
 
 
 @pytest.mark.slow  # ~80 s on the shared 2-core VM: five child processes each import torch
@@ -26,4 +27,5 @@ def test_bench_loader_quick_prints_every_key_and_cleans_up(tmp_path: Path) -> No
     assert KEYS <= set(out)
     assert out["resume_exact"] is True and out["cache_hit_rate"] is None  # local disk is read in place
     assert out["loader_transitions_per_s"] > 0 and out["peak_rss_mb"] > 0 and out["bytes_per_transition"] > 0
+    assert out["cpu_s_per_million_transitions"] > 0 and len(out["load_average"]) == 2
     assert list(tmp_path.iterdir()) == []

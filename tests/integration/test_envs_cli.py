@@ -1,4 +1,5 @@
-"""`ldmctl library list|probe`, `ldmctl env check`, `ldmctl apply -f --local` for an EnvLibrary, jobs/probe.py."""
+"""`ldmctl library list|probe`, `ldmctl env check`, `ldmctl apply -f --local` for an EnvLibrary, and the probe Job's
+`ldmctl internal unit probe`."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from ldm_core.cli import app
+from ldm_core.pipeline.units import probe_unit
+from ldm_core.specs import StorageRef, parse_document
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,7 +58,10 @@ def test_apply_local_and_job_entrypoint_probe_a_user_library(tmp_path):
     catalog = json.loads((store / "catalogs" / "my-mujoco.json").read_text())
     assert [r["id"] for r in catalog["envs"]] == ["Hopper-v5", "Swimmer-v5"] and catalog["ok"] == 2
     assert catalog["envs"][0]["action_kind"] == "continuous"
-    job = subprocess.run([sys.executable, str(ROOT / "jobs" / "probe.py"), "--resource", json.dumps(doc),
-                          "--max", "1"], capture_output=True, text=True, timeout=300)
+    # what the probe Job's container runs (`ldmctl` = `python -m ldm_core.cli`), the planner's unit, a fresh store
+    unit = probe_unit(parse_document(doc), StorageRef(uri=str(tmp_path / "job-store")))
+    job = subprocess.run([sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", unit.arg()],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert job.returncode == 0, job.stderr
-    assert json.loads(job.stdout.strip().splitlines()[-1])["envs"] == 1
+    assert json.loads(job.stdout.strip().splitlines()[-1])["envs"] == 2
+    assert json.loads((tmp_path / "job-store" / "catalogs" / "my-mujoco.json").read_text())["ok"] == 2

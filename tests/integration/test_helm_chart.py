@@ -131,6 +131,24 @@ def test_deployment_env_configures_the_operator_settings() -> None:
     assert settings.env_read_only_root is True and settings.env_server_port == 5555
 
 
+def test_empty_envlib_registry_means_local_images() -> None:
+    """images.envlibRegistry "" (allowed by the schema) reaches the operator as "": env-library images are named
+    without a registry prefix (local images), not silently the default registry."""
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.images import envlib_image_ref
+    from ldm_core.kube.manifests import library_image
+    from ldm_core.kube.settings import ClusterSettings
+
+    values = {**MINIMAL, "images": {"envlibRegistry": ""}}
+    chart = helm.Chart.load(str(CHART))
+    chart.validate_schema(chart.merge_values(values))
+    env = operator_env(values)
+    assert env["LDM_ENVLIB_REGISTRY"] == ""
+    lib = get_library("classic-control")
+    assert library_image(lib, ClusterSettings.from_env(env)) == envlib_image_ref(lib, "")
+    assert ClusterSettings.from_env(operator_env(MINIMAL)).envlib_registry == "ghcr.io/ldm-project"
+
+
 def test_operator_gets_the_storage_credentials() -> None:
     """The operator reads the store itself (probe catalogs, trial results): without the Secret in its own
     environment the first pass that reads a catalog fails and no status is ever written."""
@@ -155,14 +173,15 @@ def _verbs(rules: list[dict], resource: str, group: str) -> set[str]:
 def test_rbac_grants_exactly_what_the_code_uses() -> None:
     """OwnerReferencesPermissionEnforcement (admission plugin, on in OpenShift and many hardened clusters): setting
     blockOwnerDeletion on a child's ownerReference needs `update` on the owner's `finalizers` subresource; every
-    LDM kind owns children. And no verb the operator never calls (Jobs and PyTorchJobs are listed, not watched;
-    events are created through the core API only)."""
+    LDM kind owns children. And no verb the operator never calls (Jobs and PyTorchJobs are listed and watched by
+    the event-driven operator, patched only to label an older operator's children; events are created through
+    the core API only)."""
     rules = _operator_rules(MINIMAL)
     for plural in ("envlibraries", "candidatesweeps", "refpolicyruns", "pretrainjobs"):
         assert _verbs(rules, f"{plural}/finalizers", "ldm.dev") == {"update"}
         assert _verbs(rules, f"{plural}/status", "ldm.dev") == {"patch"}
-    assert _verbs(rules, "jobs", "batch") == {"get", "list", "create"}
-    assert _verbs(rules, "pytorchjobs", "kubeflow.org") == {"get", "list", "create"}
+    assert _verbs(rules, "jobs", "batch") == {"get", "list", "watch", "create", "patch"}
+    assert _verbs(rules, "pytorchjobs", "kubeflow.org") == {"get", "list", "watch", "create", "patch"}
     assert _verbs(rules, "events", "") == {"create"} and not _verbs(rules, "events", "events.k8s.io")
     assert _verbs(rules, "pods", "") == {"list"}
     assert _verbs(rules, "refpolicyruns", "ldm.dev") == {"get", "list", "watch", "patch", "create"}

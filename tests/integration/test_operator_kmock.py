@@ -1,227 +1,43 @@
 """The real Kopf operator (`python -m ldm_operator`, a subprocess) against the kmock API emulator over HTTP.
 
-kmock stores objects and serves list/watch/patch; a small subclass adds what the API server assigns on
-create (uid, resourceVersion, creationTimestamp, generateName). The tests play the kubelet/Job controller
-by patching child status, and poll the emulator's state with timeouts (no sleeps asserting timing).
+kmock stores objects and serves list/watch/patch; a small subclass (`ldm_core.kube.emulator`) adds what the API
+server assigns on create (uid, resourceVersion, creationTimestamp, generateName). The tests play the kubelet/Job
+controller by patching child status, and poll the emulator's state with timeouts (no sleeps asserting timing).
 """
 
 from __future__ import annotations
 
-import asyncio
 import datetime as dt
 import json
 import os
 import subprocess
 import sys
-import threading
 import time
-import urllib.error
-import urllib.request
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import aiohttp.web
 import pytest
 
 kmock = pytest.importorskip("kmock")
 pytest.importorskip("kopf")
 
-from ldm_core.kube.crds import KIND_INFO  # noqa: E402
+# The emulator, its client and the operator process live in ldm_core.kube.emulator (shared with `ldmctl bench
+# operator`); re-exported here for the other kmock test modules that import them from this one.
+from ldm_core.kube.emulator import (  # noqa: E402,F401
+    HEAVY,
+    NS,
+    ROOT,
+    RUN_OPERATOR,
+    TIMEOUT,
+    ApiServerEmulator,
+    Cluster,
+    Operator,
+    _collection,
+    wait_for,
+)
 from ldm_core.kube.validate import manifest_errors  # noqa: E402
-from ldm_core.specs import API_GROUP, API_VERSION, GROUP_VERSION  # noqa: E402
-from ldm_core.train.distributed import free_port  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[2]
-NS = "ml"
-TIMEOUT = 30.0
-
-
-class ApiServerEmulator(kmock.KubernetesEmulator):
-    """kmock's emulator plus the fields the API server fills in on create, and programmable rejections.
-
-    `reject[(plural, owner name)] = (code, message)` answers a create of that plural owned by that resource with a
-    Kubernetes Status (what an admission webhook or a ResourceQuota answers) and stores nothing. kmock's own DSL
-    can program a 403 for a POST, but its emulator stores the object before any reaction answers, so a rejected
-    Job would still appear in lists; answering here, before the emulator, is what a real API server does.
-    """
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.reject: dict[tuple[str, str], tuple[int, str]] = {}
-        self.rejected: list[str] = []  # names of the objects refused, one entry per attempt
-
-    async def _handle(self, request: Any) -> Any:
-        if request.action == kmock.action.CREATE and isinstance(request.data, dict):
-            meta = request.data.setdefault("metadata", {})
-            for ref in meta.get("ownerReferences") or []:
-                rule = self.reject.get((request.resource.plural if request.resource else "", ref.get("name")))
-                if rule is not None:
-                    self.rejected.append(meta.get("name", ""))
-                    code, message = rule
-                    return aiohttp.web.json_response(
-                        {"kind": "Status", "apiVersion": "v1", "status": "Failure", "message": message,
-                         "reason": "Forbidden" if code == 403 else "Invalid", "code": code}, status=code)
-            if not meta.get("name") and meta.get("generateName"):
-                meta["name"] = meta["generateName"] + uuid.uuid4().hex[:5]
-            if request.namespace:
-                meta.setdefault("namespace", request.namespace)
-            meta.setdefault("uid", str(uuid.uuid4()))
-            meta.setdefault("resourceVersion", "1")
-            meta.setdefault("creationTimestamp", dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
-        return await super()._handle(request)
-
-
-class Cluster:
-    """An emulated API server on a background event loop, and a tiny JSON client for the tests."""
-
-    def __init__(self) -> None:
-        self.url = ""
-        self.emulator: Any = None  # the ApiServerEmulator, once serving
-        self._ready = threading.Event()
-        self._stop: asyncio.Event | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._serve()), daemon=True)
-        self._thread.start()
-        if not self._ready.wait(10):
-            raise RuntimeError("kmock did not start")
-
-    async def _serve(self) -> None:
-        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
-        async with ApiServerEmulator() as emulator, kmock.Server(emulator) as server:
-            self.emulator = emulator
-            emulator.resources.load_bundled()
-            for kind, info in KIND_INFO.items():
-                emulator.resources[f"{API_GROUP}/{API_VERSION}/{info.plural}"] = dict(
-                    kind=kind, singular=info.singular, namespaced=True, subresources={"status"},
-                    verbs={"get", "list", "watch", "create", "patch", "update", "delete"})
-            emulator.resources["kubeflow.org/v1/pytorchjobs"] = dict(
-                kind="PyTorchJob", singular="pytorchjob", namespaced=True, subresources={"status"},
-                verbs={"get", "list", "watch", "create", "patch", "update", "delete"})
-            self.url = str(server.url).rstrip("/")
-            self._ready.set()
-            await self._stop.wait()
-
-    def close(self) -> None:
-        if self._loop and self._stop:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(5)
-
-    def request(self, method: str, path: str, body: Any = None, content_type: str = "application/json") -> Any:
-        data = json.dumps(body).encode() if body is not None else None
-        req = urllib.request.Request(self.url + path, data=data, method=method,
-                                     headers={"Content-Type": content_type})
-        # Generous: on a loaded 2-core machine the in-process emulator also serves the operator's every pass.
-        with urllib.request.urlopen(req, timeout=60) as resp:
-            return json.loads(resp.read() or b"null")
-
-    def create(self, obj: dict[str, Any]) -> dict[str, Any]:
-        return self.request("POST", _collection(obj["apiVersion"], obj["kind"]), obj)
-
-    def list(self, api_version: str, kind: str) -> list[dict[str, Any]]:
-        return self.request("GET", _collection(api_version, kind))["items"]
-
-    def get(self, api_version: str, kind: str, name: str) -> dict[str, Any]:
-        return self.request("GET", f"{_collection(api_version, kind)}/{name}")
-
-    def delete(self, obj: dict[str, Any]) -> None:
-        self.request("DELETE", f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}")
-
-    def patch_status(self, obj: dict[str, Any], status: dict[str, Any]) -> None:
-        path = f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}/status"
-        self.request("PATCH", path, {"status": status}, "application/merge-patch+json")
-
-    def kubeconfig(self, path: Path) -> Path:
-        path.write_text(json.dumps({
-            "apiVersion": "v1", "kind": "Config", "current-context": "kmock",
-            "clusters": [{"name": "kmock", "cluster": {"server": self.url}}],
-            "users": [{"name": "u", "user": {"token": "test-token"}}],
-            "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "u", "namespace": NS}}],
-        }))
-        return path
-
-
-_PLURALS = {"Job": ("batch/v1", "jobs"), "PyTorchJob": ("kubeflow.org/v1", "pytorchjobs"),
-            "Event": ("v1", "events"), **{k: (GROUP_VERSION, i.plural) for k, i in KIND_INFO.items()}}
-
-
-def _collection(api_version: str, kind: str) -> str:
-    prefix = "/api/v1" if api_version == "v1" else f"/apis/{api_version}"
-    return f"{prefix}/namespaces/{NS}/{_PLURALS[kind][1]}"
-
-
-def wait_for(what: str, probe: Callable[[], Any], timeout: float = TIMEOUT) -> Any:
-    """Poll `probe` until it returns something truthy; fail naming `what` after `timeout`."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = probe()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
-
-
-# The operator image carries none of these (issue 13): the operator runs with their import made impossible, so
-# any pass that would import one fails here (`sys.modules[name] = None` makes `import name` raise).
-HEAVY = ("gymnasium", "gym", "scipy", "pyarrow", "torch", "stable_baselines3", "sb3_contrib", "numpy")
-RUN_OPERATOR = ("import runpy, sys\n"
-                f"for name in {HEAVY!r}:\n"
-                "    sys.modules[name] = None\n"
-                "runpy.run_module('ldm_operator', run_name='__main__', alter_sys=True)\n")
-
-
-class Operator:
-    """`python -m ldm_operator` as a subprocess, with the libraries its image lacks blocked (HEAVY); start/stop at
-    will (a restart is stop + start)."""
-
-    def __init__(self, kubeconfig: Path, log: Path, env: dict[str, str]) -> None:
-        self.kubeconfig, self.log, self.extra = kubeconfig, log, env
-        self.proc: subprocess.Popen[bytes] | None = None
-        self.liveness = ""
-
-    def start(self) -> None:
-        self.liveness = f"http://127.0.0.1:{free_port()}/healthz"
-        env = {**os.environ, "KUBECONFIG": str(self.kubeconfig), "PYTHONPATH": str(ROOT / "operator"),
-               "LDM_LIVENESS": self.liveness, "LDM_OPERATOR_INTERVAL": "0.3", "LDM_WATCH_TIMEOUT": "5",
-               "LDM_MAX_RETRIES": "1", "LDM_RETRY_BACKOFF_S": "0.2", **self.extra}
-        self.proc = subprocess.Popen([sys.executable, "-c", RUN_OPERATOR], env=env, cwd=ROOT,
-                                     stdout=self.log.open("ab"), stderr=subprocess.STDOUT)
-
-    def alive(self) -> bool:
-        try:
-            with urllib.request.urlopen(self.liveness, timeout=2) as resp:
-                return resp.status == 200
-        except (urllib.error.URLError, ConnectionError, OSError):
-            return False
-
-    def stop(self, sig: str = "kill") -> None:
-        if self.proc is not None:
-            self.proc.kill() if sig == "kill" else self.proc.terminate()
-            self.proc.wait(15)
-            self.proc = None
-
-
-@pytest.fixture(scope="module")
-def cluster():
-    c = Cluster()
-    yield c
-    c.close()
-
-
-@pytest.fixture(scope="module")
-def operator(cluster: Cluster, tmp_path_factory: pytest.TempPathFactory):
-    """One operator process for the module (tests use distinct resources; one test restarts it)."""
-    tmp = tmp_path_factory.mktemp("operator")
-    # As a Helm install gives it: the chart requires storage.uri (the store of specs that keep the local default).
-    op = Operator(cluster.kubeconfig(tmp / "kubeconfig.json"), tmp / "operator.log",
-                  {"LDM_STORAGE_URI": str(tmp / "store")})
-    op.start()
-    wait_for("the operator's liveness endpoint", op.alive)
-    yield op
-    op.stop()
-    if os.environ.get("LDM_SHOW_OPERATOR_LOG"):
-        print((tmp / "operator.log").read_text()[-20000:])
+from ldm_core.specs import GROUP_VERSION  # noqa: E402
 
 
 def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
@@ -251,10 +67,12 @@ def run_job(cluster: Cluster, job: dict[str, Any]) -> subprocess.CompletedProces
         container = job["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]["containers"][0]
     else:
         container = job["spec"]["template"]["spec"]["containers"][0]
-    script = ROOT / "jobs" / Path(container["command"][-1]).name
+    # `ldmctl …` as `python -m ldm_core.cli …` of this interpreter; a PyTorchJob's master alone, without torchrun
+    command = container["command"]
+    ldmctl_args = command[command.index("ldmctl") + 1:]
     env = {k: v for k, v in os.environ.items() if k not in ("LDM_ENV_SERVER", "WORLD_SIZE", "RANK")}
-    proc = subprocess.run([sys.executable, str(script), *container["args"]], cwd=ROOT, timeout=600,
-                          capture_output=True, text=True, env=env)
+    proc = subprocess.run([sys.executable, "-m", "ldm_core.cli", *ldmctl_args, *container["args"]], cwd=ROOT,
+                          timeout=600, capture_output=True, text=True, env=env)
     finish(cluster, job, ok=proc.returncode == 0, message=proc.stderr.strip().splitlines()[-1] if
            proc.returncode and proc.stderr.strip() else "")
     return proc
@@ -361,7 +179,7 @@ def test_failing_job_is_retried_then_reported(cluster: Cluster, operator: Operat
     assert sidecar["restartPolicy"] == "Always" and sidecar["securityContext"]["runAsNonRoot"]
     assert pod["automountServiceAccountToken"] is False
     trainer = pod["containers"][0]
-    assert trainer["command"][-1].endswith("jobs/refpolicy.py")
+    assert trainer["command"] == ["ldmctl", "internal", "unit", "refrun"]
     assert {"name": "LDM_ENV_SERVER", "value": "tcp://127.0.0.1:5555"} in trainer["env"]
     assert trainer["envFrom"] == [{"secretRef": {"name": "s3-creds"}}]
 
@@ -388,7 +206,7 @@ def test_envlibrary_probe_job_runs_in_the_library_image(cluster: Cluster, operat
     pod = job["spec"]["template"]["spec"]
     assert pod["initContainers"][0]["image"] == "registry.example/envlib-my:1.0"
     assert pod["initContainers"][0]["securityContext"]["readOnlyRootFilesystem"] is True
-    assert pod["containers"][0]["command"][-1].endswith("jobs/probe.py")
+    assert pod["containers"][0]["command"] == ["ldmctl", "internal", "unit", "probe"]
     wait_for("phase Running", lambda: phase_of(cluster, lib, "Running"))
 
 
@@ -429,7 +247,7 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
     time.sleep(1.5)  # several reconcile ticks of the new process
     assert sorted(j["metadata"]["name"] for j in children(cluster, "batch/v1", "Job", sweep)) == names
 
-    # 4. the trial Jobs "run": the real jobs/trial.py with the Job's own arguments (tiny budget; its env
+    # 4. the trial Jobs "run": the real `ldmctl internal unit trial` with the Job's own arguments (tiny budget; its env
     #    server is a local subprocess here instead of the sidecar) writes real results to storage.
     for job in trials:
         proc = run_job(cluster, job)
@@ -442,7 +260,7 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
     rank = wait_for("the rank Job", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)
                                              if _unit_arg(j)["kind"] == "rank"])[0]
     assert_valid(rank)
-    assert rank["spec"]["template"]["spec"]["containers"][0]["command"][-1].endswith("jobs/rank.py")
+    assert rank["spec"]["template"]["spec"]["containers"][0]["command"] == ["ldmctl", "internal", "unit", "rank"]
     assert "initContainers" not in rank["spec"]["template"]["spec"]
     assert run_job(cluster, rank).returncode == 0
     runs = wait_for("RefPolicyRuns", lambda: children(cluster, GROUP_VERSION, "RefPolicyRun", sweep))
@@ -460,7 +278,8 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
 
     # 6. the RefPolicyRun's own Job runs → the run succeeds; then the sweep's curation Job → the sweep succeeds.
     ref_job = wait_for("the reference-run Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
-    assert ref_job["spec"]["template"]["spec"]["containers"][0]["command"][-1].endswith("jobs/refpolicy.py")
+    assert ref_job["spec"]["template"]["spec"]["containers"][0]["command"] == ["ldmctl", "internal", "unit",
+                                                                              "refrun"]
     assert run_job(cluster, ref_job).returncode == 0
     wait_for("RefPolicyRun Succeeded", lambda: phase_of(cluster, run, "Succeeded"))
     curate = wait_for("the curation Job", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)

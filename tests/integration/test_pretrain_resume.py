@@ -32,8 +32,10 @@ def _resource(dataset: str, output: Path) -> str:
 
 def _worker(resource: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen([sys.executable, str(REPO / "jobs" / "pretrain.py"), "--resource", resource,
-                             "--no-progress"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # what a PyTorchJob replica runs (`ldmctl internal pretrain`), as `python -m ldm_core.cli` of this interpreter
+    return subprocess.Popen([sys.executable, "-m", "ldm_core.cli", "internal", "pretrain", "--resource", resource,
+                             "--no-progress"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
 
 
 def _finish(proc: subprocess.Popen) -> dict:

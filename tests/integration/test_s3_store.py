@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import socket
-import struct
-import threading
 import time
 
 import boto3
 import numpy as np
 import pytest
+from helpers.tcp_proxy import TcpProxy
 
 from ldm_core.data.schema import shard_schema
 from ldm_core.data.shards import ShardError, StreamArrays, read_stream, to_arrays, write_stream
@@ -18,88 +16,6 @@ from ldm_core.storage_s3 import MIN_PART_SIZE, S3Store
 from ldm_core.train.distributed import free_port
 
 BUCKET = "ldm-test"
-
-
-class FlakyProxy:
-    """TCP proxy to `target`: the first `fail` connections get an HTTP 503 and are closed (fail=-1: all);
-    `cut(seconds)` drops every open connection and resets new ones for that long (an outage)."""
-
-    def __init__(self, target: tuple[str, int], fail: int = 0) -> None:
-        self.target, self.fail, self.failed = target, fail, 0
-        self.cut_until = 0.0
-        self.reset = 0
-        self.open: set[socket.socket] = set()
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(64)
-        self.port = self.sock.getsockname()[1]
-        self.lock = threading.Lock()
-        threading.Thread(target=self._serve, daemon=True).start()
-
-    @property
-    def endpoint(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def _serve(self) -> None:
-        while True:
-            try:
-                conn, _ = self.sock.accept()
-            except OSError:
-                return
-            threading.Thread(target=self._handle, args=(conn,), daemon=True).start()
-
-    def cut(self, seconds: float) -> None:
-        """An outage from now on for `seconds`: open connections are dropped, new ones reset."""
-        with self.lock:
-            self.cut_until = time.monotonic() + seconds
-            for s in list(self.open):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
-
-    def _handle(self, conn: socket.socket) -> None:
-        if time.monotonic() < self.cut_until:
-            with self.lock:
-                self.reset += 1
-            conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # RST on close
-            conn.close()
-            return
-        with self.lock:
-            refuse = self.fail < 0 or self.failed < self.fail
-            if refuse:
-                self.failed += 1
-        if refuse:
-            try:
-                conn.recv(65536)
-                conn.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
-            finally:
-                conn.close()
-            return
-        upstream = socket.create_connection(self.target)
-        with self.lock:
-            self.open.update((conn, upstream))
-
-        def pipe(a: socket.socket, b: socket.socket) -> None:
-            try:
-                while data := a.recv(65536):
-                    b.sendall(data)
-            except OSError:
-                pass
-            finally:
-                for s in (a, b):
-                    try:
-                        s.shutdown(socket.SHUT_RDWR)
-                    except OSError:
-                        pass
-                with self.lock:
-                    self.open.difference_update((a, b))
-
-        threading.Thread(target=pipe, args=(upstream, conn), daemon=True).start()
-        pipe(conn, upstream)
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +46,7 @@ def test_roundtrip_and_prefix(moto):
 
 def test_transient_outage_is_retried(moto):
     target, endpoint = moto
-    proxy = FlakyProxy(target, fail=3)
+    proxy = TcpProxy(target, fail=3)
     store = S3Store(BUCKET, "t2", endpoint=proxy.endpoint, max_attempts=5)
     store.put_bytes("obj", b"payload")
     assert proxy.failed == 3
@@ -140,7 +56,7 @@ def test_transient_outage_is_retried(moto):
 
 def test_lasting_outage_fails_clearly_and_leaves_nothing(moto):
     target, endpoint = moto
-    proxy = FlakyProxy(target, fail=-1)
+    proxy = TcpProxy(target, fail=-1)
     store = S3Store(BUCKET, "t3", endpoint=proxy.endpoint, max_attempts=3, retry_window=0)
     with pytest.raises(StorageError, match=r"s3://ldm-test/t3/obj.*and 3 attempts.*kept at"):
         store.put_bytes("obj", b"payload")
@@ -217,7 +133,7 @@ def test_refpolicy_run_to_s3_through_outages(moto):
     from ldm_core.specs import parse_document
 
     target, endpoint = moto
-    proxy = FlakyProxy(target, fail=2)
+    proxy = TcpProxy(target, fail=2)
 
     def resource(prefix, ep):
         return parse_document({
@@ -237,7 +153,7 @@ def test_refpolicy_run_to_s3_through_outages(moto):
         table = read_stream(store, m.streams[0])
         assert table.num_rows == m.streams[0].transitions
 
-        dead = FlakyProxy(target, fail=-1)
+        dead = TcpProxy(target, fail=-1)
         os.environ.update(LDM_S3_RETRY_WINDOW="0", LDM_S3_MAX_ATTEMPTS="2")
         with pytest.raises(StorageError, match="s3://ldm-test/t8/runs/.*manifest.json"):
             run_refpolicy(resource("t8", dead.endpoint))
@@ -253,7 +169,7 @@ def test_outage_longer_than_botocore_retries_is_survived(moto):
     """The fault of issue 15: a proxy cut for 8 s (more than the ~6 s that lost a trial's result before) while
     objects are written and read; the retry window rides it out and nothing is lost."""
     target, _ = moto
-    proxy = FlakyProxy(target)
+    proxy = TcpProxy(target)
     store = S3Store(BUCKET, "t9", endpoint=proxy.endpoint, max_attempts=3, retry_window=60)
     store.put_json("before.json", {"ok": 1})
     proxy.cut(8.0)
@@ -267,7 +183,7 @@ def test_outage_longer_than_botocore_retries_is_survived(moto):
 
 def test_failed_write_is_kept_locally_and_published_by_the_next_run(moto):
     target, endpoint = moto
-    proxy = FlakyProxy(target, fail=-1)
+    proxy = TcpProxy(target, fail=-1)
     down = S3Store(BUCKET, "t10", endpoint=proxy.endpoint, max_attempts=2, retry_window=0)
     with pytest.raises(StorageError, match=r"t10/trials/a.json.*kept at .* written by the next run"):
         down.put_json("trials/a.json", {"score": 2.0})

@@ -178,6 +178,9 @@ def test_envs_without_time_limit_reported_and_library_default_applies():
 
 
 @pytest.mark.slow
+# ~18k env round trips (training, relabelling, two protocol evaluations): 27 s at load 4.7 and 89 s at load 7 on 2
+# cores, but past the suite's 900 s at load 25-33, where each round trip waits for the env server to be scheduled
+@pytest.mark.timeout(2400)
 def test_real_run_with_a_degenerate_final_policy_is_dropped_and_the_paper_rules_keep_it(tmp_path, degenerate_dqn):
     """A real reference run (PPO on CartPole, learning: its improvement test passes) whose final policy is made
     degenerate — replaced by a candidate trained for a handful of updates — is dropped by the final-policy check
@@ -202,3 +205,74 @@ def test_real_run_with_a_degenerate_final_policy_is_dropped_and_the_paper_rules_
     assert f"{degenerate.mean:.4g}" in dropped.reason and f"{m.stats.last10_mean:.4g}" in dropped.reason
     paper = build_dataset(store, "p", run_ids=[m.run_id, "degenerate"], final_policy_check=False)
     assert len(paper.included) == 2
+
+
+@pytest.fixture(scope="module")
+def pong_a2c():
+    """C1 (A2C) trained a few updates on ALE Pong behind the atari library's learner wrappers (84x84 grey, 4
+    stacked): its policy saw (4, 84, 84) observations, while the run records the env's (210, 160, 3)."""
+    from ldm_core.autorl.trial import train
+
+    model, recorder = train("C1", "atari", "ALE/Pong-v5", 16, 1, 0)
+    recorder.close()
+    return model, recorder.observation_space, recorder.action_space
+
+
+def _pong_manifest(obs_space, act_space, wrappers):
+    from ldm_core.envs.wire import space_to_json
+
+    m = manifest("pong", 0, 0, None, env="ALE/Pong-v5", candidate="C1")
+    return m.model_copy(update={"library": "atari", "observation_space": space_to_json(obs_space),
+                                "action_space": space_to_json(act_space), "policy_key": "runs/pong/policy.zip",
+                                "learner_wrappers": wrappers})
+
+
+def test_ale_policy_with_learner_wrappers_loads_on_the_learner_view(tmp_path, pong_a2c):
+    """The run manifest records the env's own space; `load_run_policy` rebuilds the policy on the view it trained
+    on (the recorded learner wrappers, or the catalog's for a manifest written before they were recorded) and
+    predicts what the trained model predicts on the learner's view of real Pong frames."""
+    from ldm_core.autorl.learner import LearnerView
+    from ldm_core.autorl.teacher import load_policy, load_run_policy, save_policy
+    from ldm_core.envs.launch import make_env
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.evaluate.diagnosis import load_teachers
+
+    model, obs_space, act_space = pong_a2c
+    assert obs_space.shape == (210, 160, 3) and model.observation_space.shape == (4, 84, 84)
+    store = LocalStore(tmp_path)
+    save_policy(model, store, "pong")
+    wrappers = [w.model_dump() for w in get_library("atari").spec.learnerWrappers]
+    view = LearnerView(wrappers, obs_space, 1)
+    env = make_env("atari", "ALE/Pong-v5", seed=0)
+    try:
+        obs, _ = env.reset(seed=0)
+        frames = [view.replay_step(obs[None], None)[0]]
+        for t in range(40):
+            obs, *_ = env.step(int(act_space.sample()) if t % 3 else 2)
+            frames.append(view.replay_step(obs[None], np.zeros(1, bool))[0])
+    finally:
+        env.close()
+    batch = np.stack(frames)
+    assert batch.shape == (41, 84, 84, 4)
+    expected = model.predict(batch, deterministic=True)[0]
+    for recorded in (wrappers, None):  # None: a manifest from before learner wrappers were recorded
+        m = _pong_manifest(obs_space, act_space, recorded)
+        loaded = load_run_policy(store, m)
+        assert loaded.observation_space.shape == (4, 84, 84)
+        assert np.array_equal(loaded.predict(batch, deterministic=True)[0], expected)
+    # without the wrappers the rebuilt policy would not fit its weights: a clear error naming both shapes
+    with pytest.raises(ValueError, match=r"trained on observations of shape \(4, 84, 84\).*\(3, 210, 160\)"):
+        load_policy(store, "pong", "C1", obs_space, act_space)
+    # the evaluation's consumer: the anchor run's teacher loads
+    store.put_json(manifest_key("pong"), _pong_manifest(obs_space, act_space, wrappers).model_dump())
+    teachers, missing = load_teachers(store, {"atari/ALE/Pong-v5": "pong"})
+    assert not missing and teachers["atari/ALE/Pong-v5"].model.observation_space.shape == (4, 84, 84)
+
+
+def test_ale_final_policy_evaluation_acts_on_the_learner_view(pong_a2c):
+    """The protocol's rollouts feed the teacher the learner's view (a frame stack restarted per episode)."""
+    from ldm_core.autorl.teacher import evaluate_final_policy
+
+    model, _, _ = pong_a2c
+    ev = evaluate_final_policy(model, "atari", "ALE/Pong-v5", rollouts=1, episodes=2, seed=3, max_steps=30)
+    assert [len(r) for r in ev.returns] == [2] and all(n == 30 for ro in ev.lengths for n in ro)

@@ -8,8 +8,16 @@ from typer.testing import CliRunner
 
 from ldm_core.cli import app
 from ldm_core.envs.libraries import get_library
-from ldm_core.imagebuild import BuildSettings, host_pip_settings
-from ldm_core.images import ENV_SERVER_FILES, envlib_containerfile, envlib_image_ref, envlib_image_tag
+from ldm_core.imagebuild import PROJECT_IMAGES, REPO_ROOT, BuildSettings, host_pip_settings
+from ldm_core.images import (
+    ENV_SERVER_FILES,
+    PIP_BUILD_STAGE,
+    PIP_SOURCE_KEYS,
+    envlib_containerfile,
+    envlib_image_ref,
+    envlib_image_tag,
+    pip_variable,
+)
 
 # An OCI tag: [A-Za-z0-9_][A-Za-z0-9_.-]{0,127}
 TAG = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,127}$")
@@ -68,6 +76,23 @@ def test_host_pip_settings_become_build_args_and_read_only_mounts(tmp_path, monk
     docker = host_pip_settings("docker")  # no bind mounts in `docker build`: local sources are left out
     assert docker.mounts == [] and "PIP_FIND_LINKS" not in docker.args
     assert docker.args["PIP_EXTRA_INDEX_URL"] == "https://example.org/simple"
+
+
+def test_every_build_stage_declares_the_builders_pip_settings(monkeypatch) -> None:
+    """One definition of a build stage's pip settings (ldm_core.images.PIP_BUILD_STAGE): the generated
+    Containerfile renders it, the project's Containerfiles are built as they are (no render step), so this pins
+    their copy to it, and every build argument the builder passes is one they declare."""
+    for key in PIP_SOURCE_KEYS:
+        monkeypatch.setenv(pip_variable(key), "https://example.org/simple" if key.endswith("url") else "7")
+    passed = host_pip_settings("docker").args
+    assert sorted(passed) == sorted(pip_variable(k) for k in PIP_SOURCE_KEYS)
+    texts = {"generated": envlib_containerfile(get_library("classic-control"))}
+    texts.update({path: (REPO_ROOT / path).read_text() for path in sorted(set(PROJECT_IMAGES.values()))})
+    for where, text in texts.items():
+        build_stage = text.split("\nFROM ${BASE}\n", 1)[0]
+        assert PIP_BUILD_STAGE in build_stage, f"{where}: its pip settings differ from ldm_core.images.PIP_BUILD_STAGE"
+        declared = set(re.findall(r"^ARG (PIP_[A-Z_]+)", build_stage, re.M))
+        assert declared == set(passed), where
 
 
 def test_missing_paths_are_not_mounted() -> None:

@@ -99,3 +99,11 @@ def test_teacher_normalised_score():
                   diagnosis=Diagnosis(teacher_return=400.0))
     assert e.score == pytest.approx(2.0) and e.teacher_score == pytest.approx(0.5)
     assert EnvResult(library="l", env_id="e", episode_returns=[[1.0]], poor=0.0, reference=1.0).teacher_score is None
+
+
+@pytest.mark.parametrize("teacher", [-309.3, -179.8])
+def test_no_teacher_normalised_score_when_the_teacher_is_no_better_than_poor(teacher: float):
+    # Acrobot's dropped A2C run (docs/curation.md): poor -179.8, teacher -309.3; a model at -396 would "score" 167%
+    e = EnvResult(library="l", env_id="e", episode_returns=[[-396.3]], poor=-179.8, reference=-135.2,
+                  diagnosis=Diagnosis(teacher_return=teacher))
+    assert e.score is not None and e.score < 0 and e.teacher_score is None

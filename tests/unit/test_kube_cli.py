@@ -116,7 +116,7 @@ def test_apply_dry_run_children_with_an_observed_catalog_shows_the_trials(tmp_pa
     assert len(trials) == 2
     for job in trials:
         container = job["spec"]["template"]["spec"]["containers"][0]
-        assert container["command"][-1].endswith("jobs/trial.py")
+        assert container["command"] == ["ldmctl", "internal", "unit", "trial"]
         unit = json.loads(container["args"][container["args"].index("--unit") + 1])
         assert unit["kind"] == "trial" and unit["args"]["candidate"] in ("C1", "C8")
         assert job["spec"]["template"]["spec"]["initContainers"][0]["name"] == "env-server"

@@ -53,7 +53,7 @@ def test_env_server_listens_where_the_kubelet_probes() -> None:
     run = RefPolicyRun(metadata={"name": "r"}, spec={"library": "minigrid", "envId": "MiniGrid-Empty-5x5-v0",
                                                      "candidate": "C1"})
     for job in (probe_job(owner("EnvLibrary", "minigrid"), LIB, 0, S),
-                unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refpolicy", [], S, LIB)):
+                unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, LIB)):
         pod = _pod(job)
         (sidecar,) = pod["initContainers"]
         host, port = _listen(sidecar["args"])

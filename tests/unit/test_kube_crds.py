@@ -20,7 +20,7 @@ EXAMPLES = sorted(ROOT.glob("examples/**/*.yaml"))
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_committed_crd_equals_generated(kind: str) -> None:
     path = CRD_DIR / crd_filename(kind)
-    assert path.read_text() == render(crd(kind)), f"{path} is stale: run python -m ldm_core.kube.crds --out {CRD_DIR}"
+    assert path.read_text() == render(crd(kind)), f"{path} is stale: run ldmctl crds --out {CRD_DIR}"
 
 
 @pytest.mark.parametrize("doc", all_crds(), ids=lambda d: d["metadata"]["name"])

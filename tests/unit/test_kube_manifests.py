@@ -39,7 +39,7 @@ def test_unit_job_security_and_storage() -> None:
     run = RefPolicyRun(metadata={"name": "r"}, spec={"library": "classic-control", "envId": "CartPole-v1",
                                                      "candidate": "C1"})
     lib = EnvLibrary(metadata={"name": "classic-control"}, spec={"envIds": ["CartPole-v1"]})
-    job = unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refpolicy", [], S, lib)
+    job = unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, lib)
     assert manifest_errors(job) == []
     pod = job["spec"]["template"]["spec"]
     assert pod["automountServiceAccountToken"] is False and job["spec"]["backoffLimit"] == 0

@@ -4,9 +4,9 @@ operator's own imports stay light"; issue 13: the operator image carries none of
 A subprocess makes those imports impossible (`sys.modules[name] = None` before anything is imported), loads the
 operator's modules and steps a CandidateSweep as a reconcile pass does: the probe's catalog holds the spaces as
 JSON, compatibility is decided from it, the trial units become Jobs, and once the trials' results exist the
-planner asks for the rank unit — a Job running `jobs/rank.py` — instead of ranking in the operator. The rank unit
-itself (scipy's Welch tests) runs in this test process, as a Job's container would, and the next blocked pass
-goes on to the RefPolicyRuns.
+planner asks for the rank unit — a Job running `ldmctl internal unit rank` — instead of ranking in the operator.
+The rank unit itself (scipy's Welch tests) runs in this test process, as a Job's container would, and the next
+blocked pass goes on to the RefPolicyRuns.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ for name in HEAVY:
     sys.modules[name] = None  # `import name` now raises ImportError
 
 import ldm_operator.reconcile  # noqa: F401  the operator's own modules
+import ldm_operator.watch  # noqa: F401  the event-driven handlers, registry, dispatcher
 from ldm_core.kube import manifests
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.pipeline import machine
@@ -76,7 +77,7 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
     store = LocalStore(tmp_path)
     first = blocked_pass(tmp_path)
     (probe,) = [units.Unit.from_json(u) for u in first["units"]]
-    assert probe.kind == "probe" and first["jobs"][0]["command"][-1].endswith("jobs/probe.py")
+    assert probe.kind == "probe" and first["jobs"][0]["command"] == ["ldmctl", "internal", "unit", "probe"]
     # the probe Job (in the library's image) writes the catalog: spaces as JSON descriptions
     store.put_json(probe.done_key, {"library": "classic-control", "spec": probe.args["library"]["spec"],
                                     "envs": [{"id": "CartPole-v1", "ok": True, "usable": True,
@@ -87,7 +88,7 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
     trials = [units.Unit.from_json(u) for u in second["units"]]
     # C12 (SAC) needs Box actions: decided from the catalog's JSON `type`, no gymnasium in the process
     assert second["reason"] == "TrialsRunning" and sorted({u.args["candidate"] for u in trials}) == ["C1", "C7"]
-    assert len(trials) == 4 and all(j["kind"] == "Job" and j["command"][-1].endswith("jobs/trial.py")
+    assert len(trials) == 4 and all(j["kind"] == "Job" and j["command"] == ["ldmctl", "internal", "unit", "trial"]
                                     and j["sidecar"] for j in second["jobs"])
     for i, u in enumerate(trials):  # what the trial Jobs write (one candidate clearly better)
         returns = [float(i // 2 * 100 + k) for k in range(20)]
@@ -98,7 +99,7 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
     third = blocked_pass(tmp_path)
     (rank,) = [units.Unit.from_json(u) for u in third["units"]]
     assert third["phase"] == "Running" and rank.kind == "rank" and rank.done_key == layout.sweep_result_key("light")
-    assert third["jobs"] == [{"kind": "Job", "command": ["python", "/app/jobs/rank.py"], "sidecar": False}]
+    assert third["jobs"] == [{"kind": "Job", "command": ["ldmctl", "internal", "unit", "rank"], "sidecar": False}]
     assert not store.exists(layout.sweep_result_key("light")), "the operator does not rank"
 
     units.run_unit(rank)  # the rank Job's work: scipy runs here, as in the trainer image

@@ -86,6 +86,47 @@ def test_trials_honour_parallelism_and_storage_is_the_record(tmp_path):
     assert len(machine.step(sweep(tmp_path), observed()).actions) == 3
 
 
+class CountingStore(LocalStore):
+    """A local store that counts the calls a pass makes (what would be S3 requests)."""
+
+    def __init__(self, root):
+        super().__init__(root)
+        self.calls: dict[str, int] = {}
+
+    def _count(self, name):
+        self.calls[name] = self.calls.get(name, 0) + 1
+
+    def exists(self, key):
+        self._count("exists")
+        return super().exists(key)
+
+    def get_json(self, key):
+        self._count("get_json")
+        return super().get_json(key)
+
+    def list(self, prefix=""):
+        self._count("list")
+        return super().list(prefix)
+
+
+def test_tally_lists_the_records_of_many_units_once(tmp_path):
+    sw = sweep(tmp_path, seeds=list(range(10)))
+    probed(tmp_path, sw)
+    trials = [a.unit for a in machine.step(sw, observed()).actions]
+    assert len(trials) == 20
+    store = CountingStore(tmp_path)
+    for u in trials[:5]:
+        store.put_json(u.done_key, {"id": u.id})
+    store.put_json(trials[5].failure_key, {"error": "EnvServerError: died", "deterministic": False})
+    t = machine.tally(trials, store, observed())
+    assert len(t.done) == 5 and len(t.todo) == 15 and not t.failed
+    # one listing of the sweep's folder; a GET only for the one failure record; no per-unit existence check
+    assert store.calls == {"list": 1, "get_json": 1}
+    # a single unit keeps the direct check (no listing of a folder for one key)
+    store.calls.clear()
+    assert machine.tally(trials[:1], store, observed()).done == trials[:1] and store.calls == {"exists": 1}
+
+
 def test_deterministic_failure_record_fails_the_resource_without_retry(tmp_path):
     run = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "RefPolicyRun", "metadata": {"name": "r"},
                           "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C12",
@@ -142,10 +183,10 @@ def test_pretrainjob_waits_for_its_sweeps_then_curates_them(tmp_path):
 
 def test_unit_entrypoint_exit_status_says_deterministic(tmp_path):
     bad = units.Unit("trial", "t", {"storage": {"uri": str(tmp_path)}}, "x.json", "failed/t.json")
-    proc = subprocess.run([sys.executable, str(ROOT / "jobs" / "probe.py"), "--unit", bad.arg()],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == units.EXIT_DETERMINISTIC and "runs trial units" not in proc.stderr
-    assert "this entrypoint runs probe units" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", bad.arg()],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == units.EXIT_DETERMINISTIC and proc.stdout == ""
+    assert "`ldmctl internal unit probe` runs probe units, got a trial unit" in proc.stderr
 
 
 def test_operator_planning_imports_stay_light():

@@ -10,11 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from ldm_core.bench.loader import write_bench_dataset
 from ldm_core.data.cache import InPlaceShards, ShardCache, shard_source
 from ldm_core.data.schema import DatasetManifest
 from ldm_core.data.streaming import Catalog, StreamingWindows, epoch_plan
 from ldm_core.data.training_data import InMemoryData, StreamingData, open_training_data
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
+from ldm_core.layout import dataset_key
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import LocalStore, open_store
 from ldm_core.train.distributed import spawn_local
@@ -234,3 +236,43 @@ def test_lazy_images_match_the_decoded_column(tmp_path: Path) -> None:
         assert torch.equal(b.image, ref.image) and torch.equal(b.target, ref.target)
     assert w.images.bytes <= 3 * 1024 * 12288
     w.close()
+
+
+def test_windows_across_image_shard_boundaries_match_the_decoded_column(tmp_path: Path) -> None:
+    # shards of 1,000 rows, context 600: most windows run into the next shard (the unit's tail, lazy images)
+    store = open_store(str(tmp_path))
+    write_bench_dataset(store, 30 * 2**20, runs=1, streams=1, rows_per_shard=1000, image=True, name="img")
+    uri = store.url(dataset_key("img"))
+    ds = WindowDataset.load(uri, 600)
+    catalog, _ = _catalog(uri, context=600)
+    assert len(catalog.units) >= 2
+    w = StreamingWindows(catalog, InPlaceShards(store), micro_batch=4, seed=2, buffer_bytes=10**8,
+                         image_cache_bytes=10**8)
+    crossing = 0
+    for _ in range(6):
+        b = w.next_batch()
+        k = np.array([s for s, _ in w.last_windows])
+        starts = np.array([a for _, a in w.last_windows])
+        ref = ds.assemble(k, starts)
+        assert torch.equal(b.image, ref.image) and _same(b, ref)
+        crossing += int(((starts % 1000) > 400).sum())
+    assert crossing > 0
+    w.close()
+
+
+def test_in_place_reader_checks_each_shard_once_and_names_a_corrupt_or_missing_one(tmp_path: Path) -> None:
+    uri = write_synthetic_dataset(open_store(str(tmp_path)), runs=1, streams=1, steps=300, name="one")
+    catalog, store = _catalog(uri)
+    shard = catalog.streams[0].info.shards[0]
+    source = InPlaceShards(store)
+    path = source.path(shard)
+    assert source.stats.read_bytes == path.stat().st_size
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    assert source.path(shard) == path  # checked once per process: not read again
+    with pytest.raises(Exception, match=f"{shard.key}.*corrupt"):
+        InPlaceShards(store).path(shard)
+    path.unlink()
+    with pytest.raises(Exception, match=f"{shard.key}.*missing"):
+        InPlaceShards(store).path(shard)

@@ -2,13 +2,27 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import numpy as np
 import pytest
 import torch
 
+from ldm_core.data.batch import Batch
 from ldm_core.data.schema import DatasetManifest, RunManifest
-from ldm_core.data.shards import read_stream, stream_schema, to_arrays
-from ldm_core.data.windows import DatasetError, WindowDataset, WindowSampler, iterate_batches, open_manifest
+from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
+from ldm_core.data.windows import (
+    BatchBuffers,
+    DatasetError,
+    RunLayout,
+    RunTables,
+    WindowDataset,
+    WindowSampler,
+    assemble_windows,
+    iterate_batches,
+    open_manifest,
+)
+from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS
 from ldm_core.storage import open_store
 from ldm_core.train.sample_data import write_rollout_dataset, write_synthetic_dataset
 
@@ -168,3 +182,57 @@ def test_image_and_vector_envs_mix_in_one_batch(tmp_path) -> None:
     assert (b.image[0] == 0).all()
     np.testing.assert_array_equal(b.image[1].numpy(), ref.image[5:21])
     assert (b.obs_sizes[1] == -1).all() and b.act_sizes[1, :3].tolist() == [0, 0, -1]
+
+
+def _stream(rng: np.random.Generator, rows: int, obs_dims: int, act_dims: int, image: bool) -> StreamArrays:
+    t = np.arange(rows)
+    return StreamArrays(
+        obs=rng.standard_normal((rows, obs_dims), np.float32),
+        action=rng.standard_normal((rows, act_dims), np.float32),
+        ref_action=rng.standard_normal((rows, act_dims), np.float32),
+        reward=rng.standard_normal(rows, np.float32), terminated=rng.random(rows) < 0.1,
+        truncated=rng.random(rows) < 0.1, episode=np.zeros(rows, np.int32), t=t,
+        image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None)
+
+
+def test_refilled_batch_buffers_give_the_values_of_fresh_arrays_and_spare_held_batches() -> None:
+    # streams of different obs / action widths and lengths (shorter than the context: padding), one with images
+    rng = np.random.default_rng(0)
+    shapes = [(40, 7, 4, False), (9, 3, 1, False), (40, 0, 2, True), (25, 11, 6, False), (3, 1, 1, False)]
+    streams = [_stream(rng, *s) for s in shapes]
+    layouts = [RunLayout(name=f"r/{k}", env_index=k, transitions=s[0],
+                         obs_sizes=np.array([0] * s[1] + [-1] * (MAX_OBS_DIMS - s[1])),
+                         act_sizes=np.array([0] * s[2] + [-1] * (MAX_ACT_DIMS - s[2])),
+                         act_low=np.full(MAX_ACT_DIMS, -1, np.float32), act_high=np.ones(MAX_ACT_DIMS, np.float32),
+                         image=s[3]) for k, s in enumerate(shapes)]
+    tables = RunTables(layouts)
+    buffers = BatchBuffers(keep=3)
+    held: list[tuple[Batch, Batch]] = []
+    for step in range(60):
+        k = rng.integers(0, len(streams), 4)
+        if step % 7 == 0:
+            k[:] = 2 if step % 14 else 4  # all-image batches, and batches of one short stream
+        starts = np.array([rng.integers(0, max(len(streams[j]) - 16, 0) + 1) for j in k])
+        args = ([streams[j] for j in k], k, starts, 16, tables)
+        got, fresh = assemble_windows(*args, buffers=buffers), assemble_windows(*args)
+        for f in fields(Batch):
+            a, b = getattr(got, f.name), getattr(fresh, f.name)
+            assert (a is None) == (b is None), f.name
+            if a is not None:
+                assert a.dtype == b.dtype and torch.equal(a, b), (step, f.name)
+        if step % 5 == 0:  # a batch the consumer keeps (a view of it is enough) must never be refilled
+            held.append((got, fresh))
+    assert len(buffers._sets) == 3
+    for got, fresh in held:
+        for f in fields(Batch):
+            a = getattr(got, f.name)
+            assert a is None or torch.equal(a, getattr(fresh, f.name)), f.name
+    # a set is refilled once its batch is dropped, and not while any view of it is alive
+    buffers = BatchBuffers(keep=2)
+    args = ([streams[0]] * 2, np.array([0, 0]), np.array([0, 5]), 16, tables)
+    first = assemble_windows(*args, buffers=buffers)
+    ptr, view = first.obs.data_ptr(), first.obs[:, 1:]
+    del first
+    assert assemble_windows(*args, buffers=buffers).obs.data_ptr() != ptr
+    del view
+    assert assemble_windows(*args, buffers=buffers).obs.data_ptr() == ptr

@@ -64,12 +64,14 @@ rules:
   - apiGroups: [ldm.dev]
     resources: [envlibraries/finalizers, candidatesweeps/finalizers, refpolicyruns/finalizers, pretrainjobs/finalizers]
     verbs: [update]
+  # Children: watched (Kopf lists once, then streams; label selector ldm.dev/owner-uid), created, read back on
+  # a conflict, and patched only to give a child made by an older operator its ldm.dev/owner-uid label.
   - apiGroups: [batch]
     resources: [jobs]
-    verbs: [get, list, create]
+    verbs: [get, list, watch, create, patch]
   - apiGroups: [kubeflow.org]
     resources: [pytorchjobs]
-    verbs: [get, list, create]
+    verbs: [get, list, watch, create, patch]
   # Why a unit is stuck (ImagePullBackOff, Unschedulable): the waiting reason of its pods, into the status.
   - apiGroups: [""]
     resources: [pods]

@@ -1,0 +1,222 @@
+"""A Kubernetes API emulator (kmock) on a background thread, a small JSON client, and the real operator process.
+
+Shared by the operator's kmock tests (`tests/integration/test_operator_kmock.py`) and `ldmctl bench operator`.
+kmock stores objects and serves list/watch/patch; `ApiServerEmulator` adds what the API server assigns on create
+(uid, resourceVersion, creationTimestamp, generateName), programmable rejections, and a count of the requests
+it serves by verb. kmock is a test dependency (`pip install -e '.[test]'`); importing this module without it
+raises ImportError with that hint.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import datetime as dt
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+try:
+    import aiohttp.web
+    import kmock
+except ImportError as exc:  # pragma: no cover  (the hint is the point)
+    raise ImportError(f"the kmock API emulator is not installed ({exc}); install the test extras: "
+                      "pip install -e '.[test]' (or: pip install kmock)") from None
+
+from ldm_core.kube.crds import KIND_INFO
+from ldm_core.specs import API_GROUP, API_VERSION, GROUP_VERSION
+from ldm_core.train.distributed import free_port
+
+ROOT = Path(__file__).resolve().parents[2]
+NS = "ml"
+TIMEOUT = 30.0
+CLIENT_AGENT = "ldm-emulator-client"  # the User-Agent of `Cluster.request`: not counted as the operator's
+REQUEST_HISTORY = 8  # requests kmock keeps (for its own assertions API; nothing here reads them)
+
+
+class ApiServerEmulator(kmock.KubernetesEmulator):
+    """kmock's emulator plus the fields the API server fills in on create, and programmable rejections.
+
+    `reject[(plural, owner name)] = (code, message)` answers a create of that plural owned by that resource with a
+    Kubernetes Status (what an admission webhook or a ResourceQuota answers) and stores nothing. kmock's own DSL
+    can program a 403 for a POST, but its emulator stores the object before any reaction answers, so a rejected
+    Job would still appear in lists; answering here, before the emulator, is what a real API server does.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.reject: dict[tuple[str, str], tuple[int, str]] = {}
+        self.rejected: list[str] = []  # names of the objects refused, one entry per attempt
+        # requests served to anyone but `Cluster.request`, by verb: LIST, WATCH, FETCH (a GET), CREATE,
+        # UPDATE (a PATCH or PUT), DELETE; and (verb, plural) → count
+        self.counts: collections.Counter[str] = collections.Counter()
+        self.counts_by_plural: collections.Counter[tuple[str, str]] = collections.Counter()
+
+    async def _handle(self, request: Any) -> Any:
+        # kmock keeps every request and matches each new one against that whole history before it answers: the
+        # emulator would slow down quadratically (10,000 children: seconds per request). Keep the recent ones.
+        if len(self._requests) > 4 * REQUEST_HISTORY:
+            del self._requests[:-REQUEST_HISTORY]
+            for payload in self._payloads:
+                del payload._requests[:-REQUEST_HISTORY]
+        if request.headers.get("User-Agent") != CLIENT_AGENT:
+            verb = str(getattr(request.action, "value", request.action) or request.method).upper()
+            self.counts[verb] += 1
+            self.counts_by_plural[(verb, request.resource.plural if request.resource else "")] += 1
+        if request.action == kmock.action.CREATE and isinstance(request.data, dict):
+            meta = request.data.setdefault("metadata", {})
+            for ref in meta.get("ownerReferences") or []:
+                rule = self.reject.get((request.resource.plural if request.resource else "", ref.get("name")))
+                if rule is not None:
+                    self.rejected.append(meta.get("name", ""))
+                    code, message = rule
+                    return aiohttp.web.json_response(
+                        {"kind": "Status", "apiVersion": "v1", "status": "Failure", "message": message,
+                         "reason": "Forbidden" if code == 403 else "Invalid", "code": code}, status=code)
+            if not meta.get("name") and meta.get("generateName"):
+                meta["name"] = meta["generateName"] + uuid.uuid4().hex[:5]
+            if request.namespace:
+                meta.setdefault("namespace", request.namespace)
+            meta.setdefault("uid", str(uuid.uuid4()))
+            meta.setdefault("resourceVersion", "1")
+            meta.setdefault("creationTimestamp", dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
+        return await super()._handle(request)
+
+
+class Cluster:
+    """An emulated API server on a background event loop, and a tiny JSON client (namespace `NS`)."""
+
+    def __init__(self) -> None:
+        self.url = ""
+        self.emulator: Any = None  # the ApiServerEmulator, once serving
+        self._ready = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._serve()), daemon=True)
+        self._thread.start()
+        if not self._ready.wait(10):
+            raise RuntimeError("kmock did not start")
+
+    async def _serve(self) -> None:
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        async with ApiServerEmulator() as emulator, kmock.Server(emulator) as server:
+            self.emulator = emulator
+            emulator.resources.load_bundled()
+            verbs = {"get", "list", "watch", "create", "patch", "update", "delete"}
+            kinds = {f"{API_GROUP}/{API_VERSION}/{info.plural}": (kind, info.singular)
+                     for kind, info in KIND_INFO.items()}
+            kinds["kubeflow.org/v1/pytorchjobs"] = ("PyTorchJob", "pytorchjob")
+            for key, (kind, singular) in kinds.items():
+                info: Any = dict(kind=kind, singular=singular, namespaced=True, subresources={"status"}, verbs=verbs)
+                emulator.resources[key] = info
+            self.url = str(server.url).rstrip("/")
+            self._ready.set()
+            await self._stop.wait()
+
+    def close(self) -> None:
+        if self._loop and self._stop:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(5)
+
+    def request(self, method: str, path: str, body: Any = None, content_type: str = "application/json") -> Any:
+        data = json.dumps(body).encode() if body is not None else None
+        req = urllib.request.Request(self.url + path, data=data, method=method,
+                                     headers={"Content-Type": content_type, "User-Agent": CLIENT_AGENT})
+        # Generous: on a loaded 2-core machine the in-process emulator also serves the operator's every pass.
+        with urllib.request.urlopen(req, timeout=60) as resp:
+            return json.loads(resp.read() or b"null")
+
+    def create(self, obj: dict[str, Any]) -> dict[str, Any]:
+        return self.request("POST", _collection(obj["apiVersion"], obj["kind"]), obj)
+
+    def list(self, api_version: str, kind: str) -> list[dict[str, Any]]:
+        return self.request("GET", _collection(api_version, kind))["items"]
+
+    def get(self, api_version: str, kind: str, name: str) -> dict[str, Any]:
+        return self.request("GET", f"{_collection(api_version, kind)}/{name}")
+
+    def delete(self, obj: dict[str, Any]) -> None:
+        self.request("DELETE", f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}")
+
+    def patch_status(self, obj: dict[str, Any], status: dict[str, Any]) -> None:
+        path = f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}/status"
+        self.request("PATCH", path, {"status": status}, "application/merge-patch+json")
+
+    def kubeconfig(self, path: Path) -> Path:
+        path.write_text(json.dumps({
+            "apiVersion": "v1", "kind": "Config", "current-context": "kmock",
+            "clusters": [{"name": "kmock", "cluster": {"server": self.url}}],
+            "users": [{"name": "u", "user": {"token": "test-token"}}],
+            "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "u", "namespace": NS}}],
+        }))
+        return path
+
+
+_PLURALS = {"Job": ("batch/v1", "jobs"), "PyTorchJob": ("kubeflow.org/v1", "pytorchjobs"),
+            "Event": ("v1", "events"), **{k: (GROUP_VERSION, i.plural) for k, i in KIND_INFO.items()}}
+
+
+def _collection(api_version: str, kind: str) -> str:
+    prefix = "/api/v1" if api_version == "v1" else f"/apis/{api_version}"
+    return f"{prefix}/namespaces/{NS}/{_PLURALS[kind][1]}"
+
+
+def wait_for(what: str, probe: Callable[[], Any], timeout: float = TIMEOUT) -> Any:
+    """Poll `probe` until it returns something truthy; fail naming `what` after `timeout`."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = probe()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+# The operator image carries none of these (issue 13): the operator runs with their import made impossible, so
+# any pass that would import one fails here (`sys.modules[name] = None` makes `import name` raise).
+HEAVY = ("gymnasium", "gym", "scipy", "pyarrow", "torch", "stable_baselines3", "sb3_contrib", "numpy")
+RUN_OPERATOR = ("import runpy, sys\n"
+                f"for name in {HEAVY!r}:\n"
+                "    sys.modules[name] = None\n"
+                "runpy.run_module('ldm_operator', run_name='__main__', alter_sys=True)\n")
+
+
+class Operator:
+    """`python -m ldm_operator` as a subprocess, with the libraries its image lacks blocked (HEAVY); start/stop at
+    will (a restart is stop + start)."""
+
+    def __init__(self, kubeconfig: Path, log: Path, env: dict[str, str]) -> None:
+        """`env`: extra environment of the process (over the test defaults below)."""
+        self.kubeconfig, self.log, self.extra = kubeconfig, log, env
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.liveness = ""
+
+    def start(self) -> None:
+        self.liveness = f"http://127.0.0.1:{free_port()}/healthz"
+        env = {**os.environ, "KUBECONFIG": str(self.kubeconfig), "PYTHONPATH": str(ROOT / "operator"),
+               "LDM_LIVENESS": self.liveness, "LDM_OPERATOR_INTERVAL": "0.3", "LDM_WATCH_TIMEOUT": "5",
+               "LDM_MAX_RETRIES": "1", "LDM_RETRY_BACKOFF_S": "0.2", **self.extra}
+        self.proc = subprocess.Popen([sys.executable, "-c", RUN_OPERATOR], env=env, cwd=ROOT,
+                                     stdout=self.log.open("ab"), stderr=subprocess.STDOUT)
+
+    def alive(self) -> bool:
+        try:
+            with urllib.request.urlopen(self.liveness, timeout=2) as resp:
+                return resp.status == 200
+        except (urllib.error.URLError, ConnectionError, OSError):
+            return False
+
+    def stop(self, sig: str = "kill") -> None:
+        if self.proc is not None:
+            self.proc.kill() if sig == "kill" else self.proc.terminate()
+            self.proc.wait(15)
+            self.proc = None

@@ -1,0 +1,146 @@
+"""What the operator's watches have seen: the in-memory indexes a reconcile pass reads instead of the API.
+
+Kopf's watch handlers (`ldm_operator.watch`) put every event's body here: the LDM resources by uid and by
+(kind, namespace, name), and their children (Jobs, PyTorchJobs, owned RefPolicyRuns) by the owner's uid. A pass
+then finds a resource's children and the resources it refers to in O(its own children), with no LIST and no GET.
+
+Thread-safe: the watch handlers run on Kopf's event loop, the passes in the dispatcher's worker threads. The
+bodies are stored as the watch delivered them and must not be mutated by readers.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+from ldm_core.kube.manifests import LABEL_OWNER_UID
+
+Body = dict[str, Any]
+
+
+def owner_uid(body: Body) -> str:
+    """The uid of the LDM resource that owns `body`: its `ldm.dev/owner-uid` label, confirmed by its controller
+    owner reference (a label alone could be copied onto a foreign object); "" when it has no such owner."""
+    meta = body.get("metadata") or {}
+    uid = (meta.get("labels") or {}).get(LABEL_OWNER_UID, "")
+    if uid and any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or []):
+        return str(uid)
+    return ""
+
+
+_CHILD_META = ("name", "namespace", "uid", "labels", "annotations", "ownerReferences", "creationTimestamp")
+
+
+def slim(body: Body) -> Body:
+    """The part of a child a pass reads (identity, labels, annotations, owner, creation time, `spec.suspend`, status):
+    a Job's pod template (the unit's whole JSON argument) is most of its size and is never read back."""
+    meta = body.get("metadata") or {}
+    out: Body = {"apiVersion": body.get("apiVersion"), "kind": body.get("kind"),
+                 "metadata": {k: meta[k] for k in _CHILD_META if k in meta}, "status": body.get("status") or {}}
+    if "suspend" in (body.get("spec") or {}):
+        out["spec"] = {"suspend": body["spec"]["suspend"]}
+    return out
+
+
+class Registry:
+    """Latest bodies of the LDM resources and of their children, as the watches delivered them."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._resources: dict[str, Body] = {}  # uid → body
+        self._names: dict[tuple[str, str, str], str] = {}  # (kind, namespace, name) → uid
+        self._children: dict[tuple[str, str], dict[str, Body]] = {}  # (kind, owner uid) → child uid → body
+        self._child_owner: dict[str, tuple[str, str]] = {}  # child uid → (kind, owner uid)
+        self._written: dict[str, Body] = {}  # uid → the status fields this process last wrote
+
+    # --- the LDM resources ---------------------------------------------------------------------------------
+    def put_resource(self, body: Body) -> Body | None:
+        """Record an LDM resource's latest body; returns the body it replaces (None when new)."""
+        meta = body["metadata"]
+        with self._lock:
+            old = self._resources.get(meta["uid"])
+            self._resources[meta["uid"]] = body
+            self._names[(body["kind"], meta.get("namespace", ""), meta["name"])] = meta["uid"]
+        return old
+
+    def drop_resource(self, body: Body) -> None:
+        """Forget a deleted LDM resource (its children go with it: the garbage collector deletes them)."""
+        meta = body["metadata"]
+        with self._lock:
+            self._resources.pop(meta["uid"], None)
+            self._written.pop(meta["uid"], None)
+            key = (body["kind"], meta.get("namespace", ""), meta["name"])
+            if self._names.get(key) == meta["uid"]:
+                del self._names[key]
+
+    def resource(self, uid: str) -> Body | None:
+        """The latest body of the LDM resource `uid`, or None."""
+        with self._lock:
+            return self._resources.get(uid)
+
+    def wrote_status(self, uid: str, status: Body) -> None:
+        """Remember the status fields written to `uid` (the watch may still deliver an older body after it)."""
+        with self._lock:
+            self._written[uid] = status
+
+    def status(self, body: Body) -> Body:
+        """The resource's status as it stands: the body's, with the fields this process wrote since over it.
+
+        Watch events of one object arrive in order, but the body a status PATCH returns can be overtaken by an
+        earlier event still on its way; comparing with what was written keeps that from causing a second patch."""
+        with self._lock:
+            written = self._written.get(body["metadata"]["uid"], {})
+        return {**(body.get("status") or {}), **written}
+
+    def named(self, kind: str, namespace: str, name: str) -> Body | None:
+        """The LDM resource of `kind` called `name` in `namespace`, or None."""
+        with self._lock:
+            uid = self._names.get((kind, namespace, name))
+            return self._resources.get(uid) if uid else None
+
+    def resources(self) -> list[Body]:
+        """Every LDM resource seen (a snapshot)."""
+        with self._lock:
+            return list(self._resources.values())
+
+    # --- their children ------------------------------------------------------------------------------------
+    def put_child(self, body: Body) -> tuple[str, Body | None]:
+        """Record a child's latest body (`slim`) under its owner; returns (the owner's uid, the body it replaces).
+        A body without an owner (see `owner_uid`) is ignored: ("", None)."""
+        owner = owner_uid(body)
+        uid = body["metadata"].get("uid", "")
+        if not owner or not uid:
+            return "", None
+        body = slim(body)
+        with self._lock:
+            group = self._children.setdefault((body["kind"], owner), {})
+            old = group.get(uid)
+            group[uid] = body
+            self._child_owner[uid] = (body["kind"], owner)
+        return owner, old
+
+    def drop_child(self, body: Body) -> str:
+        """Forget a deleted child; returns its owner's uid ("" when it was not recorded)."""
+        uid = body["metadata"].get("uid", "")
+        with self._lock:
+            key = self._child_owner.pop(uid, None)
+            if key is None:
+                return ""
+            group = self._children.get(key, {})
+            group.pop(uid, None)
+            if not group:
+                self._children.pop(key, None)
+        return key[1]
+
+    def children(self, kind: str, owner: str) -> list[Body]:
+        """The children of `kind` owned by the resource with uid `owner` (a snapshot)."""
+        with self._lock:
+            return list(self._children.get((kind, owner), {}).values())
+
+    def counts(self) -> dict[str, int]:
+        """How many resources and children are indexed (for logs and the bench)."""
+        with self._lock:
+            return {"resources": len(self._resources), "children": len(self._child_owner)}
+
+
+REGISTRY = Registry()

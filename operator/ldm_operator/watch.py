@@ -1,0 +1,233 @@
+"""The event-driven operator (`LDM_OPERATOR_MODE=events`, the default): watches feed indexes, events trigger passes.
+
+Kopf watches the LDM kinds and the children the operator creates (Jobs and PyTorchJobs carrying the
+`ldm.dev/owner-uid` label; RefPolicyRuns are an LDM kind and watched anyway). Each event updates the
+`registry` and marks the resources it concerns dirty in the `dispatcher`:
+
+- an LDM resource that is new or whose `spec` changed (a status-only change, our own status patch included,
+  triggers nothing: the operator would otherwise chase its own writes);
+- the owner of a child that changed (a Job finished, a PyTorchJob's replicas moved, a RefPolicyRun's phase);
+- the PretrainJobs that curate a CandidateSweep whose phase changed, the resources naming an EnvLibrary whose
+  spec changed.
+
+A pass reads its children and the resources it refers to from the registry (no LIST, no GET), steps the planner,
+creates what it plans, and writes status only when the status would change, through the status subresource.
+It asks for a delayed wake-up when time alone changes something: a retry's backoff running out, a child unready
+past the stuck grace period (its pods are then looked at), a running PretrainJob's progress in storage, and a
+slow resync of every unfinished resource (`operator_resync_s`) as a safety net. Event handlers, unlike Kopf's
+timers, put no finalizer on the resources.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from typing import Any, cast
+
+import kopf
+
+from ldm_core.kube.crds import KIND_INFO
+from ldm_core.kube.lifecycle import retry_due_s, waiting_unready
+from ldm_core.kube.manifests import LABEL_OWNER_UID
+from ldm_core.kube.settings import ClusterSettings
+from ldm_core.specs import API_GROUP, API_VERSION
+from ldm_operator import kube
+from ldm_operator.dispatcher import Dispatcher
+from ldm_operator.planning import UnitStates
+from ldm_operator.reconcile import Outcome, run_pass, status_of
+from ldm_operator.registry import REGISTRY, Body, slim
+
+log = logging.getLogger("ldm_operator.watch")
+TERMINAL = ("Succeeded", "Failed")
+CHILD_KINDS = {"Job": ("batch", "v1", "jobs"), "PyTorchJob": ("kubeflow.org", "v1", "pytorchjobs")}
+STUCK_RECHECK_S = 30.0  # kube.stuck's own re-check period of a stuck child's pods
+
+SETTINGS = ClusterSettings.from_env()
+DISPATCHER: Dispatcher | None = None
+
+
+class _Indexed:
+    """The `reconcile.Lookup` of events mode: the registry's children of the owner, its resources by name."""
+
+    @staticmethod
+    def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
+        """The owner's children of `kind`, as last seen by the watches."""
+        return REGISTRY.children(kind, owner["metadata"]["uid"])
+
+    @staticmethod
+    def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
+        """An LDM resource by name, as last seen by the watches."""
+        return REGISTRY.named(kind, namespace, name)
+
+
+LOOKUP = _Indexed()
+
+
+def _mark(uid: str) -> None:
+    if DISPATCHER is not None and uid:
+        DISPATCHER.mark(uid)
+
+
+def _phase(body: Body | None) -> str:
+    return str(((body or {}).get("status") or {}).get("phase") or "")
+
+
+def dependents(kind: str, namespace: str, name: str) -> list[str]:
+    """Uids of the resources whose pass reads the LDM resource `kind/name`: PretrainJobs curating a sweep, sweeps
+    and runs using a library (an applied EnvLibrary replaces the built-in one of that name)."""
+    out = []
+    for body in REGISTRY.resources():
+        if body["metadata"].get("namespace") != namespace:
+            continue
+        spec = body.get("spec") or {}
+        if (kind == "CandidateSweep" and body["kind"] == "PretrainJob" and name in (spec.get("sweeps") or [])) or \
+                (kind == "EnvLibrary" and body["kind"] in ("CandidateSweep", "RefPolicyRun")
+                 and spec.get("library") == name):
+            out.append(body["metadata"]["uid"])
+    return out
+
+
+# --- watch handlers (on Kopf's event loop: quick, no API calls) ---------------------------------------------
+async def on_resource(event: kopf.RawEvent, **_: Any) -> None:
+    """An LDM resource was listed, added, changed or deleted."""
+    body = cast(Body, event["object"])
+    meta = body["metadata"]
+    old: Body | None
+    if event["type"] == "DELETED":
+        REGISTRY.drop_resource(body)
+        if DISPATCHER is not None:
+            DISPATCHER.forget(meta["uid"])
+        changed, old = True, body
+    else:
+        old = REGISTRY.put_resource(body)
+        changed = old is None or old.get("spec") != body.get("spec")
+        if changed:
+            _mark(meta["uid"])
+    owner = REGISTRY.drop_child(body) if event["type"] == "DELETED" else REGISTRY.put_child(body)[0]
+    if owner and (changed or _phase(old) != _phase(body)):
+        _mark(owner)  # a sweep's RefPolicyRun
+    if (body["kind"] == "CandidateSweep" and (changed or _phase(old) != _phase(body))) or \
+            (body["kind"] == "EnvLibrary" and changed):
+        _mark_dependents(body)
+
+
+def _mark_dependents(body: Body) -> None:
+    meta = body["metadata"]
+    for uid in dependents(body["kind"], meta.get("namespace", ""), meta["name"]):
+        _mark(uid)
+
+
+def _mark_readers(body: Body) -> None:
+    """A pass wrote a new phase: the owner (a sweep's RefPolicyRun) and, for a CandidateSweep, the PretrainJobs
+    curating it need a pass. The watch event of that write may come after the registry holds the new phase, and
+    then sees no phase change: the pass tells them itself."""
+    _mark(REGISTRY.put_child(body)[0])
+    if body["kind"] == "CandidateSweep":
+        _mark_dependents(body)
+
+
+async def on_child(event: kopf.RawEvent, **_: Any) -> None:
+    """A Job or PyTorchJob of an LDM resource was listed, added, changed or deleted: its owner needs a pass."""
+    body = cast(Body, event["object"])
+    if event["type"] == "DELETED":
+        _mark(REGISTRY.drop_child(body))
+        return
+    owner, old = REGISTRY.put_child(body)
+    if owner and old != slim(body):  # a re-listed, unchanged child (after a watch reconnect) changes nothing
+        _mark(owner)
+
+
+# --- the pass (in the dispatcher's worker threads) ----------------------------------------------------------
+def _index_created(obj: Body) -> None:
+    """A child a pass created (or found existing): indexed now, not only when its watch event comes (which then
+    finds it unchanged and triggers nothing)."""
+    if obj.get("kind") in CHILD_KINDS or obj.get("kind") in KIND_INFO:
+        REGISTRY.put_child(obj)
+
+
+def next_wake_s(body: Body, outcome: Outcome, children: list[Body], settings: ClusterSettings,
+                now: dt.datetime | None = None) -> float | None:
+    """Seconds until this resource needs a pass although no event may come (None: only events matter)."""
+    if outcome.phase in TERMINAL:
+        return None
+    now = now or dt.datetime.now(dt.UTC)
+    wakes = [settings.operator_resync_s]
+    if body["kind"] == "PretrainJob" and outcome.phase == "Running":
+        wakes.append(settings.operator_interval)  # training progress is in storage, not in any watched object
+    for attempts in UnitStates(children, settings).by_label.values():
+        due = retry_due_s(attempts, settings.max_retries, settings.retry_backoff_s, now)
+        if due is not None:
+            wakes.append(due + 0.05)
+    for child in children:
+        if waiting_unready(child, settings.stuck_after_s, now):
+            wakes.append(STUCK_RECHECK_S)
+        elif waiting_unready(child, 0.0, now):
+            created = dt.datetime.fromisoformat(child["metadata"]["creationTimestamp"].replace("Z", "+00:00"))
+            wakes.append(max(0.0, settings.stuck_after_s - (now - created).total_seconds()) + 0.05)
+    return min(wakes)
+
+
+def reconcile(uid: str) -> float | None:
+    """One pass of the resource `uid` from the registry; writes status only when it changes."""
+    body = REGISTRY.resource(uid)
+    if body is None or _phase(body) in TERMINAL:
+        return None
+
+    def event(type_: str, reason: str, message: str) -> None:
+        kube.post_event(body, type_, reason, message)
+
+    status = REGISTRY.status(body)
+    if status.get("phase") in TERMINAL:
+        return None
+    created: list[Body] = []
+
+    def index_created(obj: Body, new: bool) -> None:
+        _index_created(obj)
+        if new:
+            created.append(obj)
+
+    outcome = run_pass(body, SETTINGS, event, LOOKUP, index_created)
+    new = status_of({**body, "status": status}, outcome)
+    log.debug("pass of %s/%s: %s %s %r", body["kind"], body["metadata"]["name"], outcome.phase, outcome.progress,
+              outcome.message)
+    if any(status.get(k) != v for k, v in new.items()):
+        updated = kube.patch_status(body, new)
+        REGISTRY.put_resource(updated)
+        REGISTRY.wrote_status(uid, new)
+        if status.get("phase") != outcome.phase:
+            _mark_readers(updated)
+            event("Warning" if outcome.phase == "Failed" else "Normal", outcome.phase,
+                  outcome.message or outcome.phase)
+            log.info("%s/%s: phase %s -> %s: %s", body["kind"], body["metadata"]["name"], status.get("phase"),
+                     outcome.phase, outcome.message)
+    if created:
+        return 0.0  # the planner stepped before its children existed: one more pass sees them (e.g. "1 running")
+    children = [c for kind in CHILD_KINDS for c in LOOKUP.children(kind, body)]
+    return next_wake_s(body, outcome, children, SETTINGS)
+
+
+@kopf.on.startup()
+def start(settings: kopf.OperatorSettings, **_: Any) -> None:
+    """Server-side selectors on the child watches (only our children are listed and streamed), then the
+    dispatcher's workers."""
+    global DISPATCHER
+    settings.batching.batch_window = 0.02  # Kopf's wait for more events of one object (default 0.1 s): latency
+    for group, version, plural in CHILD_KINDS.values():
+        settings.watching.label_selectors[group, version, plural] = LABEL_OWNER_UID
+    DISPATCHER = Dispatcher(reconcile, workers=SETTINGS.operator_workers,
+                            error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval))
+    DISPATCHER.start()
+
+
+@kopf.on.cleanup()
+def stop(**_: Any) -> None:
+    """Let running passes finish."""
+    if DISPATCHER is not None:
+        DISPATCHER.stop()
+
+
+for _info in KIND_INFO.values():
+    kopf.on.event(API_GROUP, API_VERSION, _info.plural, id=f"index-{_info.singular}")(on_resource)
+for _group, _version, _plural in CHILD_KINDS.values():
+    kopf.on.event(_group, _version, _plural, labels={LABEL_OWNER_UID: kopf.PRESENT},
+                  id=f"index-{_plural}")(on_child)
