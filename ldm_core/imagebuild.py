@@ -98,14 +98,14 @@ def host_pip_settings(engine: str) -> BuildSettings:
     """The host's pip sources (`pip config list`, then $PIP_* which win) as build arguments and mounts."""
     values: dict[str, str] = {}
     try:
-        listing = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True,
-                                 timeout=60).stdout
+        listing = subprocess.run(
+            [sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True, timeout=60
+        ).stdout
     except (OSError, subprocess.TimeoutExpired):
         listing = ""
     for line in listing.splitlines():
         match = re.match(r"^(:env:|[a-z]+)\.([a-z-]+)='(.*)'$", line.strip())
-        if match and match.group(2) in PIP_SOURCE_KEYS and (match.group(1) == ":env:" or match.group(2) not in
-                                                              values):
+        if match and match.group(2) in PIP_SOURCE_KEYS and (match.group(1) == ":env:" or match.group(2) not in values):
             values[match.group(2)] = match.group(3)
     for key in PIP_SOURCE_KEYS:
         env_value = os.environ.get(pip_variable(key))
@@ -116,7 +116,7 @@ def host_pip_settings(engine: str) -> BuildSettings:
     for key, value in values.items():
         kept = []
         for item in value.split():
-            local = item[len("file://"):] if item.startswith("file://") else (item if item.startswith("/") else None)
+            local = item[len("file://") :] if item.startswith("file://") else (item if item.startswith("/") else None)
             if local is None:
                 kept.append(item)
             elif can_mount and os.path.exists(local):
@@ -136,8 +136,14 @@ def run_engine(cmd: list[str], log: Callable[[str], None] = print) -> None:
         raise BuildError(f"`{' '.join(cmd[:3])} …` failed with exit status {result.returncode}")
 
 
-def build(engine: str, containerfile: Path, context: Path, tags: list[str], settings: BuildSettings,
-          log: Callable[[str], None] = print) -> None:
+def build(
+    engine: str,
+    containerfile: Path,
+    context: Path,
+    tags: list[str],
+    settings: BuildSettings,
+    log: Callable[[str], None] = print,
+) -> None:
     """`<engine> build` of one Containerfile with the build-time arguments and mounts of `settings`."""
     cmd = [engine, "build" if engine != "buildah" else "bud", "-f", str(containerfile)]
     for tag in tags:
@@ -162,8 +168,9 @@ def image_exists(engine: str, ref: str) -> bool:
     return subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode == 0
 
 
-def build_envlib(library: EnvLibrary, engine: str, base: str | None = None, registry: str = "",
-                 log: Callable[[str], None] = print) -> str:
+def build_envlib(
+    library: EnvLibrary, engine: str, base: str | None = None, registry: str = "", log: Callable[[str], None] = print
+) -> str:
     """Build a library's image from its spec (Containerfile from `ldm_core.images`), tagged `envlib_image_ref`.
 
     The build context is a temporary directory holding only the Containerfile and the env server's files.
@@ -199,7 +206,7 @@ def torch_settings(image: str, torch_source: str | None) -> BuildSettings:
     if source.startswith(("http://", "https://")):
         settings.args["TORCH_INDEX_URL"] = source
     else:
-        path = os.path.abspath(source[len("file://"):] if source.startswith("file://") else source)
+        path = os.path.abspath(source[len("file://") :] if source.startswith("file://") else source)
         if not os.path.isdir(path):
             raise BuildError(f"--torch-source {source!r}: neither an http(s) index URL nor a wheel directory")
         settings.args["TORCH_FIND_LINKS"] = path
@@ -223,8 +230,15 @@ def project_requirements(image: str) -> list[str]:
     return kept
 
 
-def build_project_image(image: str, engine: str, tag: str, base: str | None = None, torch_source: str | None = None,
-                        registry: str = "", log: Callable[[str], None] = print) -> str:
+def build_project_image(
+    image: str,
+    engine: str,
+    tag: str,
+    base: str | None = None,
+    torch_source: str | None = None,
+    registry: str = "",
+    log: Callable[[str], None] = print,
+) -> str:
     """Build one of the project's images (operator, trainer, pretrain) from the repository root."""
     if image not in PROJECT_IMAGES:
         raise BuildError(f"unknown image {image!r}; one of: {', '.join(PROJECT_IMAGES)}, envlib, base")
@@ -243,8 +257,9 @@ def build_project_image(image: str, engine: str, tag: str, base: str | None = No
     return ref
 
 
-def build_local_base(engine: str, mirror: str | None = None, rebuild: bool = False,
-                     log: Callable[[str], None] = print) -> str:
+def build_local_base(
+    engine: str, mirror: str | None = None, rebuild: bool = False, log: Callable[[str], None] = print
+) -> str:
     """A Debian bookworm base with python3 + venv, made without any registry: debootstrap → podman import → apt.
 
     Needs root (debootstrap), podman and a Debian mirror (the host's own by default). Reused when it exists.
@@ -265,12 +280,14 @@ def build_local_base(engine: str, mirror: str | None = None, rebuild: bool = Fal
             shutil.rmtree(Path(tmp) / "var" / "lib" / "apt" / "lists", ignore_errors=True)
             log(f"$ tar -C {tmp} -c . | podman import - {LOCAL_ROOTFS}")
             tar = subprocess.Popen(["tar", "-C", tmp, "-c", "."], stdout=subprocess.PIPE)
-            imported = subprocess.run(["podman", "import", "-", LOCAL_ROOTFS], stdin=tar.stdout,
-                                      stdout=subprocess.DEVNULL)
+            imported = subprocess.run(
+                ["podman", "import", "-", LOCAL_ROOTFS], stdin=tar.stdout, stdout=subprocess.DEVNULL
+            )
             tar.wait()
             if tar.returncode or imported.returncode:
                 raise BuildError(f"importing the debootstrap root as {LOCAL_ROOTFS} failed")
     settings = BuildSettings(args={"ROOTFS": LOCAL_ROOTFS})
-    build(engine, _repo_file("images/base/Containerfile"), REPO_ROOT / "images" / "base", [LOCAL_BASE], settings,
-          log=log)
+    build(
+        engine, _repo_file("images/base/Containerfile"), REPO_ROOT / "images" / "base", [LOCAL_BASE], settings, log=log
+    )
     return LOCAL_BASE

@@ -53,12 +53,16 @@ def pip_variable(key: str) -> str:
 # The pip settings of a build stage, the same lines in every Containerfile that installs packages: the generated
 # env-library one below and images/{operator,trainer}/Containerfile, which are built as they are and so cannot
 # include it; tests/unit/test_envlib_containerfile.py checks that they hold it verbatim.
-PIP_BUILD_STAGE = "\n".join([
-    "# Build-time only (never in the runtime stage): where pip finds packages and which CA bundle it trusts.",
-    *(f"ARG {pip_variable(key)}" + (f"={PIP_SOURCE_DEFAULTS[key]}" if key in PIP_SOURCE_DEFAULTS else "")
-      for key in PIP_SOURCE_KEYS),
-    "ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive",
-])
+PIP_BUILD_STAGE = "\n".join(
+    [
+        "# Build-time only (never in the runtime stage): where pip finds packages and which CA bundle it trusts.",
+        *(
+            f"ARG {pip_variable(key)}" + (f"={PIP_SOURCE_DEFAULTS[key]}" if key in PIP_SOURCE_DEFAULTS else "")
+            for key in PIP_SOURCE_KEYS
+        ),
+        "ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 DEBIAN_FRONTEND=noninteractive",
+    ]
+)
 
 _CONTAINERFILE = """\
 # syntax=docker/dockerfile:1
@@ -111,12 +115,20 @@ def _render(library: EnvLibrary, tag: str) -> str:
     major, minor = (int(p) for p in spec.python.split("."))
     requirements = ["numpy", *spec.packages] if not any(_is_numpy(p) for p in spec.packages) else list(spec.packages)
     return _CONTAINERFILE.format(
-        name=library.metadata.name, name_json=json.dumps(library.metadata.name), python=spec.python,
+        name=library.metadata.name,
+        name_json=json.dumps(library.metadata.name),
+        python=spec.python,
         pip_build_stage=PIP_BUILD_STAGE,
-        python_tuple=f"({major}, {minor})", build_apt=" ".join(BUILD_STAGE_APT),
-        requirements=" ".join(_quote_requirement(r) for r in requirements), uid=ENVLIB_UID,
-        server_copies=_server_copies(), install_dir=SERVER_INSTALL_DIR,
-        port=ENV_SERVER_PORT, cmd=json.dumps(envlib_command_defaults(library)), tag_placeholder=tag)
+        python_tuple=f"({major}, {minor})",
+        build_apt=" ".join(BUILD_STAGE_APT),
+        requirements=" ".join(_quote_requirement(r) for r in requirements),
+        uid=ENVLIB_UID,
+        server_copies=_server_copies(),
+        install_dir=SERVER_INSTALL_DIR,
+        port=ENV_SERVER_PORT,
+        cmd=json.dumps(envlib_command_defaults(library)),
+        tag_placeholder=tag,
+    )
 
 
 def _server_copies() -> str:
@@ -126,8 +138,10 @@ def _server_copies() -> str:
     for name in ENV_SERVER_FILES:
         folder, _, _ = name.rpartition("/")
         by_dir.setdefault(folder, []).append(f"ldm_core/envs/{name}")
-    return "\n".join(f"COPY --chmod=0444 {' '.join(files)} {SERVER_INSTALL_DIR}/{folder + '/' if folder else ''}"
-                     for folder, files in by_dir.items())
+    return "\n".join(
+        f"COPY --chmod=0444 {' '.join(files)} {SERVER_INSTALL_DIR}/{folder + '/' if folder else ''}"
+        for folder, files in by_dir.items()
+    )
 
 
 def _is_numpy(requirement: str) -> bool:

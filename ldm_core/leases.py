@@ -127,8 +127,12 @@ def try_acquire(store: Store, unit_key: str, ttl: float | None = None) -> Lease 
         if current is not None and current[0] is not None and current[0].token == token:
             # our own write whose reply was lost (and retried into a conflict): the lease is ours
             return Lease(store, unit_key, current[0], current[1], ttl)
-        if current is not None and current[0] is not None and current[0].expires > now \
-                and not _owner_gone(current[0].owner):
+        if (
+            current is not None
+            and current[0] is not None
+            and current[0].expires > now
+            and not _owner_gone(current[0].owner)
+        ):
             return current[0]
         if store.put_if(key, record.encode(), None if current is None else current[1]):
             data, version = store.get_versioned(key)
@@ -175,9 +179,16 @@ class Claimed:
     holder: str = ""
 
 
-def run_claimed(store: Store, unit_key: str, run: Callable[[], T], *, ttl: float | None = None,
-                wait: bool = True, on_wait: Callable[[LeaseRecord], None] | None = None,
-                done: Callable[[], bool] | None = None) -> Claimed:
+def run_claimed(
+    store: Store,
+    unit_key: str,
+    run: Callable[[], T],
+    *,
+    ttl: float | None = None,
+    wait: bool = True,
+    on_wait: Callable[[LeaseRecord], None] | None = None,
+    done: Callable[[], bool] | None = None,
+) -> Claimed:
     """Run one unit under its lease: skipped where it is done (`done()`, default: its result `unit_key` exists);
     where another live run holds it, wait (poll) until it is done (→ not run here) or its lease expires (→ taken
     over and run here); `wait=False` returns at once instead. The lease is renewed while `run` runs and released

@@ -159,12 +159,11 @@ class LocalStore(Store):
         folder = self._file(prefix.rpartition("/")[0])  # walk only the prefix's folder, not the whole store
         if not folder.is_dir():
             return []
-        keys = []
-        for p in folder.rglob("*"):
-            if p.is_file() and not p.name.endswith(".tmp"):
-                k = p.relative_to(self.root).as_posix()
-                if k.startswith(prefix):
-                    keys.append(k)
+        keys: list[str] = []
+        for dirpath, _, files in os.walk(folder):
+            rel = Path(dirpath).relative_to(self.root).as_posix()
+            base = "" if rel == "." else rel + "/"
+            keys.extend(k for k in (base + f for f in files if not f.endswith(".tmp")) if k.startswith(prefix))
         return sorted(keys)
 
     def delete(self, key: str) -> None:

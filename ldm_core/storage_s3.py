@@ -37,8 +37,19 @@ MIN_PART_SIZE = 5 * 1024 * 1024
 DEFAULT_RETRY_WINDOW_S = 300.0
 DEFAULT_MAX_ATTEMPTS = 5
 PAUSE_BETWEEN_ROUNDS_S = 2.0  # between two rounds of botocore's retries inside the window
-_RETRYABLE_CODES = {"500", "502", "503", "504", "InternalError", "ServiceUnavailable", "SlowDown", "Throttling",
-                    "ThrottlingException", "RequestTimeout", "RequestTimeTooSkewed"}
+_RETRYABLE_CODES = {
+    "500",
+    "502",
+    "503",
+    "504",
+    "InternalError",
+    "ServiceUnavailable",
+    "SlowDown",
+    "Throttling",
+    "ThrottlingException",
+    "RequestTimeout",
+    "RequestTimeTooSkewed",
+}
 _MISSING_CODES = {"404", "NoSuchKey", "NotFound"}
 _CONFLICT_CODES = {"412", "PreconditionFailed", "409", "ConditionalRequestConflict"}
 
@@ -77,9 +88,18 @@ def spool_dir() -> Path:
 class S3Store(Store):
     """Objects under `s3://bucket/prefix`; endpoint and region from arguments or AWS_* variables."""
 
-    def __init__(self, bucket: str, prefix: str = "", *, endpoint: str | None = None, region: str | None = None,
-                 retry_window: float | None = None, max_attempts: int | None = None, retry_mode: str | None = None,
-                 multipart_threshold: int = DEFAULT_MULTIPART_THRESHOLD) -> None:
+    def __init__(
+        self,
+        bucket: str,
+        prefix: str = "",
+        *,
+        endpoint: str | None = None,
+        region: str | None = None,
+        retry_window: float | None = None,
+        max_attempts: int | None = None,
+        retry_mode: str | None = None,
+        multipart_threshold: int = DEFAULT_MULTIPART_THRESHOLD,
+    ) -> None:
         import boto3
         from boto3.s3.transfer import TransferConfig
         from botocore.config import Config
@@ -89,20 +109,31 @@ class S3Store(Store):
         self.uri = f"s3://{bucket}/{self.prefix}".rstrip("/")
         self.endpoint = endpoint or os.environ.get("AWS_ENDPOINT_URL") or os.environ.get("S3_ENDPOINT_URL")
         self.region = region or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
-        self.retry_window = max(0.0, retry_window if retry_window is not None
-                                else _env_float("LDM_S3_RETRY_WINDOW", DEFAULT_RETRY_WINDOW_S))
-        self.max_attempts = max(1, max_attempts if max_attempts is not None
-                                else int(_env_float("LDM_S3_MAX_ATTEMPTS", DEFAULT_MAX_ATTEMPTS)))
+        self.retry_window = max(
+            0.0, retry_window if retry_window is not None else _env_float("LDM_S3_RETRY_WINDOW", DEFAULT_RETRY_WINDOW_S)
+        )
+        self.max_attempts = max(
+            1,
+            max_attempts if max_attempts is not None else int(_env_float("LDM_S3_MAX_ATTEMPTS", DEFAULT_MAX_ATTEMPTS)),
+        )
         self.retry_mode = retry_mode or os.environ.get("LDM_S3_RETRY_MODE") or "standard"
         if self.retry_mode not in ("standard", "adaptive", "legacy"):
             raise StorageError(f"retry mode {self.retry_mode!r}: expected standard, adaptive or legacy")
         self.multipart_threshold = max(multipart_threshold, MIN_PART_SIZE)
-        self.transfer = TransferConfig(multipart_threshold=self.multipart_threshold,
-                                       multipart_chunksize=self.multipart_threshold, max_concurrency=4)
+        self.transfer = TransferConfig(
+            multipart_threshold=self.multipart_threshold,
+            multipart_chunksize=self.multipart_threshold,
+            max_concurrency=4,
+        )
         self.client = boto3.client(
-            "s3", endpoint_url=self.endpoint, region_name=self.region,
-            config=Config(retries={"total_max_attempts": self.max_attempts, "mode": self.retry_mode},
-                          connect_timeout=5, read_timeout=30),
+            "s3",
+            endpoint_url=self.endpoint,
+            region_name=self.region,
+            config=Config(
+                retries={"total_max_attempts": self.max_attempts, "mode": self.retry_mode},
+                connect_timeout=5,
+                read_timeout=30,
+            ),
         )
         self._spool_checked = False
 
@@ -128,7 +159,8 @@ class S3Store(Store):
                     raise StorageError(
                         f"cannot {what} {self.url(key)}: still failing after {elapsed:.0f} s and "
                         f"{rounds * self.max_attempts} attempts (endpoint {self.endpoint or 'AWS'}; retry window "
-                        f"{self.retry_window:.0f} s, LDM_S3_RETRY_WINDOW): {exc}") from exc
+                        f"{self.retry_window:.0f} s, LDM_S3_RETRY_WINDOW): {exc}"
+                    ) from exc
                 time.sleep(PAUSE_BETWEEN_ROUNDS_S)
 
     # --- the spool: writes that failed for good, published later -----------------------------------------
@@ -156,7 +188,7 @@ class S3Store(Store):
         for path in sorted(p for p in folder.iterdir() if not p.name.endswith(".tmp")):
             raw = path.read_bytes()
             size = int.from_bytes(raw[:4], "big")
-            key, data = raw[4:4 + size].decode(), raw[4 + size:]
+            key, data = raw[4 : 4 + size].decode(), raw[4 + size :]
             try:
                 self.put_if(key, data, None)
             except StorageError:
@@ -176,16 +208,16 @@ class S3Store(Store):
         if len(data) <= self.multipart_threshold:
             call = lambda: self.client.put_object(Bucket=self.bucket, Key=full, Body=data)
         else:
-            call = lambda: self.client.upload_fileobj(io.BytesIO(data), self.bucket, full,
-                                                      Config=self.transfer)
+            call = lambda: self.client.upload_fileobj(io.BytesIO(data), self.bucket, full, Config=self.transfer)
         try:
             self._retry("write", key, call)
         except StorageError as exc:
             if not is_transient(exc.__cause__ or exc):
                 raise
             kept = self._keep_locally(key, data)
-            raise StorageError(f"{exc}; the object is kept at {kept} and written by the next run on this "
-                               f"machine") from exc
+            raise StorageError(
+                f"{exc}; the object is kept at {kept} and written by the next run on this machine"
+            ) from exc
 
     def get_bytes(self, key: str) -> bytes:
         self._ready()
@@ -246,8 +278,12 @@ class S3Store(Store):
         override = None
         if self.endpoint:
             scheme, _, override = self.endpoint.partition("://")
-        return fs.S3FileSystem(region=self.region, endpoint_override=override, scheme=scheme,
-                               retry_strategy=fs.AwsStandardS3RetryStrategy(max_attempts=self.max_attempts))
+        return fs.S3FileSystem(
+            region=self.region,
+            endpoint_override=override,
+            scheme=scheme,
+            retry_strategy=fs.AwsStandardS3RetryStrategy(max_attempts=self.max_attempts),
+        )
 
     def arrow_path(self, key: str) -> str:
         """The `bucket/key` path of `key` for `arrow_filesystem()`."""

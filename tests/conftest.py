@@ -64,8 +64,12 @@ def moto_s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[[str]
     moto_server = pytest.importorskip("moto.server")
     import boto3
 
-    env = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1",
-           "LDM_SPOOL_DIR": str(tmp_path_factory.mktemp("spool"))}
+    env = {
+        "AWS_ACCESS_KEY_ID": "test",
+        "AWS_SECRET_ACCESS_KEY": "test",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "LDM_SPOOL_DIR": str(tmp_path_factory.mktemp("spool")),
+    }
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)

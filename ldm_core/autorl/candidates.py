@@ -50,8 +50,13 @@ class Candidate:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-able description."""
-        return {"id": self.id, "algorithm": self.algorithm, "class": self.cls, "kwargs": dict(self.kwargs),
-                "actions": list(self.actions)}
+        return {
+            "id": self.id,
+            "algorithm": self.algorithm,
+            "class": self.cls,
+            "kwargs": dict(self.kwargs),
+            "actions": list(self.actions),
+        }
 
 
 _SB3 = "stable_baselines3"
@@ -59,36 +64,90 @@ _CONTRIB = "sb3_contrib"
 _DISCRETE = ("Discrete",)
 _BOX = ("Box",)
 
-CANDIDATES: dict[str, Candidate] = {c.id: c for c in [
-    Candidate("C1", "A2C", f"{_SB3}:A2C"),
-    Candidate("C2", "A2C", f"{_SB3}:A2C", {"ent_coef": 0.01}),
-    Candidate("C3", "ARS", f"{_CONTRIB}:ARS", actions=("Box", "Discrete"), images=False),
-    Candidate("C4", "DDPG", f"{_SB3}:DDPG", actions=_BOX),
-    Candidate("C5", "DDPG", f"{_SB3}:DDPG", {"learning_starts": 10000, "batch_size": 100, "train_freq": 50,
-                                            "gradient_steps": -1}, actions=_BOX),
-    Candidate("C6", "DDPG", f"{_SB3}:DDPG", {"learning_starts": 2000, "batch_size": 64, "train_freq": 50,
-                                            "gradient_steps": -1, "learning_rate": 1e-4, "tau": 0.01},
-              actions=_BOX),
-    Candidate("C7", "DQN", f"{_SB3}:DQN", actions=_DISCRETE),
-    Candidate("C8", "PPO", f"{_SB3}:PPO"),
-    Candidate("C9", "PPO", f"{_SB3}:PPO", {"n_steps": 4000, "n_epochs": 4, "gae_lambda": 0.97, "ent_coef": 0.01,
-                                          "batch_size": 512}),
-    Candidate("C10", "PPO", f"{_SB3}:PPO", {"n_epochs": 4, "batch_size": 512}),
-    Candidate("C11", "QR-DQN", f"{_CONTRIB}:QRDQN", actions=_DISCRETE),
-    Candidate("C12", "SAC", f"{_SB3}:SAC", actions=_BOX),
-    Candidate("C13", "SAC", f"{_SB3}:SAC", {"learning_starts": 10000, "batch_size": 100, "train_freq": 50,
-                                          "gradient_steps": -1, "learning_rate": 1e-3}, actions=_BOX),
-    Candidate("C14", "TD3", f"{_SB3}:TD3", actions=_BOX),
-    Candidate("C15", "TD3", f"{_SB3}:TD3", {"learning_starts": 10000, "batch_size": 100, "train_freq": 50,
-                                          "gradient_steps": -1}, actions=_BOX),
-    Candidate("C16", "TQC", f"{_CONTRIB}:TQC", actions=_BOX),
-    Candidate("C17", "TRPO", f"{_CONTRIB}:TRPO"),
-    Candidate("C18", "TRPO", f"{_CONTRIB}:TRPO", {"n_steps": 4000, "n_critic_updates": 80, "gae_lambda": 0.97,
-                                                "cg_max_steps": 10}),
-    Candidate("C19", "TRPO", f"{_CONTRIB}:TRPO", {"n_steps": 1024, "target_kl": 0.001, "cg_max_steps": 10,
-                                                "gae_lambda": 1.0, "cg_damping": 0.01, "learning_rate": 3e-4,
-                                                "n_critic_updates": 3}),
-]}
+CANDIDATES: dict[str, Candidate] = {
+    c.id: c
+    for c in [
+        Candidate("C1", "A2C", f"{_SB3}:A2C"),
+        Candidate("C2", "A2C", f"{_SB3}:A2C", {"ent_coef": 0.01}),
+        Candidate("C3", "ARS", f"{_CONTRIB}:ARS", actions=("Box", "Discrete"), images=False),
+        Candidate("C4", "DDPG", f"{_SB3}:DDPG", actions=_BOX),
+        Candidate(
+            "C5",
+            "DDPG",
+            f"{_SB3}:DDPG",
+            {"learning_starts": 10000, "batch_size": 100, "train_freq": 50, "gradient_steps": -1},
+            actions=_BOX,
+        ),
+        Candidate(
+            "C6",
+            "DDPG",
+            f"{_SB3}:DDPG",
+            {
+                "learning_starts": 2000,
+                "batch_size": 64,
+                "train_freq": 50,
+                "gradient_steps": -1,
+                "learning_rate": 1e-4,
+                "tau": 0.01,
+            },
+            actions=_BOX,
+        ),
+        Candidate("C7", "DQN", f"{_SB3}:DQN", actions=_DISCRETE),
+        Candidate("C8", "PPO", f"{_SB3}:PPO"),
+        Candidate(
+            "C9",
+            "PPO",
+            f"{_SB3}:PPO",
+            {"n_steps": 4000, "n_epochs": 4, "gae_lambda": 0.97, "ent_coef": 0.01, "batch_size": 512},
+        ),
+        Candidate("C10", "PPO", f"{_SB3}:PPO", {"n_epochs": 4, "batch_size": 512}),
+        Candidate("C11", "QR-DQN", f"{_CONTRIB}:QRDQN", actions=_DISCRETE),
+        Candidate("C12", "SAC", f"{_SB3}:SAC", actions=_BOX),
+        Candidate(
+            "C13",
+            "SAC",
+            f"{_SB3}:SAC",
+            {
+                "learning_starts": 10000,
+                "batch_size": 100,
+                "train_freq": 50,
+                "gradient_steps": -1,
+                "learning_rate": 1e-3,
+            },
+            actions=_BOX,
+        ),
+        Candidate("C14", "TD3", f"{_SB3}:TD3", actions=_BOX),
+        Candidate(
+            "C15",
+            "TD3",
+            f"{_SB3}:TD3",
+            {"learning_starts": 10000, "batch_size": 100, "train_freq": 50, "gradient_steps": -1},
+            actions=_BOX,
+        ),
+        Candidate("C16", "TQC", f"{_CONTRIB}:TQC", actions=_BOX),
+        Candidate("C17", "TRPO", f"{_CONTRIB}:TRPO"),
+        Candidate(
+            "C18",
+            "TRPO",
+            f"{_CONTRIB}:TRPO",
+            {"n_steps": 4000, "n_critic_updates": 80, "gae_lambda": 0.97, "cg_max_steps": 10},
+        ),
+        Candidate(
+            "C19",
+            "TRPO",
+            f"{_CONTRIB}:TRPO",
+            {
+                "n_steps": 1024,
+                "target_kl": 0.001,
+                "cg_max_steps": 10,
+                "gae_lambda": 1.0,
+                "cg_damping": 0.01,
+                "learning_rate": 3e-4,
+                "n_critic_updates": 3,
+            },
+        ),
+    ]
+}
 
 
 def get_candidate(cid: str) -> Candidate:
@@ -171,8 +230,9 @@ def incompatibility(candidate: Candidate, obs_space: SpaceLike, act_space: Space
         except UnsupportedSpace as exc:
             return f"not recordable: {exc}"
     obs, act = describe(obs_space), describe(act_space)
-    if obs["type"] == "Tuple" or (obs["type"] == "Dict"
-                                  and any(sub["type"] in ("Tuple", "Dict") for sub in _members(obs))):
+    if obs["type"] == "Tuple" or (
+        obs["type"] == "Dict" and any(sub["type"] in ("Tuple", "Dict") for sub in _members(obs))
+    ):
         return "SB3 does not support Tuple or nested Dict observation spaces"
     if act["type"] not in candidate.actions:
         allowed = "/".join(candidate.actions)

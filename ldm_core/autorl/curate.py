@@ -51,9 +51,13 @@ def keep_threshold(best: float, poor: float, tolerance: float = DEFAULT_TOLERANC
     return best - tolerance * span
 
 
-def curate(runs: Sequence[RunManifest], alpha: float = DEFAULT_ALPHA, tolerance: float = DEFAULT_TOLERANCE,
-           final_policy_check: bool = True,
-           final_tolerance: float = DEFAULT_FINAL_TOLERANCE) -> list[DatasetRun]:
+def curate(
+    runs: Sequence[RunManifest],
+    alpha: float = DEFAULT_ALPHA,
+    tolerance: float = DEFAULT_TOLERANCE,
+    final_policy_check: bool = True,
+    final_tolerance: float = DEFAULT_FINAL_TOLERANCE,
+) -> list[DatasetRun]:
     """Apply the rules to `runs` → one DatasetRun each (included or dropped with its reason)."""
     final_fail = {m.run_id: final_policy_failure(m, final_tolerance) if final_policy_check else None for m in runs}
     by_env: dict[tuple[str, str], list[RunManifest]] = defaultdict(list)
@@ -71,17 +75,29 @@ def curate(runs: Sequence[RunManifest], alpha: float = DEFAULT_ALPHA, tolerance:
         if p is None or not p < alpha:
             reasons.append(f"no significant improvement (p={p if p is None else round(p, 4)} >= {alpha})")
         if m.stats.last10_mean < threshold:
-            reasons.append(f"below 95% of the best on the env (last10 {m.stats.last10_mean:.4g} < "
-                           f"{threshold:.4g}; best {best:.4g}, poor {poor:.4g})")
+            reasons.append(
+                f"below 95% of the best on the env (last10 {m.stats.last10_mean:.4g} < "
+                f"{threshold:.4g}; best {best:.4g}, poor {poor:.4g})"
+            )
         final_reason = final_fail[m.run_id]
         if final_reason:
             reasons.append(final_reason)
-        out.append(DatasetRun(run_id=m.run_id, manifest_key=manifest_key(m.run_id), library=m.library,
-                              env_id=m.env_id, candidate=m.candidate, transitions=m.transitions,
-                              included=not reasons, reason="; ".join(reasons),
-                              first10_mean=m.stats.first10_mean, last10_mean=m.stats.last10_mean,
-                              final_policy_mean=m.final_policy.mean if m.final_policy else None,
-                              final_policy_dropped=final_fail[m.run_id] is not None))
+        out.append(
+            DatasetRun(
+                run_id=m.run_id,
+                manifest_key=manifest_key(m.run_id),
+                library=m.library,
+                env_id=m.env_id,
+                candidate=m.candidate,
+                transitions=m.transitions,
+                included=not reasons,
+                reason="; ".join(reasons),
+                first10_mean=m.stats.first10_mean,
+                last10_mean=m.stats.last10_mean,
+                final_policy_mean=m.final_policy.mean if m.final_policy else None,
+                final_policy_dropped=final_fail[m.run_id] is not None,
+            )
+        )
     return out
 
 
@@ -89,17 +105,28 @@ def _run_ids(store: Store, sweeps: Sequence[str], run_ids: Sequence[str]) -> lis
     ids = list(run_ids)
     for sweep in sweeps:
         if not store.exists(sweep_runs_key(sweep)):
-            raise ValueError(f"sweep {sweep!r} has planned no reference runs ({store.url(sweep_runs_key(sweep))} "
-                             "is missing): run the sweep first")
+            raise ValueError(
+                f"sweep {sweep!r} has planned no reference runs ({store.url(sweep_runs_key(sweep))} "
+                "is missing): run the sweep first"
+            )
         ids += store.get_json(sweep_runs_key(sweep))
     if not sweeps and not run_ids:
         ids = [rid for k in store.list(RUNS) if (rid := run_id_of_manifest(k))]
     return list(dict.fromkeys(ids))
 
 
-def build_dataset(store: Store, name: str, *, sweeps: Sequence[str] = (), run_ids: Sequence[str] = (),
-                  alpha: float = DEFAULT_ALPHA, tolerance: float = DEFAULT_TOLERANCE, final_policy_check: bool = True,
-                  final_tolerance: float = DEFAULT_FINAL_TOLERANCE, convert: bool = False) -> DatasetManifest:
+def build_dataset(
+    store: Store,
+    name: str,
+    *,
+    sweeps: Sequence[str] = (),
+    run_ids: Sequence[str] = (),
+    alpha: float = DEFAULT_ALPHA,
+    tolerance: float = DEFAULT_TOLERANCE,
+    final_policy_check: bool = True,
+    final_tolerance: float = DEFAULT_FINAL_TOLERANCE,
+    convert: bool = False,
+) -> DatasetManifest:
     """Curate the runs of `sweeps` and `run_ids` (all complete runs in the store when both are empty) and
     write `datasets/<name>/manifest.json`. Runs not finished yet (no manifest) are listed under
     `rules["unfinished"]` and left out. `convert`: also rewrite the runs considered whose shards are in an older
@@ -116,13 +143,22 @@ def build_dataset(store: Store, name: str, *, sweeps: Sequence[str] = (), run_id
         if m.run_id in converted:
             convert_run(store, m)
     dataset = DatasetManifest(
-        name=name, store=store.uri, sweeps=list(sweeps), runs=runs,
-        rules={"alpha": alpha, "converted": converted, "tolerance": tolerance, "unfinished": unfinished,
-               "improvement": "one-tailed Welch last10 > first10, p < alpha",
-               "near_best": "last10 >= best - tolerance * |best - mean(first10)| per env",
-               "final_policy_check": final_policy_check, "final_tolerance": final_tolerance,
-               "final_policy": "final-policy return >= last10 - final_tolerance * |last10 - first10| (beyond the "
-                               "paper; best of near_best over the runs passing it)"},
+        name=name,
+        store=store.uri,
+        sweeps=list(sweeps),
+        runs=runs,
+        rules={
+            "alpha": alpha,
+            "converted": converted,
+            "tolerance": tolerance,
+            "unfinished": unfinished,
+            "improvement": "one-tailed Welch last10 > first10, p < alpha",
+            "near_best": "last10 >= best - tolerance * |best - mean(first10)| per env",
+            "final_policy_check": final_policy_check,
+            "final_tolerance": final_tolerance,
+            "final_policy": "final-policy return >= last10 - final_tolerance * |last10 - first10| (beyond the "
+            "paper; best of near_best over the runs passing it)",
+        },
         created=datetime.now(UTC).isoformat(),
     )
     store.put_json(dataset_key(name), dataset.model_dump(mode="json"))

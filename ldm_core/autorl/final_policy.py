@@ -26,6 +26,8 @@ def final_policy_failure(m: RunManifest, tolerance: float = DEFAULT_FINAL_TOLERA
     threshold = final_policy_threshold(m.stats.first10_mean, m.stats.last10_mean, tolerance)
     if m.final_policy.mean >= threshold:
         return None
-    return (f"final policy below its training (final-policy return {m.final_policy.mean:.4g} < {threshold:.4g} = "
-            f"last-10% training return {m.stats.last10_mean:.4g} - {tolerance:g} x span to first-10% "
-            f"{m.stats.first10_mean:.4g})")
+    return (
+        f"final policy below its training (final-policy return {m.final_policy.mean:.4g} < {threshold:.4g} = "
+        f"last-10% training return {m.stats.last10_mean:.4g} - {tolerance:g} x span to first-10% "
+        f"{m.stats.first10_mean:.4g})"
+    )

@@ -74,7 +74,7 @@ def first_fraction(returns: Sequence[float], fraction: float = LAST_FRACTION) ->
 def last_fraction(returns: Sequence[float], fraction: float = LAST_FRACTION) -> list[float]:
     """The returns of the last 10% of episodes (in training order)."""
     k = fraction_count(len(returns), fraction)
-    return list(returns[len(returns) - k:]) if k else []
+    return list(returns[len(returns) - k :]) if k else []
 
 
 def candidate_number(cid: str) -> int:
@@ -98,8 +98,13 @@ class Ranking:
 
     def to_json(self) -> dict:
         """JSON-able form (written into the sweep result)."""
-        return {"order": self.order, "points": self.points, "pairwise": self.pairwise,
-                "tiebreak": self.tiebreak, "pvalues": self.pvalues}
+        return {
+            "order": self.order,
+            "points": self.points,
+            "pairwise": self.pairwise,
+            "tiebreak": self.tiebreak,
+            "pvalues": self.pvalues,
+        }
 
 
 def rank(samples: Mapping[str, Mapping[str, Sequence[float]]], alpha: float = 0.05) -> Ranking:
@@ -135,9 +140,13 @@ def rank(samples: Mapping[str, Mapping[str, Sequence[float]]], alpha: float = 0.
     return Ranking(order=order, points=points, pairwise=pairwise, tiebreak=tiebreak, pvalues=pvalues)
 
 
-def sweep_result(sweep: CandidateSweep, units: Sequence[TrialUnit], store: Store,
-                 incompatible: Sequence[Mapping[str, str]] = (), errors: Mapping[str, str] | None = None,
-                 ) -> dict[str, Any]:
+def sweep_result(
+    sweep: CandidateSweep,
+    units: Sequence[TrialUnit],
+    store: Store,
+    incompatible: Sequence[Mapping[str, str]] = (),
+    errors: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
     """Collect a sweep's finished trials from storage and rank them → the sweep result (what `result.json`
     holds; the rank unit writes it). A failed trial is listed by its failure record (`errors[id]` gives the
     reason where the record has none, e.g. retries ran out without one)."""
@@ -146,8 +155,10 @@ def sweep_result(sweep: CandidateSweep, units: Sequence[TrialUnit], store: Store
     for u in units:
         if store.exists(u.key):
             r = store.get_json(u.key)
-            trials.append({k: r[k] for k in ("id", "env_id", "candidate", "seed", "score", "transitions",
-                                             "wall_s")} | {"episodes": len(r["returns"])})
+            trials.append(
+                {k: r[k] for k in ("id", "env_id", "candidate", "seed", "score", "transitions", "wall_s")}
+                | {"episodes": len(r["returns"])}
+            )
             samples.setdefault(u.env_id, {}).setdefault(u.candidate, []).extend(r["last10"])
         elif store.exists(u.failure_key):
             failed.append(store.get_json(u.failure_key))
@@ -157,8 +168,15 @@ def sweep_result(sweep: CandidateSweep, units: Sequence[TrialUnit], store: Store
         record.setdefault("error", (errors or {}).get(record.get("id", ""), "failed"))
     ranking = rank(samples, sweep.spec.alpha)
     return {
-        "sweep": sweep.metadata.name, "library": sweep.spec.library, "envs": sorted({u.env_id for u in units}),
-        "alpha": sweep.spec.alpha, "topN": sweep.spec.topN, "trials": trials, "failed": failed,
-        "incompatible": [dict(i) for i in incompatible], "ranking": ranking.to_json(),
-        "selection": ranking.top(sweep.spec.topN), "complete": not failed,
+        "sweep": sweep.metadata.name,
+        "library": sweep.spec.library,
+        "envs": sorted({u.env_id for u in units}),
+        "alpha": sweep.spec.alpha,
+        "topN": sweep.spec.topN,
+        "trials": trials,
+        "failed": failed,
+        "incompatible": [dict(i) for i in incompatible],
+        "ranking": ranking.to_json(),
+        "selection": ranking.top(sweep.spec.topN),
+        "complete": not failed,
     }

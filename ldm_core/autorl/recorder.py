@@ -56,8 +56,14 @@ class _Chunk:
 
     def arrays(self) -> dict[str, np.ndarray]:
         named = {f"obs_{i}": v for i, v in enumerate(self.obs.values())}
-        return {**named, "action": self.action, "reward": self.reward, "done": self.done,
-                "truncated": self.truncated, "episode": self.episode}
+        return {
+            **named,
+            "action": self.action,
+            "reward": self.reward,
+            "done": self.done,
+            "truncated": self.truncated,
+            "episode": self.episode,
+        }
 
     @property
     def nbytes(self) -> int:
@@ -97,12 +103,20 @@ def flatten_action_batch(space: spaces.Space, batch: np.ndarray, m: int) -> np.n
 class TransitionRecorder(VecEnvWrapper):
     """VecEnv wrapper recording every transition (see the module docstring); `keep=False` keeps returns only."""
 
-    def __init__(self, venv: VecEnv, *, keep: bool = True, chunk_steps: int = DEFAULT_CHUNK_STEPS,
-                 spill_bytes: int = DEFAULT_SPILL_BYTES, learner_wrappers: Sequence[Any] = ()) -> None:
+    def __init__(
+        self,
+        venv: VecEnv,
+        *,
+        keep: bool = True,
+        chunk_steps: int = DEFAULT_CHUNK_STEPS,
+        spill_bytes: int = DEFAULT_SPILL_BYTES,
+        learner_wrappers: Sequence[Any] = (),
+    ) -> None:
         super().__init__(venv)
         # the learner's view, for relabelling (the live one is `LearnerVecEnv` above this recorder)
-        self.learner_view = (LearnerView(learner_wrappers, venv.observation_space, venv.num_envs)
-                             if learner_wrappers else None)
+        self.learner_view = (
+            LearnerView(learner_wrappers, venv.observation_space, venv.num_envs) if learner_wrappers else None
+        )
         self.keep = keep
         self.chunk_steps = chunk_steps
         self.spill_bytes = spill_bytes
@@ -196,8 +210,7 @@ class TransitionRecorder(VecEnvWrapper):
         """Transitions recorded (vector steps × sub-envs)."""
         return self.steps * self.num_envs
 
-    def streams(self, reference: Reference | None = None,
-                view_rows: int = 128) -> Iterator[tuple[int, StreamArrays]]:
+    def streams(self, reference: Reference | None = None, view_rows: int = 128) -> Iterator[tuple[int, StreamArrays]]:
         """Yield (sub-env index, next transitions of its stream) chunk by chunk, in order.
 
         `reference(obs_batch) -> actions` (see `ldm_core.autorl.relabel`) is called on each chunk's raw
@@ -228,8 +241,7 @@ class TransitionRecorder(VecEnvWrapper):
             elif view is None:
                 ref = flatten_action_batch(act_space, reference(raw_obs), m)
             else:
-                ref, prev_done = self._reference_on_view(reference, view, chunk, ci, rows, resets, prev_done,
-                                                         view_rows)
+                ref, prev_done = self._reference_on_view(reference, view, chunk, ci, rows, resets, prev_done, view_rows)
             truncated = chunk.truncated[:rows].copy()
             terminated = chunk.done[:rows] & ~truncated
             for step, i in self._cuts:
@@ -239,15 +251,31 @@ class TransitionRecorder(VecEnvWrapper):
             vec, act, ref = (a.reshape(*shape2, -1) for a in (vec, act, ref))
             image = None if image is None else image.reshape(*shape2, *IMAGE_SHAPE)
             for i in range(n):
-                yield i, StreamArrays(
-                    obs=vec[:, i], action=act[:, i], ref_action=ref[:, i], reward=chunk.reward[:rows, i],
-                    terminated=terminated[:, i], truncated=truncated[:, i],
-                    episode=chunk.episode[:rows, i], image=None if image is None else image[:, i],
+                yield (
+                    i,
+                    StreamArrays(
+                        obs=vec[:, i],
+                        action=act[:, i],
+                        ref_action=ref[:, i],
+                        reward=chunk.reward[:rows, i],
+                        terminated=terminated[:, i],
+                        truncated=truncated[:, i],
+                        episode=chunk.episode[:rows, i],
+                        image=None if image is None else image[:, i],
+                    ),
                 )
 
-    def _reference_on_view(self, reference: Reference, view: LearnerView, chunk: _Chunk, ci: int, rows: int,
-                           resets: set[int], prev_done: np.ndarray | None,
-                           block: int) -> tuple[np.ndarray, np.ndarray | None]:
+    def _reference_on_view(
+        self,
+        reference: Reference,
+        view: LearnerView,
+        chunk: _Chunk,
+        ci: int,
+        rows: int,
+        resets: set[int],
+        prev_done: np.ndarray | None,
+        block: int,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """Reference actions (rows·n, act_dims) of a chunk queried on the learner view, replayed step by step."""
         if not self._single:
             raise ValueError("learner wrappers apply to a single image observation, not to Dict/Tuple ones")
@@ -310,9 +338,14 @@ class TransitionRecorder(VecEnvWrapper):
 
     def _load(self, path: Path) -> _Chunk:
         get = lambda name: np.load(path / f"{name}.npy", allow_pickle=False)
-        return _Chunk(obs={k: get(f"obs_{i}") for i, k in enumerate(self._keys)}, action=get("action"),
-                      reward=get("reward"), done=get("done"), truncated=get("truncated"),
-                      episode=get("episode"))
+        return _Chunk(
+            obs={k: get(f"obs_{i}") for i, k in enumerate(self._keys)},
+            action=get("action"),
+            reward=get("reward"),
+            done=get("done"),
+            truncated=get("truncated"),
+            episode=get("episode"),
+        )
 
     def _chunks(self) -> Iterator[_Chunk]:
         for item in self._sealed:

@@ -31,9 +31,11 @@ class RunFailed(RuntimeError):
 
 def no_episode_message(library: str, env_id: str, budget: int, num_envs: int) -> str:
     """The one line a run that finished no episode ends with: which env, and the fix."""
-    return (f"env {env_id} (library {library}): no episode finished within the budget of {budget:,} transitions "
-            f"over {num_envs} sub-envs, so the run has no returns to rank or curate — the env likely has no "
-            f"TimeLimit: set spec.maxEpisodeSteps on EnvLibrary {library} (or raise the budget)")
+    return (
+        f"env {env_id} (library {library}): no episode finished within the budget of {budget:,} transitions "
+        f"over {num_envs} sub-envs, so the run has no returns to rank or curate — the env likely has no "
+        f"TimeLimit: set spec.maxEpisodeSteps on EnvLibrary {library} (or raise the budget)"
+    )
 
 
 def run_stats(returns: list[float], no_episode: str = "no episode finished within the budget") -> RunStats:
@@ -43,12 +45,18 @@ def run_stats(returns: list[float], no_episode: str = "no episode finished withi
         raise RunFailed(no_episode)
     first, last = first_fraction(returns), last_fraction(returns)
     t, p = welch_one_tailed(last, first)
-    return RunStats(episodes=len(returns), first10_mean=float(np.mean(first)), last10_mean=float(np.mean(last)),
-                    improvement_t=None if np.isnan(t) else float(t), improvement_p=float(p))
+    return RunStats(
+        episodes=len(returns),
+        first10_mean=float(np.mean(first)),
+        last10_mean=float(np.mean(last)),
+        improvement_t=None if np.isnan(t) else float(t),
+        improvement_p=float(p),
+    )
 
 
-def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int | None = None,
-                  library: Any = None) -> RunManifest:
+def run_reference(
+    spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int | None = None, library: Any = None
+) -> RunManifest:
     """Execute a RefPolicyRun into `store` (skipped when its manifest already exists) → its manifest.
 
     `library`: the resolved `EnvLibrary` of `spec.library` (default: looked up by name in the built-in catalog)."""
@@ -65,11 +73,13 @@ def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int |
     # (`units.run_unit` runs every unit under one, ldm_core.leases), so nobody else is writing this prefix
     for key in store.list(run_prefix(run_id)):
         store.delete(key)
-    model, recorder = train(spec.candidate, library or spec.library, spec.envId, spec.budget, spec.numEnvs, spec.seed,
-                            keep=True)
+    model, recorder = train(
+        spec.candidate, library or spec.library, spec.envId, spec.budget, spec.numEnvs, spec.seed, keep=True
+    )
     try:
-        stats = run_stats(recorder.episode_returns,
-                          no_episode_message(spec.library, spec.envId, spec.budget, spec.numEnvs))
+        stats = run_stats(
+            recorder.episode_returns, no_episode_message(spec.library, spec.envId, spec.budget, spec.numEnvs)
+        )
         obs_space, act_space = recorder.observation_space, recorder.action_space
         olay, alay = obs_layout(obs_space), action_layout(act_space)
         extra = {} if rows_per_shard is None else {"rows_per_shard": rows_per_shard}
@@ -84,12 +94,25 @@ def run_reference(spec: RefPolicyRunSpec, store: Store, *, rows_per_shard: int |
     final = evaluate_final_policy(model, library or spec.library, spec.envId)
     policy_key = save_policy(model, store, run_id)
     manifest = RunManifest(
-        run_id=run_id, library=spec.library, env_id=spec.envId, candidate=spec.candidate, seed=spec.seed,
-        budget=spec.budget, num_envs=spec.numEnvs, observation_space=space_to_json(obs_space),
-        action_space=space_to_json(act_space), obs_layout=olay.to_json(), action_layout=alay.to_json(),
-        transitions=sum(s.transitions for s in streams), streams=streams, stats=stats,
-        episode_returns_key=returns_key, created=datetime.now(UTC).isoformat(),
-        final_policy=final, policy_key=policy_key, versions=run_versions(library or spec.library),
+        run_id=run_id,
+        library=spec.library,
+        env_id=spec.envId,
+        candidate=spec.candidate,
+        seed=spec.seed,
+        budget=spec.budget,
+        num_envs=spec.numEnvs,
+        observation_space=space_to_json(obs_space),
+        action_space=space_to_json(act_space),
+        obs_layout=olay.to_json(),
+        action_layout=alay.to_json(),
+        transitions=sum(s.transitions for s in streams),
+        streams=streams,
+        stats=stats,
+        episode_returns_key=returns_key,
+        created=datetime.now(UTC).isoformat(),
+        final_policy=final,
+        policy_key=policy_key,
+        versions=run_versions(library or spec.library),
         learner_wrappers=[w.model_dump() for w in get_library(library or spec.library).spec.learnerWrappers],
     )
     # python-mode dump: layouts may hold infinite Box bounds, which JSON mode would turn into null

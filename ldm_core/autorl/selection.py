@@ -21,8 +21,12 @@ from ldm_core.layout import manifest_key
 from ldm_core.storage import Store
 
 
-def per_env_candidates(order: Sequence[str], top_n: int, compatible: Callable[[str], bool],
-                       rejected: Callable[[str], bool] = lambda cid: False) -> list[str]:
+def per_env_candidates(
+    order: Sequence[str],
+    top_n: int,
+    compatible: Callable[[str], bool],
+    rejected: Callable[[str], bool] = lambda cid: False,
+) -> list[str]:
     """The candidates to plan on one env, in ranking order: the first `top_n` compatible, non-rejected ones of
     `order`, plus the rejected compatible ones ranked above the last of those (their runs exist already).
     `rejected(cid)` is only asked about compatible candidates it reaches."""
@@ -39,8 +43,12 @@ def per_env_candidates(order: Sequence[str], top_n: int, compatible: Callable[[s
 
 def final_policy_rejection(store: Store, tolerance: float) -> Callable[[str], bool]:
     """run id → True when the run is finished and fails the final-policy check (its manifest says so)."""
+
     def rejected(run_id: str) -> bool:
         key = manifest_key(run_id)
-        return store.exists(key) and final_policy_failure(RunManifest.model_validate(store.get_json(key)),
-                                                          tolerance) is not None
+        return (
+            store.exists(key)
+            and final_policy_failure(RunManifest.model_validate(store.get_json(key)), tolerance) is not None
+        )
+
     return rejected

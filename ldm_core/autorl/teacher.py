@@ -75,8 +75,12 @@ def policy_observation_space(observation_space: spaces.Space, learner_wrappers: 
     if isinstance(space, spaces.Dict):
         if not any(channel_last(s) for s in space.spaces.values()):
             return space
-        return spaces.Dict({k: VecTransposeImage.transpose_space(cast(spaces.Box, s), k) if is_image_space(s) else s
-                            for k, s in space.spaces.items()})
+        return spaces.Dict(
+            {
+                k: VecTransposeImage.transpose_space(cast(spaces.Box, s), k) if is_image_space(s) else s
+                for k, s in space.spaces.items()
+            }
+        )
     return VecTransposeImage.transpose_space(cast(spaces.Box, space)) if channel_last(space) else space
 
 
@@ -87,8 +91,14 @@ def _saved_shape(blob: bytes) -> list[int] | None:
     return list(shape) if isinstance(shape, list) else None
 
 
-def load_policy(store: Store, run_id: str, candidate: str, observation_space: spaces.Space,
-                action_space: spaces.Space, learner_wrappers: Sequence[Any] = ()) -> Any:
+def load_policy(
+    store: Store,
+    run_id: str,
+    candidate: str,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    learner_wrappers: Sequence[Any] = (),
+) -> Any:
     """The run's final SB3 policy (an SB3 `BasePolicy`: `predict(obs, deterministic=True)` as the algorithm's),
     loaded without unpickling anything (see the module docstring).
 
@@ -103,12 +113,15 @@ def load_policy(store: Store, run_id: str, candidate: str, observation_space: sp
     trained_space = policy_observation_space(observation_space, learner_wrappers)
     saved = _saved_shape(blob)
     if saved is not None and trained_space.shape is not None and saved != list(trained_space.shape):
-        raise ValueError(f"policy of run {run_id}: trained on observations of shape {tuple(saved)}, but the env's "
-                         f"space {observation_space} with learner wrappers {list(learner_wrappers)} gives "
-                         f"{trained_space.shape}")
+        raise ValueError(
+            f"policy of run {run_id}: trained on observations of shape {tuple(saved)}, but the env's "
+            f"space {observation_space} with learner wrappers {list(learner_wrappers)} gives "
+            f"{trained_space.shape}"
+        )
     # every pickled entry of `data` is replaced (by None: the policy is rebuilt from the candidate table below)
-    _, params, _ = load_from_zip_file(io.BytesIO(blob), device="cpu",
-                                      custom_objects={k: None for k in _serialized_keys(blob)})
+    _, params, _ = load_from_zip_file(
+        io.BytesIO(blob), device="cpu", custom_objects={k: None for k in _serialized_keys(blob)}
+    )
     cls = cand.algorithm_class().policy_aliases[policy_class(trained_space)]
     kwargs = dict(cand.kwargs.get("policy_kwargs") or {})
     if "lr_schedule" in inspect.signature(cls).parameters:  # ARS's policy has no optimiser
@@ -134,8 +147,14 @@ def load_run_policy(store: Store, manifest: Any) -> Any:
     """`load_policy` for a `RunManifest` (spaces, candidate and learner wrappers from the manifest)."""
     from ldm_core.envs.wire import space_from_json
 
-    return load_policy(store, manifest.run_id, manifest.candidate, space_from_json(manifest.observation_space),
-                       space_from_json(manifest.action_space), run_learner_wrappers(manifest))
+    return load_policy(
+        store,
+        manifest.run_id,
+        manifest.candidate,
+        space_from_json(manifest.observation_space),
+        space_from_json(manifest.action_space),
+        run_learner_wrappers(manifest),
+    )
 
 
 def _stack(obs: Sequence[Any]) -> Any:
@@ -163,8 +182,11 @@ class TeacherPolicy:
         self.specs: list[tuple[spaces.Space, spaces.Space]] = []
         wrappers = wrappers or {}
         # envs whose library trains on a learner view (e.g. ALE's stacked grey frames): the teacher sees that view
-        self.views = {key: SlotViews(w) for key in self.models
-                      if (w := list(wrappers[key]) if key in wrappers else library_wrappers(key))}
+        self.views = {
+            key: SlotViews(w)
+            for key in self.models
+            if (w := list(wrappers[key]) if key in wrappers else library_wrappers(key))
+        }
 
     def bind(self, keys: Sequence[str]) -> None:
         """Slot i belongs to env `keys[i]` ('library/env_id')."""
@@ -176,8 +198,15 @@ class TeacherPolicy:
             raise ValueError(f"TeacherPolicy: {len(env_specs)} slots but {len(self.keys)} bound keys")
         self.specs = list(env_specs)
 
-    def act(self, obs: Sequence[Any], prev_action: Sequence[Any] | None = None, prev_reward: Any = None,
-            prev_terminated: Any = None, prev_truncated: Any = None, first: Any = None) -> list[Any]:
+    def act(
+        self,
+        obs: Sequence[Any],
+        prev_action: Sequence[Any] | None = None,
+        prev_reward: Any = None,
+        prev_terminated: Any = None,
+        prev_truncated: Any = None,
+        first: Any = None,
+    ) -> list[Any]:
         """The deterministic action of each slot's teacher for `obs[i]` (None where `obs[i]` is None or the
         slot's env has no teacher)."""
         out: list[Any] = [None] * len(obs)
@@ -188,8 +217,18 @@ class TeacherPolicy:
         for key, rows in by_key.items():
             seen = [obs[i] for i in rows]
             if key in self.views:
-                seen = [self.views[key](i, self.specs[i][0], obs[i], prev_action is None or prev_action[i] is None
-                                        or bool(prev_terminated[i]) or bool(prev_truncated[i])) for i in rows]
+                seen = [
+                    self.views[key](
+                        i,
+                        self.specs[i][0],
+                        obs[i],
+                        prev_action is None
+                        or prev_action[i] is None
+                        or bool(prev_terminated[i])
+                        or bool(prev_truncated[i]),
+                    )
+                    for i in rows
+                ]
             actions, _ = self.models[key].predict(_stack(seen), deterministic=True)
             for j, i in enumerate(rows):
                 space = self.specs[i][1]
@@ -197,9 +236,15 @@ class TeacherPolicy:
         return out
 
 
-def evaluate_final_policy(model: Any, library: Any, env_id: str, rollouts: int = PROTOCOL_ROLLOUTS,
-                          episodes: int = PROTOCOL_EPISODES, seed: int = PROTOCOL_SEED,
-                          max_steps: int | None = None) -> FinalPolicyEval:
+def evaluate_final_policy(
+    model: Any,
+    library: Any,
+    env_id: str,
+    rollouts: int = PROTOCOL_ROLLOUTS,
+    episodes: int = PROTOCOL_EPISODES,
+    seed: int = PROTOCOL_SEED,
+    max_steps: int | None = None,
+) -> FinalPolicyEval:
     """Run `model` deterministically on the env by the evaluation protocol (`run_rollouts`) → its returns.
 
     `library`: a built-in library's name or the resolved `EnvLibrary` (a user library travels resolved)."""
@@ -210,10 +255,25 @@ def evaluate_final_policy(model: Any, library: Any, env_id: str, rollouts: int =
     name = library if isinstance(library, str) else library.metadata.name
     key = f"{name}/{env_id}"
     teacher = TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers})
-    (res,) = run_rollouts(teacher, [(name, env_id)], rollouts, episodes, seed, max_steps, on_slots=teacher.bind,
-                          make_env=lambda _name, env, env_seed: make_env(library, env, seed=env_seed))
+    (res,) = run_rollouts(
+        teacher,
+        [(name, env_id)],
+        rollouts,
+        episodes,
+        seed,
+        max_steps,
+        on_slots=teacher.bind,
+        make_env=lambda _name, env, env_seed: make_env(library, env, seed=env_seed),
+    )
     if res.error is not None:
         raise RuntimeError(f"final-policy evaluation of {key} failed: {res.error}")
     flat = [r for ro in res.returns for r in ro]
-    return FinalPolicyEval(rollouts=rollouts, episodes=episodes, seed=seed, max_steps=max_steps,
-                           returns=res.returns, lengths=res.lengths, mean=float(np.mean(flat)))
+    return FinalPolicyEval(
+        rollouts=rollouts,
+        episodes=episodes,
+        seed=seed,
+        max_steps=max_steps,
+        returns=res.returns,
+        lengths=res.lengths,
+        mean=float(np.mean(flat)),
+    )

@@ -39,8 +39,9 @@ def library_name(library: Any) -> str:
     return library if isinstance(library, str) else library.metadata.name
 
 
-def train(candidate_id: str, library: Any, env_id: str, budget: int, num_envs: int, seed: int,
-          *, keep: bool = False) -> tuple[Any, TransitionRecorder]:
+def train(
+    candidate_id: str, library: Any, env_id: str, budget: int, num_envs: int, seed: int, *, keep: bool = False
+) -> tuple[Any, TransitionRecorder]:
     """Train `candidate_id` on `env_id` of `library` (a name or a resolved `EnvLibrary`) → (the SB3 model,
     its recorder)."""
     from ldm_core.envs.launch import make_sb3_vec_env
@@ -58,8 +59,9 @@ def train(candidate_id: str, library: Any, env_id: str, budget: int, num_envs: i
         reason = incompatibility(candidate, env.observation_space, env.action_space) if wrappers else None
         if reason:
             raise IncompatibleCandidate(f"{candidate_id} on {library_name(library)}/{env_id} (learner view): {reason}")
-        model = candidate.algorithm_class()(policy_class(env.observation_space), env, seed=seed,
-                                            device="cpu", verbose=0, **candidate.kwargs)
+        model = candidate.algorithm_class()(
+            policy_class(env.observation_space), env, seed=seed, device="cpu", verbose=0, **candidate.kwargs
+        )
         model.learn(total_timesteps=budget)
     except BaseException:
         venv.close()
@@ -89,8 +91,9 @@ class TrialResult:
         return asdict(self)
 
 
-def run_trial(trial_id: str, library: Any, env_id: str, candidate: str, seed: int, budget: int,
-              num_envs: int) -> TrialResult:
+def run_trial(
+    trial_id: str, library: Any, env_id: str, candidate: str, seed: int, budget: int, num_envs: int
+) -> TrialResult:
     """Train the candidate (recording returns only) and score it."""
     start = time.perf_counter()
     _, recorder = train(candidate, library, env_id, budget, num_envs, seed, keep=False)
@@ -98,7 +101,17 @@ def run_trial(trial_id: str, library: Any, env_id: str, candidate: str, seed: in
     returns = recorder.episode_returns
     last = last_fraction(returns)
     score = float(np.mean(last)) if last else None
-    return TrialResult(id=trial_id, library=library_name(library), env_id=env_id, candidate=candidate, seed=seed,
-                       budget=budget, num_envs=num_envs, returns=returns, last10=last,
-                       score=None if score is None or math.isnan(score) else score,
-                       transitions=recorder.transitions, wall_s=time.perf_counter() - start)
+    return TrialResult(
+        id=trial_id,
+        library=library_name(library),
+        env_id=env_id,
+        candidate=candidate,
+        seed=seed,
+        budget=budget,
+        num_envs=num_envs,
+        returns=returns,
+        last10=last,
+        score=None if score is None or math.isnan(score) else score,
+        transitions=recorder.transitions,
+        wall_s=time.perf_counter() - start,
+    )

@@ -39,8 +39,16 @@ from ldm_core.envs.wire import SPIN_ENV
 ENV_ID = "CartPole-v1"
 LIBRARY = "classic-control"
 # rl-baselines3-zoo's tuned PPO for CartPole-v1 (8 envs), learning-rate and clip schedules made constant.
-PPO_CARTPOLE: dict[str, Any] = dict(n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
-                    learning_rate=1e-3, clip_range=0.2)
+PPO_CARTPOLE: dict[str, Any] = dict(
+    n_steps=32,
+    batch_size=256,
+    gae_lambda=0.8,
+    gamma=0.98,
+    n_epochs=20,
+    ent_coef=0.0,
+    learning_rate=1e-3,
+    clip_range=0.2,
+)
 
 
 def _step_times(env: Any, steps: int) -> np.ndarray:
@@ -74,8 +82,10 @@ def _batch_seconds(env: Any, steps: int) -> float:
     return float(_vector_step_times(env, steps).sum())
 
 
-_ECHO = ("import socket, sys\ns = socket.socket(fileno=int(sys.argv[1]))\n"
-         "while True:\n    d = s.recv(64)\n    if not d: break\n    s.sendall(d)\n")
+_ECHO = (
+    "import socket, sys\ns = socket.socket(fileno=int(sys.argv[1]))\n"
+    "while True:\n    d = s.recv(64)\n    if not d: break\n    s.sendall(d)\n"
+)
 
 
 def _socketpair_rtt_us(same_cpu: bool, trips: int = 5000) -> float:
@@ -168,28 +178,35 @@ def _batch64_ratio(variant: _Variant, steps: int, pairs: int) -> PairedRatio:
     ratio is SyncVectorEnv's time ÷ the API's, i.e. API env-steps/s ÷ SyncVectorEnv env-steps/s."""
     with variant as pin:
         api_vec = make_vec_env(LIBRARY, ENV_ID, 64, isolation="subprocess", pin=pin)
-        sync_vec = gym.vector.SyncVectorEnv([lambda: gym.make(ENV_ID) for _ in range(64)],
-                                            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        sync_vec = gym.vector.SyncVectorEnv(
+            [lambda: gym.make(ENV_ID) for _ in range(64)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+        )
         try:
             _vector_step_times(api_vec, 20)
             _vector_step_times(sync_vec, 20)
-            return paired_rounds(lambda: _batch_seconds(sync_vec, steps), lambda: _batch_seconds(api_vec, steps),
-                                 pairs)
+            return paired_rounds(lambda: _batch_seconds(sync_vec, steps), lambda: _batch_seconds(api_vec, steps), pairs)
         finally:
             api_vec.close()
             sync_vec.close()
 
 
-def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: int = 20_000, ppo_rounds: int = 5,
-                      log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_env_api_bench(
+    rtt_steps: int = 5000,
+    batch_steps: int = 300,
+    ppo_steps: int = 20_000,
+    ppo_rounds: int = 5,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
     """Run the three measurements under every variant (headline: ``default``) and return the final JSON line."""
     from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
 
     machine_load = load_average()
     machine = {"cpus": os.cpu_count(), "loadavg_1m": machine_load[0]}
     floor = {"unpinned": _socketpair_rtt_us(False), "same_cpu": _socketpair_rtt_us(True)}
-    log(f"bare socketpair round trip: {floor['unpinned']} µs unpinned, {floor['same_cpu']} µs on one CPU "
-        f"({machine['cpus']} CPUs, load {machine['loadavg_1m']})")
+    log(
+        f"bare socketpair round trip: {floor['unpinned']} µs unpinned, {floor['same_cpu']} µs on one CPU "
+        f"({machine['cpus']} CPUs, load {machine['loadavg_1m']})"
+    )
 
     rtt = {name: _rtt_us(v, rtt_steps) for name, v in VARIANTS.items()}
     local = gym.make(ENV_ID)
@@ -201,16 +218,21 @@ def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: 
     finally:
         local.close()
         async_env.close()
-    log(f"single-env step: API {rtt['default']:.1f} µs (goal <= 40; " + ", ".join(
-        f"{k} {v:.1f}" for k, v in rtt.items() if k != "default") + f"), in-process {local_step:.1f} µs, "
-        f"AsyncVectorEnv {async_rtt:.1f} µs")
+    log(
+        f"single-env step: API {rtt['default']:.1f} µs (goal <= 40; "
+        + ", ".join(f"{k} {v:.1f}" for k, v in rtt.items() if k != "default")
+        + f"), in-process {local_step:.1f} µs, "
+        f"AsyncVectorEnv {async_rtt:.1f} µs"
+    )
 
     batch = {name: _batch64_ratio(v, batch_steps, BATCH_PAIRS) for name, v in VARIANTS.items()}
     env_steps = 64 * batch_steps
     api_sps = env_steps / statistics.median(batch["default"].b)
     sync_sps = env_steps / statistics.median(batch["default"].a)
-    log(f"64-env batch: API {api_sps:,.0f} env-steps/s, SyncVectorEnv {sync_sps:,.0f} env-steps/s; paired ratio "
-        + ", ".join(f"{k} {r.median:.3f}" for k, r in batch.items()))
+    log(
+        f"64-env batch: API {api_sps:,.0f} env-steps/s, SyncVectorEnv {sync_sps:,.0f} env-steps/s; paired ratio "
+        + ", ".join(f"{k} {r.median:.3f}" for k, r in batch.items())
+    )
 
     def api(pin: str) -> Any:
         return make_sb3_vec_env(LIBRARY, ENV_ID, 8, seed=0, isolation="subprocess", pin=pin)
@@ -222,28 +244,52 @@ def run_env_api_bench(rtt_steps: int = 5000, batch_steps: int = 300, ppo_steps: 
         return lambda: _ppo_seconds(lambda: api(v.pin), ppo_steps, v)
 
     _ppo_seconds(in_process, 2048)  # warm-up: torch's first-use costs must not land on either side
-    ppo = {name: paired_rounds(ppo_api(variant),
-                               lambda: _ppo_seconds(in_process, ppo_steps),
-                               ppo_rounds if name == "default" else min(ppo_rounds, VARIANT_ROUNDS),
-                               log=log, label=f"PPO API ({name}) / in-process")
-           for name, variant in VARIANTS.items()}
+    ppo = {
+        name: paired_rounds(
+            ppo_api(variant),
+            lambda: _ppo_seconds(in_process, ppo_steps),
+            ppo_rounds if name == "default" else min(ppo_rounds, VARIANT_ROUNDS),
+            log=log,
+            label=f"PPO API ({name}) / in-process",
+        )
+        for name, variant in VARIANTS.items()
+    }
     head = ppo["default"]
-    log(f"PPO {ppo_steps} steps, 8 envs, {ppo_rounds} pairs: overhead median {head.median - 1:.3f} "
-        f"(min {min(head.ratios) - 1:.3f}, max {max(head.ratios) - 1:.3f}); " + ", ".join(
-            f"{k} {r.median - 1:.3f}" for k, r in ppo.items() if k != "default"))
+    log(
+        f"PPO {ppo_steps} steps, 8 envs, {ppo_rounds} pairs: overhead median {head.median - 1:.3f} "
+        f"(min {min(head.ratios) - 1:.3f}, max {max(head.ratios) - 1:.3f}); "
+        + ", ".join(f"{k} {r.median - 1:.3f}" for k, r in ppo.items() if k != "default")
+    )
     return {
-        "bench": "env-api", "env": ENV_ID,
-        "rtt_p50_us": round(rtt["default"], 1), "rtt_goal_us": 40,
-        "local_step_p50_us": round(local_step, 1), "async_vector_rtt_p50_us": round(async_rtt, 1),
-        "batch64_ratio": round(batch["default"].median, 3), "batch64_goal": 0.85,
+        "bench": "env-api",
+        "env": ENV_ID,
+        "rtt_p50_us": round(rtt["default"], 1),
+        "rtt_goal_us": 40,
+        "local_step_p50_us": round(local_step, 1),
+        "async_vector_rtt_p50_us": round(async_rtt, 1),
+        "batch64_ratio": round(batch["default"].median, 3),
+        "batch64_goal": 0.85,
         "batch64_ratio_paired": batch["default"].summary(digits=3),
-        "batch64_api_steps_per_s": round(api_sps), "batch64_sync_steps_per_s": round(sync_sps),
-        "ppo_overhead": round(head.median - 1, 3), "ppo_goal": 0.05,
+        "batch64_api_steps_per_s": round(api_sps),
+        "batch64_sync_steps_per_s": round(sync_sps),
+        "ppo_overhead": round(head.median - 1, 3),
+        "ppo_goal": 0.05,
         "ppo_overhead_paired": head.summary(offset=1.0, digits=3),
-        "ppo_api_s": round(statistics.median(head.a), 2), "ppo_inprocess_s": round(statistics.median(head.b), 2),
-        "ppo_steps": ppo_steps, "ppo_rounds": ppo_rounds,
-        **{name: {"rtt_p50_us": round(rtt[name], 1), "batch64_ratio": round(batch[name].median, 3),
-                  "ppo_overhead": round(ppo[name].median - 1, 3), "ppo_api_s": round(statistics.median(ppo[name].a), 2)}
-           for name in VARIANTS if name != "default"},
-        "socketpair_rtt_us": floor, **machine, "loadavg": {"start": machine_load, "end": load_average()},
+        "ppo_api_s": round(statistics.median(head.a), 2),
+        "ppo_inprocess_s": round(statistics.median(head.b), 2),
+        "ppo_steps": ppo_steps,
+        "ppo_rounds": ppo_rounds,
+        **{
+            name: {
+                "rtt_p50_us": round(rtt[name], 1),
+                "batch64_ratio": round(batch[name].median, 3),
+                "ppo_overhead": round(ppo[name].median - 1, 3),
+                "ppo_api_s": round(statistics.median(ppo[name].a), 2),
+            }
+            for name in VARIANTS
+            if name != "default"
+        },
+        "socketpair_rtt_us": floor,
+        **machine,
+        "loadavg": {"start": machine_load, "end": load_average()},
     }

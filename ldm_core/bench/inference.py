@@ -40,8 +40,13 @@ def _steps(batch: Batch, start: int, stop: int) -> Batch:
 
 
 @torch.inference_mode()
-def run(preset: str = "308M", context: int | None = None, steps_per_pair: int = 4, pairs: int = DEFAULT_PAIRS,
-        progress: Callable[[str], None] = lambda s: None) -> dict:
+def run(
+    preset: str = "308M",
+    context: int | None = None,
+    steps_per_pair: int = 4,
+    pairs: int = DEFAULT_PAIRS,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
     """Measure cached vs full-recompute step latency in paired rounds and their logit agreement; the result."""
     torch.manual_seed(0)
     cfg = get_preset(preset, **({} if context is None else {"context": context}))
@@ -54,7 +59,7 @@ def run(preset: str = "308M", context: int | None = None, steps_per_pair: int = 
 
     progress(f"full forward over {n} transitions (warm-up), prefill {n - steps}")
     hidden = model(data)  # warm-up, and the reference hidden states of every position
-    full = model.logits(hidden[:, n - steps:])  # reference logits of the positions stepped below
+    full = model.logits(hidden[:, n - steps :])  # reference logits of the positions stepped below
     cache = KVCache(cfg, 1, "cpu", torch.float32)
     model.backbone(model.embed(_steps(data, 0, n - steps)), cache=PrefillView(cache, 0))
     state: dict[str, Any] = {"t": n - steps, "worst": 0.0}
@@ -81,9 +86,15 @@ def run(preset: str = "308M", context: int | None = None, steps_per_pair: int = 
     progress(f"{pairs} pairs of (full forward, {steps_per_pair} cached steps)")
     res = paired_rounds(full_step, cached_steps, pairs, log=progress, label="full / cached step")
     return {
-        "bench": "inference", "preset": preset, "context": n, "batch": 1, "threads": torch.get_num_threads(),
+        "bench": "inference",
+        "preset": preset,
+        "context": n,
+        "batch": 1,
+        "threads": torch.get_num_threads(),
         "full_step_ms": round(statistics.median(res.a) * 1e3, 2),
         "cached_step_ms": round(statistics.median(res.b) * 1e3, 3),
-        f"kv_speedup_{n}": round(res.median, 1), f"kv_speedup_{n}_paired": res.summary(digits=1),
-        "kv_max_abs_diff": state["worst"], "goal": GOAL,
+        f"kv_speedup_{n}": round(res.median, 1),
+        f"kv_speedup_{n}_paired": res.summary(digits=1),
+        "kv_max_abs_diff": state["worst"],
+        "goal": GOAL,
     }

@@ -17,8 +17,15 @@ from typing import Any
 from ldm_core.bench.paired import DEFAULT_PAIRS, load_average, paired_rounds
 
 
-def run(library: str = "atari", env_id: str = "ALE/Pong-v5", candidate: str = "C1", budget: int = 400,
-        num_envs: int = 4, pairs: int = DEFAULT_PAIRS, log: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run(
+    library: str = "atari",
+    env_id: str = "ALE/Pong-v5",
+    candidate: str = "C1",
+    budget: int = 400,
+    num_envs: int = 4,
+    pairs: int = DEFAULT_PAIRS,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Measure and return the bench result (the final JSON line)."""
     from ldm_core.autorl.trial import train
     from ldm_core.envs.libraries import get_library
@@ -36,14 +43,21 @@ def run(library: str = "atari", env_id: str = "ALE/Pong-v5", candidate: str = "C
         return steps / (time.perf_counter() - t0)
 
     start = load_average()
-    res = paired_rounds(lambda: steps_per_s(lib), lambda: steps_per_s(raw), pairs, log=log,
-                        label="steps/s wrapped / raw")
+    res = paired_rounds(
+        lambda: steps_per_s(lib), lambda: steps_per_s(raw), pairs, log=log, label="steps/s wrapped / raw"
+    )
     return {
-        "bench": "learner-wrappers", "library": lib.metadata.name, "env": env_id, "candidate": candidate,
-        "budget": budget, "num_envs": num_envs, "pairs": pairs,
+        "bench": "learner-wrappers",
+        "library": lib.metadata.name,
+        "env": env_id,
+        "candidate": candidate,
+        "budget": budget,
+        "num_envs": num_envs,
+        "pairs": pairs,
         "wrappers": [w.model_dump() for w in lib.spec.learnerWrappers],
         "wrapped_steps_per_s": round(statistics.median(res.a), 2),
         "raw_steps_per_s": round(statistics.median(res.b), 2),
-        "learner_wrappers_speedup": round(res.median, 2), "learner_wrappers_speedup_paired": res.summary(digits=2),
+        "learner_wrappers_speedup": round(res.median, 2),
+        "learner_wrappers_speedup_paired": res.summary(digits=2),
         "loadavg": {"start": start, "end": load_average()},
     }

@@ -67,13 +67,24 @@ def _template(rows: int, obs_dims: int, act_dims: int, image: bool, seed: int) -
         image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None,
         action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
         ref_action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
-        reward=rng.standard_normal(rows, np.float32), terminated=(t % 1000) == 999,
-        truncated=np.zeros(rows, bool), episode=(t // 1000).astype(np.int32))
+        reward=rng.standard_normal(rows, np.float32),
+        terminated=(t % 1000) == 999,
+        truncated=np.zeros(rows, bool),
+        episode=(t // 1000).astype(np.int32),
+    )
 
 
-def write_bench_dataset(store: Store, target_bytes: int, *, runs: int = RUNS, streams: int = STREAMS,
-                        rows_per_shard: int = DEFAULT_ROWS_PER_SHARD, image: bool = False, distinct: bool = True,
-                        name: str = "bench") -> list[RunManifest]:
+def write_bench_dataset(
+    store: Store,
+    target_bytes: int,
+    *,
+    runs: int = RUNS,
+    streams: int = STREAMS,
+    rows_per_shard: int = DEFAULT_ROWS_PER_SHARD,
+    image: bool = False,
+    distinct: bool = True,
+    name: str = "bench",
+) -> list[RunManifest]:
     """About `target_bytes` of shards over `runs` × `streams` streams (a dataset manifest named `name`).
 
     `distinct`: every shard encoded on its own (its own `t` column, bytes and checksum); otherwise each run's
@@ -113,11 +124,23 @@ def write_bench_dataset(store: Store, target_bytes: int, *, runs: int = RUNS, st
             infos.append(StreamInfo(index=k, transitions=n, episodes=math.ceil(n / 1000), shards=shards))
         total = sum(s.transitions for s in infos)
         m = RunManifest(
-            run_id=run_id, library="bench", env_id=f"{name.capitalize()}{r}-v0", candidate="synthetic", seed=0,
-            budget=total, num_envs=streams, observation_space={}, action_space={}, obs_layout=obs_l.to_json(),
-            action_layout=act_l.to_json(), transitions=total, streams=infos,
+            run_id=run_id,
+            library="bench",
+            env_id=f"{name.capitalize()}{r}-v0",
+            candidate="synthetic",
+            seed=0,
+            budget=total,
+            num_envs=streams,
+            observation_space={},
+            action_space={},
+            obs_layout=obs_l.to_json(),
+            action_layout=act_l.to_json(),
+            transitions=total,
+            streams=infos,
             stats=RunStats(episodes=sum(s.episodes for s in infos), first10_mean=0.0, last10_mean=1.0),
-            episode_returns_key=run_returns_key(run_id), created=now)
+            episode_returns_key=run_returns_key(run_id),
+            created=now,
+        )
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)
     write_dataset_manifest(store, name, manifests)
@@ -126,11 +149,24 @@ def write_bench_dataset(store: Store, target_bytes: int, *, runs: int = RUNS, st
 
 def write_dataset_manifest(store: Store, name: str, manifests: list[RunManifest]) -> str:
     """A dataset manifest over (a subset of) the bench runs; returns its URI."""
-    runs = [DatasetRun(run_id=m.run_id, manifest_key=manifest_key(m.run_id), library=m.library, env_id=m.env_id,
-                       candidate=m.candidate, transitions=m.transitions, included=True, first10_mean=0.0,
-                       last10_mean=1.0) for m in manifests]
-    store.put_json(dataset_key(name), DatasetManifest(name=name, store=store.uri, runs=runs,
-                                                       created=datetime.now(UTC).isoformat()).model_dump())
+    runs = [
+        DatasetRun(
+            run_id=m.run_id,
+            manifest_key=manifest_key(m.run_id),
+            library=m.library,
+            env_id=m.env_id,
+            candidate=m.candidate,
+            transitions=m.transitions,
+            included=True,
+            first10_mean=0.0,
+            last10_mean=1.0,
+        )
+        for m in manifests
+    ]
+    store.put_json(
+        dataset_key(name),
+        DatasetManifest(name=name, store=store.uri, runs=runs, created=datetime.now(UTC).isoformat()).model_dump(),
+    )
     return store.url(dataset_key(name))
 
 
@@ -142,20 +178,45 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # non-Linux: KiB
 
 
-def _windows(uri: str, endpoint: str | None, context: int, batch: int, cache_dir: str | None, cache_gb: float,
-             buffer_mb: float, state: dict | None = None, reuse: float = 1.0) -> StreamingWindows:
+def _windows(
+    uri: str,
+    endpoint: str | None,
+    context: int,
+    batch: int,
+    cache_dir: str | None,
+    cache_gb: float,
+    buffer_mb: float,
+    state: dict | None = None,
+    reuse: float = 1.0,
+) -> StreamingWindows:
     manifest = open_manifest(uri, endpoint=endpoint)
     store = open_store(manifest.store, endpoint=endpoint)
     manifests, runs = read_runs(manifest, store)
     catalog = Catalog(manifests, runs, context, "runs", reuse=reuse)
     budget = int(buffer_mb * 2**20)
-    return StreamingWindows(catalog, shard_source(store, cache_dir, cache_gb), micro_batch=batch, seed=0,
-                            buffer_bytes=budget * 3 // 4, image_cache_bytes=budget // 4, state=state)
+    return StreamingWindows(
+        catalog,
+        shard_source(store, cache_dir, cache_gb),
+        micro_batch=batch,
+        seed=0,
+        buffer_bytes=budget * 3 // 4,
+        image_cache_bytes=budget // 4,
+        state=state,
+    )
 
 
-def _measure_streaming(uri: str, endpoint: str | None, context: int, batch: int, seconds: float,
-                       cache_dir: str | None, cache_gb: float, buffer_mb: float, check_resume: bool,
-                       reuse: float = 1.0) -> dict[str, Any]:
+def _measure_streaming(
+    uri: str,
+    endpoint: str | None,
+    context: int,
+    batch: int,
+    seconds: float,
+    cache_dir: str | None,
+    cache_gb: float,
+    buffer_mb: float,
+    check_resume: bool,
+    reuse: float = 1.0,
+) -> dict[str, Any]:
     """Child process: steady-state throughput of the streaming loader, its peak RSS and I/O counters.
 
     The clock starts once the buffer has turned over once (as many units read again as the first fill held),
@@ -177,17 +238,24 @@ def _measure_streaming(uri: str, endpoint: str | None, context: int, batch: int,
     cpu = time.process_time() - cpu1  # every thread of the process: reads, decoding, assembly, this loop
     feed.close()
     hits, misses = w.source.stats.hits - stats0[0], w.source.stats.misses - stats0[1]
-    out = {"transitions_per_s": rate, "cpu_s_per_million": cpu / max(n, 1) * 1e6, "startup_s": startup,
-           "warmup_s": t1 - t0, "peak_rss_mb": _peak_rss_mb(),
-           "cache_hit_rate": hits / (hits + misses) if (hits + misses) and cache_dir else None,
-           "bytes_per_transition": (w.source.stats.read_bytes - stats0[2]) / max(n, 1),
-           "epochs": w.epoch, "units_read": len(w.units_read)}
+    out = {
+        "transitions_per_s": rate,
+        "cpu_s_per_million": cpu / max(n, 1) * 1e6,
+        "startup_s": startup,
+        "warmup_s": t1 - t0,
+        "peak_rss_mb": _peak_rss_mb(),
+        "cache_hit_rate": hits / (hits + misses) if (hits + misses) and cache_dir else None,
+        "bytes_per_transition": (w.source.stats.read_bytes - stats0[2]) / max(n, 1),
+        "epochs": w.epoch,
+        "units_read": len(w.units_read),
+    }
     if check_resume:
         w.restore(state)  # rewind what the prefetcher assembled past the last batch taken
         twin = _windows(uri, endpoint, context, batch, cache_dir, cache_gb, buffer_mb, state=w.state(), reuse=reuse)
         out["resume_exact"] = all(
             bool((a.obs == b.obs).all() and (a.target == b.target).all())
-            for a, b in ((w.next_batch(), twin.next_batch()) for _ in range(3)))
+            for a, b in ((w.next_batch(), twin.next_batch()) for _ in range(3))
+        )
         twin.close()
     w.close()
     return out
@@ -202,8 +270,11 @@ def _measure_in_memory(uri: str, context: int, batch: int, seconds: float) -> di
     while time.perf_counter() - t0 < seconds:
         n += int(sampler.batch(step, 0).valid.sum())
         step += 1
-    return {"transitions_per_s": n / (time.perf_counter() - t0),
-            "cpu_s_per_million": (time.process_time() - cpu0) / max(n, 1) * 1e6, "peak_rss_mb": _peak_rss_mb()}
+    return {
+        "transitions_per_s": n / (time.perf_counter() - t0),
+        "cpu_s_per_million": (time.process_time() - cpu0) / max(n, 1) * 1e6,
+        "peak_rss_mb": _peak_rss_mb(),
+    }
 
 
 def _child(fn: Any, args: tuple) -> dict[str, Any]:
@@ -217,8 +288,11 @@ def _moto_s3() -> Iterator[str]:
     """A moto S3 server on loopback with a bucket `ldm-bench`; yields its endpoint."""
     from moto.server import ThreadedMotoServer
 
-    for k, v in {"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench",
-                 "AWS_DEFAULT_REGION": "us-east-1"}.items():
+    for k, v in {
+        "AWS_ACCESS_KEY_ID": "bench",
+        "AWS_SECRET_ACCESS_KEY": "bench",
+        "AWS_DEFAULT_REGION": "us-east-1",
+    }.items():
         os.environ.setdefault(k, v)
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
@@ -233,8 +307,9 @@ def _moto_s3() -> Iterator[str]:
         server.stop()
 
 
-def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False,
-                 seconds: float = 5.0, workdir: str | None = None) -> dict[str, Any]:
+def bench_loader(
+    dataset_gb: float = 16.0, s3: bool = False, quick: bool = False, seconds: float = 5.0, workdir: str | None = None
+) -> dict[str, Any]:
     """Write the synthetic datasets, measure streaming vs in-memory in child processes, clean up."""
     context, batch = (256, 8) if quick else (2048, 16)
     buffer_mb = 4 if quick else BUFFER_MB
@@ -242,7 +317,7 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
     seconds = 1.0 if quick else seconds
     tmp = Path(tempfile.mkdtemp(prefix="ldm-bench-loader-", dir=workdir))
     try:
-        with (_moto_s3() if s3 else contextlib.nullcontext()) as endpoint:
+        with _moto_s3() if s3 else contextlib.nullcontext() as endpoint:
             store = open_store("s3://ldm-bench/d" if s3 else str(tmp / "data"), endpoint=endpoint)
             t0 = time.perf_counter()
             manifests = write_bench_dataset(store, int(dataset_gb * GB), rows_per_shard=rows, distinct=s3)
@@ -255,19 +330,28 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
             fit_rows = 40_000 if quick else 1_600_000
             base_runs = max(1, min(len(manifests), fit_rows // manifests[0].transitions))
             img_store = open_store(str(tmp / "img"))
-            write_bench_dataset(img_store, int((0.02 if quick else 1.5) * GB), runs=2, streams=1,
-                                rows_per_shard=rows, image=True, distinct=False, name="img")
+            write_bench_dataset(
+                img_store,
+                int((0.02 if quick else 1.5) * GB),
+                runs=2,
+                streams=1,
+                rows_per_shard=rows,
+                image=True,
+                distinct=False,
+                name="img",
+            )
             cache_dir = str(tmp / "cache") if s3 else None
             cache_gb = dataset_gb / 2  # S3: the cache holds half the dataset, so it evicts and refetches
             common = (seconds, cache_dir, cache_gb, buffer_mb)
             load_before = os.getloadavg()[0]
-            big = _child(_measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common,
-                                              True))
+            big = _child(_measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common, True))
             ref = _child(_measure_streaming, (ref_uri, endpoint, context, batch, *common, False))
-            reused = _child(_measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common,
-                                                 False, 4.0))
-            img = _child(_measure_streaming, (img_store.url(dataset_key("img")), None, context // 4, batch // 2,
-                                              *common, False))
+            reused = _child(
+                _measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common, False, 4.0)
+            )
+            img = _child(
+                _measure_streaming, (img_store.url(dataset_key("img")), None, context // 4, batch // 2, *common, False)
+            )
             base_store = store
             if s3:  # the baseline reads local disk: copy its runs' shards down first (outside the timing)
                 base_store = open_store(str(tmp / "base"))
@@ -295,16 +379,22 @@ def bench_loader(dataset_gb: float = 16.0, s3: bool = False, quick: bool = False
         "cpu_s_per_million_transitions": round(big["cpu_s_per_million"], 3),
         "baseline_cpu_s_per_million_transitions": round(base["cpu_s_per_million"], 3),
         "cpu_s_per_million_transitions_reuse4": round(reused["cpu_s_per_million"], 3),
-        "load_average": [round(load_before, 2), round(load_after, 2)], "cpus": os.cpu_count(),
+        "load_average": [round(load_before, 2), round(load_after, 2)],
+        "cpus": os.cpu_count(),
         "loader_transitions_per_s_reuse4": round(reused["transitions_per_s"]),
         "bytes_per_transition_reuse4": round(reused["bytes_per_transition"], 1),
         "ratio_vs_in_memory": round(big["transitions_per_s"] / base["transitions_per_s"], 3),
-        "reference_gb": round(ref_runs * per_run / GB, 3), "reference_peak_rss_mb": round(ref["peak_rss_mb"]),
+        "reference_gb": round(ref_runs * per_run / GB, 3),
+        "reference_peak_rss_mb": round(ref["peak_rss_mb"]),
         "baseline_in_memory_peak_rss_mb": round(base["peak_rss_mb"]),
         "baseline_transitions": base_runs * manifests[0].transitions,
-        "startup_s": round(big["startup_s"], 2), "warmup_s": round(big["warmup_s"], 1),
+        "startup_s": round(big["startup_s"], 2),
+        "warmup_s": round(big["warmup_s"], 1),
         "generate_s": round(gen_s, 1),
-        "transitions": sum(m.transitions for m in manifests), "s3": s3, "context": context, "batch": batch,
+        "transitions": sum(m.transitions for m in manifests),
+        "s3": s3,
+        "context": context,
+        "batch": batch,
         "buffer_mb": buffer_mb,
     }
 

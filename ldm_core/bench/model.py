@@ -41,19 +41,26 @@ def synthetic_batch(batch: int, context: int, device: torch.device | str = "cpu"
     action = torch.rand(batch, context, MAX_ACT_DIMS, generator=g) * 2 - 1
     return Batch(
         obs=torch.randn(batch, context, MAX_OBS_DIMS, generator=g),
-        obs_sizes=torch.zeros(batch, MAX_OBS_DIMS, dtype=torch.long), image=None,
+        obs_sizes=torch.zeros(batch, MAX_OBS_DIMS, dtype=torch.long),
+        image=None,
         has_image=torch.zeros(batch, dtype=torch.bool),
         prev_action=torch.roll(action, 1, dims=1) * ~first[..., None],
         prev_reward=torch.randn(batch, context, generator=g),
         prev_terminated=torch.zeros(batch, context, dtype=torch.bool),
-        prev_truncated=torch.zeros(batch, context, dtype=torch.bool), first=first,
-        act_sizes=torch.zeros(batch, MAX_ACT_DIMS, dtype=torch.long), act_low=-torch.ones(batch, MAX_ACT_DIMS),
-        act_high=torch.ones(batch, MAX_ACT_DIMS), target=action, valid=torch.ones(batch, context, dtype=torch.bool),
-        env_index=torch.zeros(batch, dtype=torch.long)).to(device)
+        prev_truncated=torch.zeros(batch, context, dtype=torch.bool),
+        first=first,
+        act_sizes=torch.zeros(batch, MAX_ACT_DIMS, dtype=torch.long),
+        act_low=-torch.ones(batch, MAX_ACT_DIMS),
+        act_high=torch.ones(batch, MAX_ACT_DIMS),
+        target=action,
+        valid=torch.ones(batch, context, dtype=torch.bool),
+        env_index=torch.zeros(batch, dtype=torch.long),
+    ).to(device)
 
 
 def timed(fn: Callable[[], Any], repeats: int, device: torch.device, warmup: bool = True) -> float:
     """Median wall time of `fn` over `repeats` calls (after one warm-up call unless `warmup` is False)."""
+
     def sync() -> None:
         if device.type == "cuda":
             torch.cuda.synchronize(device)
@@ -74,11 +81,12 @@ def matmul_flops(size: int, dtype: torch.dtype, device: torch.device, repeats: i
     """FLOP/s of a (size × size) @ (size × size) matmul."""
     a = torch.randn(size, size, device=device, dtype=dtype)
     b = torch.randn(size, size, device=device, dtype=dtype)
-    return 2 * size ** 3 / timed(lambda: a @ b, repeats, device)
+    return 2 * size**3 / timed(lambda: a @ b, repeats, device)
 
 
-def _step_rate(model: LDM, batch: Batch, repeats: int, device: torch.device, autocast: bool,
-               warmup: bool = True) -> float:
+def _step_rate(
+    model: LDM, batch: Batch, repeats: int, device: torch.device, autocast: bool, warmup: bool = True
+) -> float:
     def step() -> None:
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=autocast):
             loss, _ = model.loss(batch)
@@ -89,30 +97,53 @@ def _step_rate(model: LDM, batch: Batch, repeats: int, device: torch.device, aut
     return model.flops_per_transition(t) * b * t / timed(step, repeats, device, warmup)
 
 
-def run(preset: str = "308M", context: int | None = None, batch: int = 1, repeats: int = 1,
-        matmul_size: int = 4096, gpu: bool = True, gpu_batch: int = 16, pairs: int = DEFAULT_PAIRS,
-        progress: Callable[[str], None] = lambda s: None) -> dict:
+def run(
+    preset: str = "308M",
+    context: int | None = None,
+    batch: int = 1,
+    repeats: int = 1,
+    matmul_size: int = 4096,
+    gpu: bool = True,
+    gpu_batch: int = 16,
+    pairs: int = DEFAULT_PAIRS,
+    progress: Callable[[str], None] = lambda s: None,
+) -> dict:
     """Measure the CPU (and, when present, GPU) model FLOP utilisation; returns the result record."""
     torch.manual_seed(0)
     cfg = get_preset(preset, **({} if context is None else {"context": context}))
     cpu = torch.device("cpu")
     model = LDM(cfg)
     data = synthetic_batch(batch, cfg.context)
-    progress(f"{pairs} pairs of ({preset} fwd+bwd, batch {batch} × context {cfg.context}; fp32 matmul "
-             f"{matmul_size}³) on CPU")
+    progress(
+        f"{pairs} pairs of ({preset} fwd+bwd, batch {batch} × context {cfg.context}; fp32 matmul {matmul_size}³) on CPU"
+    )
     _step_rate(model, data, 1, cpu, autocast=False, warmup=False)  # warm-up, once
-    util = paired_rounds(lambda: _step_rate(model, data, repeats, cpu, autocast=False, warmup=False),
-                         lambda: matmul_flops(matmul_size, torch.float32, cpu), pairs, log=progress,
-                         label="model / matmul FLOP/s")
+    util = paired_rounds(
+        lambda: _step_rate(model, data, repeats, cpu, autocast=False, warmup=False),
+        lambda: matmul_flops(matmul_size, torch.float32, cpu),
+        pairs,
+        log=progress,
+        label="model / matmul FLOP/s",
+    )
     cpu_rate, cpu_peak = statistics.median(util.a), statistics.median(util.b)
     out: dict[str, Any] = {
-        "bench": "model", "preset": preset, "context": cfg.context, "batch": batch,
-        "threads": torch.get_num_threads(), "params": model.param_breakdown()["total"],
+        "bench": "model",
+        "preset": preset,
+        "context": cfg.context,
+        "batch": batch,
+        "threads": torch.get_num_threads(),
+        "params": model.param_breakdown()["total"],
         "flops_per_transition_train": model.flops_per_transition(cfg.context),
-        "cpu_matmul_gflops": round(cpu_peak / 1e9, 2), "cpu_model_gflops": round(cpu_rate / 1e9, 2),
-        "cpu_model_flops_util": round(util.median, 4), "cpu_model_flops_util_paired": util.summary(),
+        "cpu_matmul_gflops": round(cpu_peak / 1e9, 2),
+        "cpu_model_gflops": round(cpu_rate / 1e9, 2),
+        "cpu_model_flops_util": round(util.median, 4),
+        "cpu_model_flops_util_paired": util.summary(),
         "cpu_goal": CPU_GOAL,
-        "gpu": None, "gpu_matmul_tflops": None, "gpu_model_tflops": None, "gpu_mfu": None, "gpu_goal": GPU_GOAL,
+        "gpu": None,
+        "gpu_matmul_tflops": None,
+        "gpu_model_tflops": None,
+        "gpu_mfu": None,
+        "gpu_goal": GPU_GOAL,
     }
     if gpu and torch.cuda.is_available():
         dev = torch.device("cuda")
@@ -122,6 +153,11 @@ def run(preset: str = "308M", context: int | None = None, batch: int = 1, repeat
         peak = matmul_flops(8192, torch.bfloat16, dev, repeats=10)
         progress(f"{preset} fwd+bwd bf16 on GPU")
         rate = _step_rate(model, synthetic_batch(gpu_batch, cfg.context, dev), max(repeats, 5), dev, autocast=True)
-        out.update(gpu=torch.cuda.get_device_name(dev), gpu_batch=gpu_batch, gpu_matmul_tflops=round(peak / 1e12, 1),
-                   gpu_model_tflops=round(rate / 1e12, 1), gpu_mfu=round(rate / peak, 4))
+        out.update(
+            gpu=torch.cuda.get_device_name(dev),
+            gpu_batch=gpu_batch,
+            gpu_matmul_tflops=round(peak / 1e12, 1),
+            gpu_model_tflops=round(rate / 1e12, 1),
+            gpu_mfu=round(rate / peak, 4),
+        )
     return out

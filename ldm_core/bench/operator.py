@@ -53,10 +53,19 @@ def _trial_result(unit: dict[str, Any], index: int) -> dict[str, Any]:
 
     a = unit["args"]
     returns = [float(10 + (index * 7 + k) % 40) for k in range(20)]
-    return TrialResult(id=unit["id"], library=a["library"]["metadata"]["name"], env_id=a["env_id"],
-                       candidate=a["candidate"], seed=int(a["seed"]), budget=int(a["budget"]),
-                       num_envs=int(a["num_envs"]), returns=returns, last10=returns[-2:],
-                       score=sum(returns[-2:]) / 2, transitions=int(a["budget"])).to_json()
+    return TrialResult(
+        id=unit["id"],
+        library=a["library"]["metadata"]["name"],
+        env_id=a["env_id"],
+        candidate=a["candidate"],
+        seed=int(a["seed"]),
+        budget=int(a["budget"]),
+        num_envs=int(a["num_envs"]),
+        returns=returns,
+        last10=returns[-2:],
+        score=sum(returns[-2:]) / 2,
+        transitions=int(a["budget"]),
+    ).to_json()
 
 
 class _StatusWatch(threading.Thread):
@@ -89,8 +98,16 @@ def _wait(what: str, probe: Any, timeout: float) -> Any:
     return wait_for(what, probe, timeout)
 
 
-def run_design(mode: str, children: int, rate: float, duration: float, workdir: Path, interval: float,
-               progress: Any = print, catalog: dict[str, Any] | None = None) -> dict[str, Any]:
+def run_design(
+    mode: str,
+    children: int,
+    rate: float,
+    duration: float,
+    workdir: Path,
+    interval: float,
+    progress: Any = print,
+    catalog: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Measure one design (`events` or `poll`) → its figures, and under `catalog` the probe's (key, catalog).
 
     With `catalog` (from an earlier design's run) the store already holds it and no probe Job is made."""
@@ -102,24 +119,46 @@ def run_design(mode: str, children: int, rate: float, duration: float, workdir: 
     workdir.mkdir(parents=True, exist_ok=True)
     store = str(workdir / "store")
     cluster = Cluster()
-    op = Operator(cluster.kubeconfig(workdir / "kubeconfig.json"), workdir / "operator.log", {
-        "LDM_OPERATOR_MODE": mode, "LDM_STORAGE_URI": store, "LDM_OPERATOR_INTERVAL": str(interval),
-        "LDM_WATCH_TIMEOUT": "300", "LDM_STUCK_AFTER_S": "86400", "LDM_API_TIMEOUT_S": "120"})
+    op = Operator(
+        cluster.kubeconfig(workdir / "kubeconfig.json"),
+        workdir / "operator.log",
+        {
+            "LDM_OPERATOR_MODE": mode,
+            "LDM_STORAGE_URI": store,
+            "LDM_OPERATOR_INTERVAL": str(interval),
+            "LDM_WATCH_TIMEOUT": "300",
+            "LDM_STUCK_AFTER_S": "86400",
+            "LDM_API_TIMEOUT_S": "120",
+        },
+    )
     try:
         op.start()
         _wait("the operator's liveness endpoint", op.alive, 60)
         t_start = time.monotonic()
         if catalog is not None:
             open_store(store).put_json(catalog["key"], catalog["catalog"])
-        cluster.create({"apiVersion": GROUP_VERSION, "kind": "CandidateSweep",
-                                "metadata": {"name": "bench", "namespace": NS},
-                                "spec": {"library": "classic-control", "envs": ["CartPole-v1"],
-                                         "refEnvs": ["CartPole-v1"], "candidates": ["C1"], "budget": 1000,
-                                         "numEnvs": 1, "seeds": list(range(children)), "storage": {"uri": store}}})
+        cluster.create(
+            {
+                "apiVersion": GROUP_VERSION,
+                "kind": "CandidateSweep",
+                "metadata": {"name": "bench", "namespace": NS},
+                "spec": {
+                    "library": "classic-control",
+                    "envs": ["CartPole-v1"],
+                    "refEnvs": ["CartPole-v1"],
+                    "candidates": ["C1"],
+                    "budget": 1000,
+                    "numEnvs": 1,
+                    "seeds": list(range(children)),
+                    "storage": {"uri": store},
+                },
+            }
+        )
 
         def jobs() -> list[dict[str, Any]]:
-            return [j for j in cluster.list("batch/v1", "Job")
-                    if j["metadata"]["labels"].get("ldm.dev/owner") == "bench"]
+            return [
+                j for j in cluster.list("batch/v1", "Job") if j["metadata"]["labels"].get("ldm.dev/owner") == "bench"
+            ]
 
         if catalog is None:
             probe = _wait("the probe Job", lambda: [j for j in jobs() if _unit_arg(j)["kind"] == "probe"], 120)[0]
@@ -127,14 +166,20 @@ def run_design(mode: str, children: int, rate: float, duration: float, workdir: 
             key = _unit_arg(probe)["done_key"]
             catalog = {"key": key, "catalog": open_store(store).get_json(key)}
             when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-            cluster.patch_status({**probe, "apiVersion": "batch/v1", "kind": "Job"}, {
-                "conditions": [{"type": "Complete", "status": "True", "lastTransitionTime": when}], "succeeded": 1})
+            cluster.patch_status(
+                {**probe, "apiVersion": "batch/v1", "kind": "Job"},
+                {"conditions": [{"type": "Complete", "status": "True", "lastTransitionTime": when}], "succeeded": 1},
+            )
         progress(f"[{mode}] catalog in storage; waiting for {children} trial Jobs")
         ramp_timeout = 600 + children * 0.2
         # The pass that creates the trial Jobs writes 'trials 0/N' after them: poll that (a GET), not the Job list.
-        _wait("the sweep's status 'trials 0/N'", lambda: PROGRESS.search(str(
-            (cluster.get(GROUP_VERSION, "CandidateSweep", "bench").get("status") or {}).get("progress", ""))),
-            ramp_timeout)
+        _wait(
+            "the sweep's status 'trials 0/N'",
+            lambda: PROGRESS.search(
+                str((cluster.get(GROUP_VERSION, "CandidateSweep", "bench").get("status") or {}).get("progress", ""))
+            ),
+            ramp_timeout,
+        )
         deadline = time.monotonic() + ramp_timeout
         while len(trials := [j for j in jobs() if _unit_arg(j)["kind"] == "trial"]) < children:
             if time.monotonic() > deadline:
@@ -156,8 +201,10 @@ def run_design(mode: str, children: int, rate: float, duration: float, workdir: 
             unit = Unit.from_json(_unit_arg(job))
             open_store(store).put_json(unit.done_key, _trial_result(unit.to_json(), i))
             when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-            cluster.patch_status({**job, "apiVersion": "batch/v1", "kind": "Job"}, {
-                "conditions": [{"type": "Complete", "status": "True", "lastTransitionTime": when}], "succeeded": 1})
+            cluster.patch_status(
+                {**job, "apiVersion": "batch/v1", "kind": "Job"},
+                {"conditions": [{"type": "Complete", "status": "True", "lastTransitionTime": when}], "succeeded": 1},
+            )
             finished.append(time.monotonic())
         _wait(f"the status showing {count} trials done", lambda: watcher.done >= count, 120 + 3 * interval)
         t1 = time.monotonic()
@@ -169,21 +216,32 @@ def run_design(mode: str, children: int, rate: float, duration: float, workdir: 
         latencies = [watcher.shown[k + 1] - finished[k] for k in range(count) if k + 1 in watcher.shown]
         rss = _peak_rss_mb(op.proc.pid) if op.proc else 0.0
         return {
-            "children": children, "completed": count, "window_s": round(t1 - t0, 1), "ramp_s": round(ramp_s, 1),
+            "children": children,
+            "completed": count,
+            "window_s": round(t1 - t0, 1),
+            "ramp_s": round(ramp_s, 1),
             "list_per_min_steady": round(delta.get("LIST", 0) / window_min, 2),
             "requests_per_child_event": round(sum(delta.values()) / count, 2),
             "requests_by_verb": {k: v for k, v in sorted(delta.items()) if v},
-            "status_p50_s": _percentile(latencies, 0.5), "status_p95_s": _percentile(latencies, 0.95),
+            "status_p50_s": _percentile(latencies, 0.5),
+            "status_p95_s": _percentile(latencies, 0.95),
             "status_mean_s": round(statistics.fmean(latencies), 3) if latencies else None,
-            "rss_mb": rss, "catalog": catalog,
+            "rss_mb": rss,
+            "catalog": catalog,
         }
     finally:
         op.stop()
         cluster.close()
 
 
-def bench_operator(children: int, rate: float, duration: float, interval: float = 10.0,
-                   modes: tuple[str, ...] = ("events", "poll"), progress: Any = print) -> dict[str, Any]:
+def bench_operator(
+    children: int,
+    rate: float,
+    duration: float,
+    interval: float = 10.0,
+    modes: tuple[str, ...] = ("events", "poll"),
+    progress: Any = print,
+) -> dict[str, Any]:
     """Both designs one after the other in this process (events first) → the final JSON document."""
     import os
 

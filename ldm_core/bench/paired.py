@@ -51,13 +51,24 @@ class PairedRatio:
         """``{median, min, max, ratios, pairs}`` of the ratios minus `offset` (1 for an "overhead"), plus the
         load average before and after the rounds."""
         r = [x - offset for x in self.ratios]
-        return {"median": round(statistics.median(r), digits), "min": round(min(r), digits),
-                "max": round(max(r), digits), "ratios": [round(x, digits) for x in r], "pairs": len(r),
-                "loadavg_before": self.load_before, "loadavg_after": self.load_after}
+        return {
+            "median": round(statistics.median(r), digits),
+            "min": round(min(r), digits),
+            "max": round(max(r), digits),
+            "ratios": [round(x, digits) for x in r],
+            "pairs": len(r),
+            "loadavg_before": self.load_before,
+            "loadavg_after": self.load_after,
+        }
 
 
-def paired_rounds(measure_a: Callable[[], float], measure_b: Callable[[], float], pairs: int = DEFAULT_PAIRS,
-                  log: Callable[[str], None] | None = None, label: str = "") -> PairedRatio:
+def paired_rounds(
+    measure_a: Callable[[], float],
+    measure_b: Callable[[], float],
+    pairs: int = DEFAULT_PAIRS,
+    log: Callable[[str], None] | None = None,
+    label: str = "",
+) -> PairedRatio:
     """Run `pairs` rounds of (A, B) — A first in even rounds, B first in odd ones — and return the measurements.
 
     Each `measure_*` returns one figure (seconds, or a rate: the ratio is whatever a/b means to the caller).

@@ -105,8 +105,9 @@ class _TimedRecorder(TransitionRecorder):
         return self.seconds - self.clock.seconds
 
 
-def _train(vec: str, env_id: str, num_envs: int, steps: int, record: bool,
-           timed: bool = True) -> tuple[float, float, Any, Any]:
+def _train(
+    vec: str, env_id: str, num_envs: int, steps: int, record: bool, timed: bool = True
+) -> tuple[float, float, Any, Any]:
     from stable_baselines3 import PPO
 
     venv = _venv(vec, env_id, num_envs, 0)
@@ -155,9 +156,15 @@ def recorder_step_cost(vec: str, env_id: str, num_envs: int, steps: int = 5000, 
     return {"env_step_us": round(base, 1), "recorder_step_us": round(rec - base, 1)}
 
 
-def run(steps: int = 50_000, num_envs: int = 8, pairs: int = DEFAULT_PAIRS, vec: str = "sb3",
-        env_id: str = "CartPole-v1", profile_dir: str | None = None,
-        log: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run(
+    steps: int = 50_000,
+    num_envs: int = 8,
+    pairs: int = DEFAULT_PAIRS,
+    vec: str = "sb3",
+    env_id: str = "CartPole-v1",
+    profile_dir: str | None = None,
+    log: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     """Measure and return the bench result (the final JSON line)."""
     limit_torch_threads()
     load_start = load_average()
@@ -211,8 +218,15 @@ def run(steps: int = 50_000, num_envs: int = 8, pairs: int = DEFAULT_PAIRS, vec:
             _profile(vec, env_id, num_envs, steps, record, out / f"{name}.txt")
     overhead = wall.median - 1.0
     return {
-        "bench": "recording", "env": env_id, "vec": vec, "num_envs": num_envs, "steps": steps, "pairs": pairs,
-        "recording_overhead": round(overhead, 4), "goal": GOAL, "meets_goal": overhead <= GOAL,
+        "bench": "recording",
+        "env": env_id,
+        "vec": vec,
+        "num_envs": num_envs,
+        "steps": steps,
+        "pairs": pairs,
+        "recording_overhead": round(overhead, 4),
+        "goal": GOAL,
+        "meets_goal": overhead <= GOAL,
         "recording_overhead_paired": wall.summary(offset=1.0),
         "recording_overhead_cpu": round(cpu_pairs.median - 1.0, 4),
         "recording_overhead_cpu_paired": cpu_pairs.summary(offset=1.0),
@@ -222,7 +236,8 @@ def run(steps: int = 50_000, num_envs: int = 8, pairs: int = DEFAULT_PAIRS, vec:
         "baseline_s_median": round(statistics.median(wall.b), 3),
         "recorded_s_median": round(statistics.median(wall.a), 3),
         **recorder_step_cost(vec, env_id, num_envs),
-        "transitions": transitions, "relabel_transitions_per_s": round(transitions / relabel_s),
+        "transitions": transitions,
+        "relabel_transitions_per_s": round(transitions / relabel_s),
         "shard_write_transitions_per_s": round(transitions / write_s),
         "loadavg": {"start": load_start, "end": load_average()},
         **({"profile_dir": profile_dir} if profile_dir else {}),

@@ -64,8 +64,15 @@ def bench_train(steps: int = 8, warmup: int = 2, pairs: int = DEFAULT_PAIRS) -> 
         uri = write_rollout_dataset(open_store(str(Path(tmp) / "data")), streams=2, steps=1000)
 
         def spec(out: str, **kw: Any) -> PretrainJobSpec:
-            base = dict(dataset=uri, output=str(Path(tmp) / out), preset="tiny", steps=steps + 1, batchSize=16,
-                        checkpointEvery=10**6, seed=0)
+            base = dict(
+                dataset=uri,
+                output=str(Path(tmp) / out),
+                preset="tiny",
+                steps=steps + 1,
+                batchSize=16,
+                checkpointEvery=10**6,
+                seed=0,
+            )
             return PretrainJobSpec(**{**base, **kw})
 
         # One intra-op thread per process on both sides: the ratio is what the second process (core) adds.
@@ -88,15 +95,20 @@ def bench_train(steps: int = 8, warmup: int = 2, pairs: int = DEFAULT_PAIRS) -> 
             "train_transitions_per_s": round(statistics.median(scaling.b)),
             f"train_transitions_per_s_{threads}threads": round(all_threads),
             "train_2proc_transitions_per_s": round(statistics.median(scaling.a)),
-            "ddp_scaling_2proc": round(scaling.median, 3), "ddp_scaling_2proc_paired": scaling.summary(digits=3),
-            "gpu": None, "gpu_308m_transitions_per_s": None, "gpu_308m_mfu": None,
+            "ddp_scaling_2proc": round(scaling.median, 3),
+            "ddp_scaling_2proc_paired": scaling.summary(digits=3),
+            "gpu": None,
+            "gpu_308m_transitions_per_s": None,
+            "gpu_308m_mfu": None,
         }
         if torch.cuda.is_available():
             device = torch.device("cuda")
             peak = _matmul_flops(device, torch.bfloat16)
             gpu = _throughput(spec("gpu", preset="308M", batchSize=8, gpusPerNode=1, steps=steps + 3), warmup + 2)
-            out.update(gpu=torch.cuda.get_device_name(device),
-                       gpu_308m_transitions_per_s=round(gpu["transitions_per_s"]),
-                       gpu_308m_mfu=round(gpu["transitions_per_s"] * gpu["flops_per_transition"] / peak, 3),
-                       gpu_bf16_matmul_tflops=round(peak / 1e12, 1))
+            out.update(
+                gpu=torch.cuda.get_device_name(device),
+                gpu_308m_transitions_per_s=round(gpu["transitions_per_s"]),
+                gpu_308m_mfu=round(gpu["transitions_per_s"] * gpu["flops_per_transition"] / peak, 3),
+                gpu_bf16_matmul_tflops=round(peak / 1e12, 1),
+            )
     return out

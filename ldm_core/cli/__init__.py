@@ -28,8 +28,9 @@ for _area in AREAS:
 
 
 @app.callback()
-def _root(debug: bool = typer.Option(False, "--debug", envvar="LDM_DEBUG",
-                                     help="show the full traceback of an error")) -> None:
+def _root(
+    debug: bool = typer.Option(False, "--debug", envvar="LDM_DEBUG", help="show the full traceback of an error"),
+) -> None:
     """LDM: environment libraries in, a pretrained Large Decision Model and its evaluation report out."""
     common.settings.debug = debug
 

@@ -34,8 +34,14 @@ def has_cluster() -> bool:
     return any(Path(p).is_file() for p in cfg.split(os.pathsep) if p)
 
 
-def submit(resources: list[Resource], dry_run: bool = False, output: str = "", children: bool = False,
-           values: Path | None = None, observe_store: str | None = None) -> None:
+def submit(
+    resources: list[Resource],
+    dry_run: bool = False,
+    output: str = "",
+    children: bool = False,
+    values: Path | None = None,
+    observe_store: str | None = None,
+) -> None:
     """Submit resources to the cluster and say what happened; with `dry_run`, print what would be created.
 
     `--dry-run -o yaml|json` prints the resources and, with `children`, what the operator's first pass creates
@@ -55,8 +61,11 @@ def submit(resources: list[Resource], dry_run: bool = False, output: str = "", c
 
         import yaml
 
-        text = "---\n".join(yaml.safe_dump(d, sort_keys=False) for d in docs) if output == "yaml" \
+        text = (
+            "---\n".join(yaml.safe_dump(d, sort_keys=False) for d in docs)
+            if output == "yaml"
             else json.dumps(docs, indent=2)
+        )
         out.print(text, highlight=False, markup=False, soft_wrap=True)
     else:
         for d in docs:
@@ -80,12 +89,25 @@ def register(app: typer.Typer) -> None:
         local: bool = typer.Option(False, "--local", help="run here (local disk, local processes)"),
         dry_run: bool = typer.Option(False, "--dry-run", help="validate and print what would be created"),
         output: str = typer.Option("", "-o", "--output", help="with --dry-run: yaml | json"),
-        children: bool = typer.Option(False, "--children", help="with --dry-run: also what the operator creates "
-                                      "first for each resource (Jobs with sidecars, PyTorchJobs, RefPolicyRuns)"),
-        values: Path = typer.Option(None, "--values", exists=True, dir_okay=False,
-                                    help="with --children: the Helm chart's values file (as for helm install -f)"),
-        observe_store: str = typer.Option(None, "--observe-store", help="with --children: read this store (e.g. "
-                                          "one holding probe catalogs) instead of an empty one; nothing is written"),
+        children: bool = typer.Option(
+            False,
+            "--children",
+            help="with --dry-run: also what the operator creates "
+            "first for each resource (Jobs with sidecars, PyTorchJobs, RefPolicyRuns)",
+        ),
+        values: Path = typer.Option(
+            None,
+            "--values",
+            exists=True,
+            dir_okay=False,
+            help="with --children: the Helm chart's values file (as for helm install -f)",
+        ),
+        observe_store: str = typer.Option(
+            None,
+            "--observe-store",
+            help="with --children: read this store (e.g. "
+            "one holding probe catalogs) instead of an empty one; nothing is written",
+        ),
     ) -> None:
         """Validate the documents of FILE and run them (locally, or on the cluster when a kubeconfig exists)."""
         on_cluster = not local and (dry_run or has_cluster())
@@ -95,8 +117,9 @@ def register(app: typer.Typer) -> None:
         except SpecError as exc:
             fail(str(exc))
         if on_cluster:
-            submit(resources, dry_run=dry_run, output=output, children=children, values=values,
-                   observe_store=observe_store)
+            submit(
+                resources, dry_run=dry_run, output=output, children=children, values=values, observe_store=observe_store
+            )
             return
         if dry_run:
             for r in resources:
@@ -107,5 +130,9 @@ def register(app: typer.Typer) -> None:
         console.print(summary)
         failed = [k for k, s in summary.items() if s["phase"] != "Succeeded"]
         if failed:
-            fail("not succeeded: " + "; ".join(f"{k}: {summary[k]['phase']} ({summary[k]['reason']}) "
-                                               f"{summary[k]['message']}" for k in failed))
+            fail(
+                "not succeeded: "
+                + "; ".join(
+                    f"{k}: {summary[k]['phase']} ({summary[k]['reason']}) {summary[k]['message']}" for k in failed
+                )
+            )

@@ -39,8 +39,11 @@ def register(app: typer.Typer) -> None:
             Column("id", lambda r: r["id"]),
             Column("algorithm", lambda r: r["algorithm"]),
             Column("class", lambda r: r["class"], wide_only=True),
-            Column("non-default hyperparameters",
-                   lambda r: ", ".join(f"{k}={v}" for k, v in r["kwargs"].items()) or "None", flexible=True),
+            Column(
+                "non-default hyperparameters",
+                lambda r: ", ".join(f"{k}={v}" for k, v in r["kwargs"].items()) or "None",
+                flexible=True,
+            ),
             Column("actions", lambda r: "/".join(r["actions"]), flexible=True),
         ]
         emit(rows, output, lambda wide: [table_of(rows, columns, wide=wide)])
@@ -73,8 +76,9 @@ def register(app: typer.Typer) -> None:
         order = ranking["order"]
         matrix = Table("A \\ B", *order, "points", title="pairwise wins (envs where A > B significantly)")
         for a in order:
-            matrix.add_row(a, *["·" if a == b else str(ranking["pairwise"][a][b]) for b in order],
-                           str(ranking["points"][a]))
+            matrix.add_row(
+                a, *["·" if a == b else str(ranking["pairwise"][a][b]) for b in order], str(ranking["points"][a])
+            )
         out.print(matrix)
         for f in result["failed"]:
             out.print(f"[red]failed[/] {f.get('id', '')}: {f.get('error')}", highlight=False)
@@ -92,13 +96,19 @@ def register(app: typer.Typer) -> None:
         alpha: float = typer.Option(0.05, help="level of the improvement test"),
         tolerance: float = typer.Option(0.05, help="keep runs within this fraction of the env's poor→best span"),
         final_policy_check: bool = typer.Option(
-            True, "--final-policy-check/--paper-rules-only",
-            help="beyond the paper: also drop runs whose final deterministic policy falls short of their training"),
+            True,
+            "--final-policy-check/--paper-rules-only",
+            help="beyond the paper: also drop runs whose final deterministic policy falls short of their training",
+        ),
         final_tolerance: float = typer.Option(
-            0.25, help="final-policy check: fraction of the run's poor→reference span"),
+            0.25, help="final-policy check: fraction of the run's poor→reference span"
+        ),
         convert: bool = typer.Option(
-            False, "--convert", help="also rewrite the runs considered that are stored in an older shard format "
-                                     "as the current one (faster to read; see docs/dataset-format.md)"),
+            False,
+            "--convert",
+            help="also rewrite the runs considered that are stored in an older shard format "
+            "as the current one (faster to read; see docs/dataset-format.md)",
+        ),
     ) -> None:
         """Curate runs (all complete runs when no --sweep/--run) into datasets/NAME/manifest.json."""
         from ldm_core.autorl.curate import build_dataset
@@ -106,9 +116,17 @@ def register(app: typer.Typer) -> None:
         from ldm_core.storage import StorageError
 
         try:
-            ds = build_dataset(_store(store, endpoint, region), name, sweeps=sweep, run_ids=run, alpha=alpha,
-                               tolerance=tolerance, final_policy_check=final_policy_check,
-                               final_tolerance=final_tolerance, convert=convert)
+            ds = build_dataset(
+                _store(store, endpoint, region),
+                name,
+                sweeps=sweep,
+                run_ids=run,
+                alpha=alpha,
+                tolerance=tolerance,
+                final_policy_check=final_policy_check,
+                final_tolerance=final_tolerance,
+                convert=convert,
+            )
         except (ValueError, StorageError) as exc:
             fail(str(exc))
         if ds.rules["converted"]:
@@ -132,8 +150,10 @@ def register(app: typer.Typer) -> None:
         if not emit_data(ds.model_dump(mode="json"), output):
             _show_dataset(ds)
         deep = sum(r.transitions for r in ds.runs) <= SHOW_VERIFY_TRANSITIONS  # small: read every shard too
-        _report_problems(verify_dataset(st, name, deep=deep),
-                         "" if deep else f"; check every checksum with: ldmctl dataset verify {name}")
+        _report_problems(
+            verify_dataset(st, name, deep=deep),
+            "" if deep else f"; check every checksum with: ldmctl dataset verify {name}",
+        )
 
     @dataset_app.command("verify")
     def dataset_verify(
@@ -154,11 +174,18 @@ def register(app: typer.Typer) -> None:
         total = sum(1 for r in ds.runs if r.included or not included_only)
         with Progress(console=console, transient=True) as bar:
             task = bar.add_task(f"verifying {name}", total=None)
-            report = verify_dataset(st, name, included_only=included_only,
-                                    on_object=lambda url: bar.update(task, advance=1, description=url[-60:]))
+            report = verify_dataset(
+                st,
+                name,
+                included_only=included_only,
+                on_object=lambda url: bar.update(task, advance=1, description=url[-60:]),
+            )
         _report_problems(report, "")
-        out.print(f"dataset {name}: {report.runs} runs (of {total}), {report.shards} shards, "
-                  f"{report.transitions:,} transitions verified: ok", highlight=False)
+        out.print(
+            f"dataset {name}: {report.runs} runs (of {total}), {report.shards} shards, "
+            f"{report.transitions:,} transitions verified: ok",
+            highlight=False,
+        )
 
     @dataset_app.command("export")
     def dataset_export(
@@ -187,8 +214,7 @@ def register(app: typer.Typer) -> None:
         except ImportError:
             fail("the Minari export needs the minari package: pip install 'ldm[minari]'")
         for run in export_minari(st, ds, directory):
-            out.print(f"{run.dataset_id}: {run.episodes} episodes, {run.steps} steps → {run.path}",
-                      highlight=False)
+            out.print(f"{run.dataset_id}: {run.episodes} episodes, {run.steps} steps → {run.path}", highlight=False)
 
     @bench_app.command("recording")
     def bench_recording(
@@ -201,8 +227,16 @@ def register(app: typer.Typer) -> None:
         """Recording overhead on SB3 PPO CartPole-v1, relabel and shard-write throughput (final line JSON)."""
         from ldm_core.bench.recording import run
 
-        print_json_line(run(steps=steps, num_envs=num_envs, pairs=pairs, vec=vec, profile_dir=profile_dir,
-                            log=lambda m: console.print(m, highlight=False)))
+        print_json_line(
+            run(
+                steps=steps,
+                num_envs=num_envs,
+                pairs=pairs,
+                vec=vec,
+                profile_dir=profile_dir,
+                log=lambda m: console.print(m, highlight=False),
+            )
+        )
 
     @bench_app.command("learner-wrappers")
     def bench_learner_wrappers(
@@ -215,8 +249,9 @@ def register(app: typer.Typer) -> None:
         """Trial steps/s with the library's learner wrappers vs raw observations, paired (final line JSON)."""
         from ldm_core.bench.learner import run
 
-        print_json_line(run(library, env_id, candidate, budget, pairs=pairs,
-                            log=lambda m: console.print(m, highlight=False)))
+        print_json_line(
+            run(library, env_id, candidate, budget, pairs=pairs, log=lambda m: console.print(m, highlight=False))
+        )
 
 
 def _load_dataset_or_fail(store, name: str):
@@ -274,12 +309,25 @@ def _show_final_policy_check(ds) -> None:
     if not ds.rules.get("final_policy_check", False):
         out.print("final-policy check: off (the paper's curation rules alone)")
         return
-    table = Table("run", "env", "candidate", "last-10% training", "final policy", "verdict",
-                  title=f"final-policy check (beyond the paper; tolerance {ds.rules.get('final_tolerance')} of "
-                        "the run's poor→reference span)")
+    table = Table(
+        "run",
+        "env",
+        "candidate",
+        "last-10% training",
+        "final policy",
+        "verdict",
+        title=f"final-policy check (beyond the paper; tolerance {ds.rules.get('final_tolerance')} of "
+        "the run's poor→reference span)",
+    )
     for r in judged:
-        table.add_row(r.run_id, r.env_id, r.candidate, f"{r.last10_mean:.4g}", f"{r.final_policy_mean:.4g}",
-                      "[red]dropped[/]" if r.final_policy_dropped else "passes")
+        table.add_row(
+            r.run_id,
+            r.env_id,
+            r.candidate,
+            f"{r.last10_mean:.4g}",
+            f"{r.final_policy_mean:.4g}",
+            "[red]dropped[/]" if r.final_policy_dropped else "passes",
+        )
     out.print(table)
     unjudged = len(ds.runs) - len(judged)
     if unjudged:

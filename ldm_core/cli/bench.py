@@ -11,8 +11,12 @@ import typer
 
 bench_app = typer.Typer(help="Measure performance (final line of output is JSON).", no_args_is_help=True)
 
-PairsOption = Annotated[int, typer.Option(
-    "--pairs", min=1, help="interleaved paired rounds (A then B, then B then A, …); the headline is their median")]
+PairsOption = Annotated[
+    int,
+    typer.Option(
+        "--pairs", min=1, help="interleaved paired rounds (A then B, then B then A, …); the headline is their median"
+    ),
+]
 
 
 @bench_app.command("operator")

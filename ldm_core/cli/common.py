@@ -53,8 +53,12 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
     def interrupted() -> int:
         stopped = procs.stop_children()
         what = f"stopped {len(stopped)} running unit(s): {', '.join(stopped)}" if stopped else "nothing was running"
-        console.print(f"[bold yellow]interrupted[/] ({procs.stop_requested() or 'SIGINT'}): {what}; finished results "
-                      f"are kept — resume with: ldmctl {shlex.join(args)}", highlight=False, soft_wrap=True)
+        console.print(
+            f"[bold yellow]interrupted[/] ({procs.stop_requested() or 'SIGINT'}): {what}; finished results "
+            f"are kept — resume with: ldmctl {shlex.join(args)}",
+            highlight=False,
+            soft_wrap=True,
+        )
         return EXIT_INTERRUPTED
 
     try:

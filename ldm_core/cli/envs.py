@@ -22,8 +22,16 @@ def list_cmd(output: OutputOption = Format.table) -> None:
     for name, lib in sorted(builtin_libraries().items()):
         s = lib.spec
         envs = ", ".join(s.envIds) if s.envIds else f"{s.envPrefix or ''}{s.envRegex or ''} (max {s.maxEnvs})"
-        rows.append({"name": name, "isolation": s.isolation, "api": s.api, "python": s.python,
-                     "packages": list(s.packages), "envs": envs})
+        rows.append(
+            {
+                "name": name,
+                "isolation": s.isolation,
+                "api": s.api,
+                "python": s.python,
+                "packages": list(s.packages),
+                "envs": envs,
+            }
+        )
     columns = [
         Column("name", lambda r: r["name"]),
         Column("isolation", lambda r: r["isolation"]),
@@ -56,8 +64,10 @@ def probe_cmd(
     for env_id, error in summary["failures"].items():
         console.print(f"[red]✗ {env_id}[/]: {error}", highlight=False)
     for env_id in summary["no_time_limit"]:
-        console.print(f"[yellow]! {env_id}[/]: no time limit (episodes may never end): set the library's "
-                      "defaultMaxEpisodeSteps", highlight=False)
+        console.print(
+            f"[yellow]! {env_id}[/]: no time limit (episodes may never end): set the library's defaultMaxEpisodeSteps",
+            highlight=False,
+        )
     console.print(f"{summary['ok']}/{summary['envs']} envs passed; catalog: {summary['catalog']}")
     print_json_line(summary)
     if summary["error"]:
@@ -80,8 +90,11 @@ def check_cmd(
         fail(str(exc))
     record = check_one(lib, env_id, isolation)
     if record["ok"]:
-        console.print(f"[bold green]PASS[/] {library}/{env_id}: {record['modality']} observations, "
-                      f"{record['action_kind']} actions", highlight=False)
+        console.print(
+            f"[bold green]PASS[/] {library}/{env_id}: {record['modality']} observations, "
+            f"{record['action_kind']} actions",
+            highlight=False,
+        )
     else:
         console.print(f"[bold red]FAIL[/] {library}/{env_id}: {record['error']}", highlight=False)
     print_json_line(record)
@@ -95,8 +108,9 @@ def bench_env_api(
     batch_steps: int = typer.Option(300, help="batched steps of the 64-env vector (each side)"),
     ppo_steps: int = typer.Option(20_000, help="PPO timesteps (each side); e.g. 4096 for a quick run"),
     ppo_rounds: int = typer.Option(5, min=1, help="interleaved PPO runs of each headline side (best one kept)"),
-    quick: bool = typer.Option(False, "--quick",
-                               help="small budgets: 2000 RTT steps, 100 batches, 4096 PPO steps, 2 PPO rounds"),
+    quick: bool = typer.Option(
+        False, "--quick", help="small budgets: 2000 RTT steps, 100 batches, 4096 PPO steps, 2 PPO rounds"
+    ),
 ) -> None:
     """CartPole-v1 through the Environments API vs in-process, side by side: RTT, 64-env batch, SB3 PPO."""
     from ldm_core.bench.env_api import run_env_api_bench

@@ -22,8 +22,11 @@ def _print_summary(summary: dict, title: str) -> None:
     ci = summary.get("iqm_ci95")
     iqm = "—" if summary["iqm"] is None else f"{100 * summary['iqm']:.0f}%"
     ci_s = f" (95% CI {100 * ci[0]:.0f}% – {100 * ci[1]:.0f}%)" if ci else ""
-    out.print(f"envs ≥ 80%: [bold]{summary['at_least_80pct']}[/] of {summary['envs']} · "
-              f"≥ 100%: [bold]{summary['at_least_100pct']}[/] · IQM {iqm}{ci_s}", highlight=False)
+    out.print(
+        f"envs ≥ 80%: [bold]{summary['at_least_80pct']}[/] of {summary['envs']} · "
+        f"≥ 100%: [bold]{summary['at_least_100pct']}[/] · IQM {iqm}{ci_s}",
+        highlight=False,
+    )
 
 
 def _progress_report(models: list[str], compare: bool, output: str, label: str, as_json: bool) -> None:
@@ -55,9 +58,15 @@ def _progress_report(models: list[str], compare: bool, output: str, label: str, 
         print(json.dumps({"files": files, "points": points}))
         return
     for m, rows in points.items():
-        out.print(f"[bold]{m}[/]: " + ", ".join(
-            f"{r['transitions'] or r['step']:,}: {r['at_least_80pct']}/{r['envs']} ≥ 80%, "
-            f"{r['at_least_100pct']} ≥ 100%" for r in rows), highlight=False)
+        out.print(
+            f"[bold]{m}[/]: "
+            + ", ".join(
+                f"{r['transitions'] or r['step']:,}: {r['at_least_80pct']}/{r['envs']} ≥ 80%, "
+                f"{r['at_least_100pct']} ≥ 100%"
+                for r in rows
+            ),
+            highlight=False,
+        )
     out.print("\n".join(f"{k}: {v}" for k, v in files.items()), highlight=False)
 
 
@@ -72,8 +81,10 @@ def _load_evaluation(model: str, name: str | None):
     names = sorted(k.split("/")[1] for k in store.list(f"{EVAL_PREFIX}/") if k.endswith("/evaluation.json"))
     if name is None:
         if len(names) != 1:
-            fail(f"{model}: {'no evaluation yet (run `ldmctl evaluate`)' if not names else ''}"
-                 + (f"several evaluations ({', '.join(names)}): pick one with --name" if len(names) > 1 else ""))
+            fail(
+                f"{model}: {'no evaluation yet (run `ldmctl evaluate`)' if not names else ''}"
+                + (f"several evaluations ({', '.join(names)}): pick one with --name" if len(names) > 1 else "")
+            )
         name = names[0]
     elif name not in names:
         fail(f"{model}: no evaluation named {name!r} (have: {', '.join(names) or 'none'})")
@@ -86,11 +97,19 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def evaluate(
         model: str = typer.Argument(None, help="PretrainJob output / checkpoint folder / model name"),
-        file: Path = typer.Option(None, "-f", "--filename", exists=True, dir_okay=False,
-                                  help="a PretrainJob YAML: evaluate its output by its spec.evaluation"),
-        dataset: str = typer.Option(None, "--dataset",
-                                    help="dataset manifest URI (the normalisation anchors); "
-                                         "default: the one MODEL was trained on"),
+        file: Path = typer.Option(
+            None,
+            "-f",
+            "--filename",
+            exists=True,
+            dir_okay=False,
+            help="a PretrainJob YAML: evaluate its output by its spec.evaluation",
+        ),
+        dataset: str = typer.Option(
+            None,
+            "--dataset",
+            help="dataset manifest URI (the normalisation anchors); default: the one MODEL was trained on",
+        ),
         envs: list[str] = typer.Option(None, "--env", help="'library/env_id' (repeat); default: all of the dataset"),
         rollouts: int = typer.Option(2, min=1, help="fresh rollouts per env"),
         episodes: int = typer.Option(10, min=1, help="episodes per rollout"),
@@ -122,8 +141,9 @@ def register(app: typer.Typer) -> None:
                     fail("give MODEL (and --dataset unless it is a PretrainJob output), or -f pretrain.yaml")
                 model_uri, store = resolve_model(model)
                 dataset = dataset or trained_on(store)
-                spec = EvaluationSpec(rollouts=rollouts, episodes=episodes, envs=envs or [], seed=seed,
-                                      maxStepsPerEpisode=max_steps)
+                spec = EvaluationSpec(
+                    rollouts=rollouts, episodes=episodes, envs=envs or [], seed=seed, maxStepsPerEpisode=max_steps
+                )
                 eval_name = name or Path(store.uri.rstrip("/")).name
                 result = evaluate_model(model_uri, dataset, spec, store, eval_name, device=device, force=force)
                 summary = report_summary(store, result)
@@ -140,8 +160,12 @@ def register(app: typer.Typer) -> None:
         output: str = typer.Option("./ldm-store", "--out", help="with --compare: store for compare/<name>.*"),
         label: str = typer.Option("compare", "--label", help="with --compare: file name of the comparison"),
         as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON line"),
-        progress_: bool = typer.Option(False, "--progress", help="envs ≥ 80% / ≥ 100% against transitions "
-                                       "processed, from the evaluations during training (spec.evaluateEvery)"),
+        progress_: bool = typer.Option(
+            False,
+            "--progress",
+            help="envs ≥ 80% / ≥ 100% against transitions "
+            "processed, from the evaluations during training (spec.evaluateEvery)",
+        ),
     ) -> None:
         """Write and show the report of an evaluated model, or (--compare M1 M2 …) overlay several models."""
         from ldm_core.evaluate import report as rep
@@ -161,8 +185,9 @@ def register(app: typer.Typer) -> None:
                 print(json.dumps(summary, default=str))
                 return
             _print_summary(summary, f"evaluation {result.name} of {result.model}")
-            out.print(f"report: {summary['report']}\nhtml:   {summary['html']}\npng:    {summary['png']}",
-                      highlight=False)
+            out.print(
+                f"report: {summary['report']}\nhtml:   {summary['html']}\npng:    {summary['png']}", highlight=False
+            )
             return
         if len(models) < 2:
             fail("--compare needs at least two models")
@@ -179,9 +204,15 @@ def register(app: typer.Typer) -> None:
     @app.command()
     def quickstart(
         full: bool = typer.Option(False, "--full", help="the paper's settings (3M transitions, top-3, 308M)"),
-        file: Path = typer.Option(None, "-f", "--filename", exists=True, dir_okay=False,
-                                  help="a pipeline file (CandidateSweeps + one PretrainJob, and the EnvLibraries "
-                                       "they use) instead of the suite"),
+        file: Path = typer.Option(
+            None,
+            "-f",
+            "--filename",
+            exists=True,
+            dir_okay=False,
+            help="a pipeline file (CandidateSweeps + one PretrainJob, and the EnvLibraries "
+            "they use) instead of the suite",
+        ),
         store: str = typer.Option("./ldm-store", "--store", help="where everything is written (the record)"),
         export: Path = typer.Option(None, "--export", help="write the suite's YAML to this file and stop"),
     ) -> None:

@@ -9,8 +9,9 @@ import typer
 from ldm_core.cli.common import console, fail, print_json_line
 from ldm_core.cli.envs import library_app
 
-image_app = typer.Typer(help="The project's container images: build them with podman, docker or buildah.",
-                        no_args_is_help=True)
+image_app = typer.Typer(
+    help="The project's container images: build them with podman, docker or buildah.", no_args_is_help=True
+)
 BUILDER_HELP = "podman, docker or buildah (default: $LDM_BUILDER, else the first that answers)"
 BASE_HELP = "base image (default: python:<version>-slim); 'local' builds and uses a debootstrap base (podman)"
 PROJECT_TARGETS = ("base", "operator", "trainer", "pretrain", "envlib")
@@ -53,8 +54,9 @@ def library_build_cmd(
     names: list[str] = typer.Argument(None, help="built-in library names or EnvLibrary YAML paths"),
     files: list[Path] = typer.Option([], "-f", "--file", help="an EnvLibrary YAML file (repeatable)"),
     all_builtin: bool = typer.Option(False, "--all", help="every built-in library"),
-    push: str | None = typer.Option(None, "--push", metavar="REGISTRY",
-                                       help="tag for REGISTRY (e.g. ghcr.io/me) and push there"),
+    push: str | None = typer.Option(
+        None, "--push", metavar="REGISTRY", help="tag for REGISTRY (e.g. ghcr.io/me) and push there"
+    ),
     registry: str = typer.Option("", "--registry", help="tag for this registry prefix without pushing"),
     builder: str | None = typer.Option(None, "--builder", help=BUILDER_HELP),
     base: str | None = typer.Option(None, "--base", help=BASE_HELP),
@@ -116,8 +118,10 @@ def image_build_cmd(
     base: str | None = typer.Option(None, "--base", help=BASE_HELP),
     tag: str = typer.Option("dev", "--tag", help="tag of the operator, trainer and pretrain images"),
     torch_source: str | None = typer.Option(
-        None, "--torch-source",
-        help="torch for trainer/pretrain: an index URL or a wheel directory (default: the CPU / CUDA index)"),
+        None,
+        "--torch-source",
+        help="torch for trainer/pretrain: an index URL or a wheel directory (default: the CPU / CUDA index)",
+    ),
     library: list[str] = typer.Option(["classic-control"], "--library", help="env library for the envlib target"),
     push: str | None = typer.Option(None, "--push", metavar="REGISTRY", help="tag for REGISTRY and push"),
     registry: str = typer.Option("", "--registry", help="tag for this registry prefix without pushing"),
@@ -139,12 +143,14 @@ def image_build_cmd(
             refs["base"] = build_local_base(engine, log=_log)
         base_image = refs.get("base") if base == "local" else base
         for target in [t for t in wanted if t not in ("base", "envlib")]:
-            refs[target] = build_project_image(target, engine, tag, base=base_image, torch_source=torch_source,
-                                               registry=registry, log=_log)
+            refs[target] = build_project_image(
+                target, engine, tag, base=base_image, torch_source=torch_source, registry=registry, log=_log
+            )
         if "envlib" in wanted:
             for name in library:
-                refs[f"envlib/{name}"] = build_envlib(get_library(name), engine, base=base_image,
-                                                      registry=registry, log=_log)
+                refs[f"envlib/{name}"] = build_envlib(
+                    get_library(name), engine, base=base_image, registry=registry, log=_log
+                )
         if push:
             for key, ref in refs.items():
                 if key != "base":

@@ -23,8 +23,9 @@ import typer
 from ldm_core import procs
 from ldm_core.cli.common import print_json_line
 
-internal_app = typer.Typer(help="Entry points of containers and worker processes (not for interactive use).",
-                           no_args_is_help=True)
+internal_app = typer.Typer(
+    help="Entry points of containers and worker processes (not for interactive use).", no_args_is_help=True
+)
 
 ResourceOption = typer.Option(..., "--resource", help="the PretrainJob as a YAML/JSON file or a JSON string")
 
@@ -39,8 +40,9 @@ def _worker_signals() -> None:
 def unit_cmd(
     kind: str = typer.Argument(..., help="the unit's kind (ldm_core.pipeline.units.UNIT_KINDS), as in --unit"),
     unit: str = typer.Option(..., "--unit", help="the unit as JSON (ldm_core.pipeline.units.Unit)"),
-    resource: str | None = typer.Option(None, "--resource",
-                                        help="the owning resource (informational: the unit carries everything)"),
+    resource: str | None = typer.Option(
+        None, "--resource", help="the owning resource (informational: the unit carries everything)"
+    ),
 ) -> None:
     """Run one work unit → its summary as a JSON line; exit status 1 on a transient failure, 2 on a
     deterministic one (the reason is also recorded at the unit's failure key)."""
@@ -49,8 +51,9 @@ def unit_cmd(
     try:
         parsed = Unit.from_json(unit)
         if parsed.kind != kind:
-            raise DeterministicError(f"--unit: `ldmctl internal unit {kind}` runs {kind} units, "
-                                     f"got a {parsed.kind} unit")
+            raise DeterministicError(
+                f"--unit: `ldmctl internal unit {kind}` runs {kind} units, got a {parsed.kind} unit"
+            )
         summary = run_unit(parsed)
     except Exception as exc:
         print(f"{kind} unit failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)

@@ -16,7 +16,7 @@ from ldm_core.cli.common import console, fail, out
 def _age(created: str | None) -> str:
     if not created:
         return "-"
-    seconds = (dt.datetime.now(dt.UTC) - dt.datetime.fromisoformat(created.replace("Z", "+00:00")))
+    seconds = dt.datetime.now(dt.UTC) - dt.datetime.fromisoformat(created.replace("Z", "+00:00"))
     s = int(seconds.total_seconds())
     return f"{s // 86400}d" if s >= 86400 else f"{s // 3600}h" if s >= 3600 else f"{s // 60}m" if s >= 60 else f"{s}s"
 
@@ -32,8 +32,13 @@ def resource_table(items: list[dict[str, Any]], kind: str) -> Table:
     for item in items:
         spec, status = item.get("spec", {}), item.get("status") or {}
         own = [str(spec.get(path.split(".")[-1], "")) for _, _, path in info.columns]
-        table.add_row(item["metadata"]["name"], *own, status.get("phase", "Pending"), status.get("progress") or "",
-                      _age(item["metadata"].get("creationTimestamp")))
+        table.add_row(
+            item["metadata"]["name"],
+            *own,
+            status.get("phase", "Pending"),
+            status.get("progress") or "",
+            _age(item["metadata"].get("creationTimestamp")),
+        )
     return table
 
 
@@ -50,10 +55,12 @@ def register(app: typer.Typer) -> None:
     """Add this area's commands to the CLI."""
 
     @app.command()
-    def get(kind: str = typer.Argument(..., help="envlib | sweep | refrun | ptjob (or the full kind)"),
-            name: str = typer.Argument(None, help="one resource"),
-            namespace: str = typer.Option(None, "-n", "--namespace"),
-            output: str = typer.Option("", "-o", "--output", help="json | yaml")) -> None:
+    def get(
+        kind: str = typer.Argument(..., help="envlib | sweep | refrun | ptjob (or the full kind)"),
+        name: str = typer.Argument(None, help="one resource"),
+        namespace: str = typer.Option(None, "-n", "--namespace"),
+        output: str = typer.Option("", "-o", "--output", help="json | yaml"),
+    ) -> None:
         """List LDM resources of KIND with phase and progress."""
         from ldm_core.kube import client
 
@@ -66,8 +73,11 @@ def register(app: typer.Typer) -> None:
         out.print(resource_table(items, client._kind_of(kind)))
 
     @app.command()
-    def status(kind: str = typer.Argument(..., help="envlib | sweep | refrun | ptjob"),
-               name: str = typer.Argument(None), namespace: str = typer.Option(None, "-n", "--namespace")) -> None:
+    def status(
+        kind: str = typer.Argument(..., help="envlib | sweep | refrun | ptjob"),
+        name: str = typer.Argument(None),
+        namespace: str = typer.Option(None, "-n", "--namespace"),
+    ) -> None:
         """Phase, progress and conditions of LDM resources (all of KIND, or NAME)."""
         from ldm_core.kube import client
 
@@ -79,26 +89,37 @@ def register(app: typer.Typer) -> None:
             for col in ("TYPE", "STATUS", "REASON", "MESSAGE", "SINCE"):
                 conds.add_column(col)
             for c in st.get("conditions", []):
-                conds.add_row(c.get("type", ""), c.get("status", ""), c.get("reason", ""), c.get("message", ""),
-                              c.get("lastTransitionTime", ""))
+                conds.add_row(
+                    c.get("type", ""),
+                    c.get("status", ""),
+                    c.get("reason", ""),
+                    c.get("message", ""),
+                    c.get("lastTransitionTime", ""),
+                )
             out.print(conds)
             extra = {k: v for k, v in st.items() if k not in ("phase", "progress", "conditions")}
             if extra:
                 out.print_json(json.dumps(extra, default=str))
 
     @app.command()
-    def logs(kind: str = typer.Argument(...), name: str = typer.Argument(...),
-             namespace: str = typer.Option(None, "-n", "--namespace"),
-             container: str = typer.Option("", "-c", "--container", help="trainer | env-server | pytorch"),
-             tail: int = typer.Option(200, "--tail")) -> None:
+    def logs(
+        kind: str = typer.Argument(...),
+        name: str = typer.Argument(...),
+        namespace: str = typer.Option(None, "-n", "--namespace"),
+        container: str = typer.Option("", "-c", "--container", help="trainer | env-server | pytorch"),
+        tail: int = typer.Option(200, "--tail"),
+    ) -> None:
         """Logs of the work-unit pods of a resource."""
         from ldm_core.kube import client
 
         print(_cluster_call(client.unit_logs, kind, name, namespace, container, tail) or "(no pods yet)")
 
     @app.command()
-    def delete(kind: str = typer.Argument(...), name: str = typer.Argument(...),
-               namespace: str = typer.Option(None, "-n", "--namespace")) -> None:
+    def delete(
+        kind: str = typer.Argument(...),
+        name: str = typer.Argument(...),
+        namespace: str = typer.Option(None, "-n", "--namespace"),
+    ) -> None:
         """Delete a resource; its Jobs, PyTorchJobs and RefPolicyRuns are garbage-collected with it."""
         from ldm_core.kube import client
 

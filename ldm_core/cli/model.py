@@ -22,12 +22,20 @@ def preset_info(name: str, context: int | None = None) -> dict:
     with torch.device("meta"):
         model = LDM(cfg)
     return {
-        "preset": name, "n_layer": cfg.n_layer, "n_head": cfg.n_head, "dim": cfg.dim, "context": cfg.context,
-        "embed_dim": cfg.embed_dim, "intermediate": cfg.intermediate, "params": model.param_breakdown(),
+        "preset": name,
+        "n_layer": cfg.n_layer,
+        "n_head": cfg.n_head,
+        "dim": cfg.dim,
+        "context": cfg.context,
+        "embed_dim": cfg.embed_dim,
+        "intermediate": cfg.intermediate,
+        "params": model.param_breakdown(),
         "matmul_params": model.matmul_params(),
-        "flops_per_transition": {"forward": model.flops_per_transition(train=False),
-                                 "train": model.flops_per_transition(),
-                                 "train_with_image": model.flops_per_transition(image=True)},
+        "flops_per_transition": {
+            "forward": model.flops_per_transition(train=False),
+            "train": model.flops_per_transition(),
+            "train_with_image": model.flops_per_transition(image=True),
+        },
     }
 
 
@@ -64,14 +72,28 @@ def register(app: typer.Typer) -> None:
             print_json_line(rows[0] if len(rows) == 1 else rows)
             return
         table = Table(title="LDM presets (params in millions, FLOPs per transition at the context length)")
-        for col in ("preset", "layers×heads×dim", "context", "embeddings", "backbone", "decoder", "total",
-                    "GFLOP fwd", "GFLOP train"):
+        for col in (
+            "preset",
+            "layers×heads×dim",
+            "context",
+            "embeddings",
+            "backbone",
+            "decoder",
+            "total",
+            "GFLOP fwd",
+            "GFLOP train",
+        ):
             table.add_column(col, justify="right")
         for r in rows:
             p, f = r["params"], r["flops_per_transition"]
-            table.add_row(r["preset"], f"{r['n_layer']}×{r['n_head']}×{r['dim']}", str(r["context"]),
-                          *(f"{p[k] / 1e6:.2f}" for k in ("embeddings", "backbone", "decoder", "total")),
-                          f"{f['forward'] / 1e9:.3f}", f"{f['train'] / 1e9:.3f}")
+            table.add_row(
+                r["preset"],
+                f"{r['n_layer']}×{r['n_head']}×{r['dim']}",
+                str(r["context"]),
+                *(f"{p[k] / 1e6:.2f}" for k in ("embeddings", "backbone", "decoder", "total")),
+                f"{f['forward'] / 1e9:.3f}",
+                f"{f['train'] / 1e9:.3f}",
+            )
         out.print(table)
 
     @bench_app.command("model")
@@ -89,8 +111,9 @@ def register(app: typer.Typer) -> None:
         from ldm_core.bench.model import run
 
         _set_threads(threads)
-        print_json_line(run(preset, context, batch, repeats, matmul_size, gpu_batch=gpu_batch, pairs=pairs,
-                            progress=_progress))
+        print_json_line(
+            run(preset, context, batch, repeats, matmul_size, gpu_batch=gpu_batch, pairs=pairs, progress=_progress)
+        )
 
     @bench_app.command("inference")
     def bench_inference(

@@ -12,8 +12,12 @@ from ldm_core.specs.load import SpecError, parse_document
 
 def build_resource(name: str, spec: dict) -> dict:
     """The PretrainJob document for `name` with the given spec fields (None values left to the defaults)."""
-    return {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": name},
-            "spec": {k: v for k, v in spec.items() if v is not None}}
+    return {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": name},
+        "spec": {k: v for k, v in spec.items() if v is not None},
+    }
 
 
 def register(app: typer.Typer) -> None:
@@ -21,11 +25,18 @@ def register(app: typer.Typer) -> None:
 
     @app.command()
     def pretrain(
-        dataset: str = typer.Option(None, "--dataset", help="URI of the dataset manifest (or its folder); "
-                                    "default: the newest curated dataset of the store ($LDM_STORE or ./ldm-store)"),
+        dataset: str = typer.Option(
+            None,
+            "--dataset",
+            help="URI of the dataset manifest (or its folder); "
+            "default: the newest curated dataset of the store ($LDM_STORE or ./ldm-store)",
+        ),
         name: str = typer.Option("ldm", "--name", help="name of the PretrainJob"),
-        output_uri: str = typer.Option(None, "--output-uri", help="URI for checkpoints, metrics, final model "
-                                       "(default: <the dataset's store>/models/<name>)"),
+        output_uri: str = typer.Option(
+            None,
+            "--output-uri",
+            help="URI for checkpoints, metrics, final model (default: <the dataset's store>/models/<name>)",
+        ),
         preset: str = typer.Option("308M", "--preset", help="model preset: tiny, 32M, 70M, 308M, 736M"),
         context: int = typer.Option(None, "--context", help="context length (default: the preset's)"),
         steps: int = typer.Option(None, "--steps", help="optimiser steps"),
@@ -56,24 +67,47 @@ def register(app: typer.Typer) -> None:
             except NoDataset as exc:
                 fail(str(exc))
             dataset = newest.uri
-            console.print(f"dataset: {newest.name} ({dataset}), the newest of {len(found)} in the store: "
-                          + ", ".join(d.name for d in found), highlight=False)
+            console.print(
+                f"dataset: {newest.name} ({dataset}), the newest of {len(found)} in the store: "
+                + ", ".join(d.name for d in found),
+                highlight=False,
+            )
         if output_uri is None:
             output_uri = model_output_uri(store_root(dataset) or configured_store(), name)
-        doc = build_resource(name, {
-            "dataset": dataset, "output": output_uri, "preset": preset, "context": context, "steps": steps,
-            "batchSize": batch_size, "microBatchSize": micro_batch_size, "lr": lr, "warmupSteps": warmup,
-            "sampling": sampling, "temperature": temperature, "seed": seed, "checkpointEvery": checkpoint_every,
-            "loaderWorkers": workers, "compile": compile_, "nodes": nodes, "gpusPerNode": gpus, "image": image,
-        })
+        doc = build_resource(
+            name,
+            {
+                "dataset": dataset,
+                "output": output_uri,
+                "preset": preset,
+                "context": context,
+                "steps": steps,
+                "batchSize": batch_size,
+                "microBatchSize": micro_batch_size,
+                "lr": lr,
+                "warmupSteps": warmup,
+                "sampling": sampling,
+                "temperature": temperature,
+                "seed": seed,
+                "checkpointEvery": checkpoint_every,
+                "loaderWorkers": workers,
+                "compile": compile_,
+                "nodes": nodes,
+                "gpusPerNode": gpus,
+                "image": image,
+            },
+        )
         try:
             resource = parse_document(doc, source="ldmctl pretrain")
         except SpecError as exc:
             fail(str(exc))
         if local:
             if dry_run:
-                out.print(yaml.safe_dump(resource.model_dump(mode="json", exclude={"status"}, exclude_none=True),
-                                         sort_keys=False))
+                out.print(
+                    yaml.safe_dump(
+                        resource.model_dump(mode="json", exclude={"status"}, exclude_none=True), sort_keys=False
+                    )
+                )
                 return
             from ldm_core.specs import PretrainJob
             from ldm_core.train.job import run_pretrain_job
@@ -88,8 +122,9 @@ def register(app: typer.Typer) -> None:
 
     @bench_app.command("loader")
     def bench_loader_cmd(
-        dataset_gb: float = typer.Option(None, "--dataset-gb", min=0.001,
-                                         help="synthetic dataset size in GB (default 16; 0.05 with --quick)"),
+        dataset_gb: float = typer.Option(
+            None, "--dataset-gb", min=0.001, help="synthetic dataset size in GB (default 16; 0.05 with --quick)"
+        ),
         s3: bool = typer.Option(False, "--s3", help="write it to a moto S3 server on loopback, read via the cache"),
         quick: bool = typer.Option(False, "--quick", help="small windows and shards, 1 s per figure (tests)"),
         seconds: float = typer.Option(5.0, help="measuring time per figure"),
@@ -99,13 +134,20 @@ def register(app: typer.Typer) -> None:
         from ldm_core.bench.loader import bench_loader
 
         with console.status("measuring the window loader"):
-            print_json_line(bench_loader(dataset_gb=dataset_gb or (0.05 if quick else 16.0), s3=s3, quick=quick,
-                                         seconds=seconds,
-                                         workdir=workdir))
+            print_json_line(
+                bench_loader(
+                    dataset_gb=dataset_gb or (0.05 if quick else 16.0),
+                    s3=s3,
+                    quick=quick,
+                    seconds=seconds,
+                    workdir=workdir,
+                )
+            )
 
     @bench_app.command("train")
-    def bench_train_cmd(steps: int = typer.Option(8, help="steps per measurement (2 are warm-up)"),
-                        pairs: PairsOption = 5) -> None:
+    def bench_train_cmd(
+        steps: int = typer.Option(8, help="steps per measurement (2 are warm-up)"), pairs: PairsOption = 5
+    ) -> None:
         """Training throughput: tiny preset on CPU (1 vs 2 gloo processes), 308M on CUDA; final line JSON."""
         from ldm_core.bench.train import bench_train
 

@@ -81,8 +81,9 @@ def _flock(path: Path, exclusive: bool = True) -> Iterator[None]:
 class ShardCache:
     """A node-local, size-capped, content-addressed cache of shard files fetched from a `Store`."""
 
-    def __init__(self, store: Store, directory: str | Path | None = None,
-                 cap_bytes: int = int(DEFAULT_CACHE_GB * 2**30)) -> None:
+    def __init__(
+        self, store: Store, directory: str | Path | None = None, cap_bytes: int = int(DEFAULT_CACHE_GB * 2**30)
+    ) -> None:
         if cap_bytes <= 0:
             raise ValueError(f"cacheGB must be > 0, got {cap_bytes / 2**30}")
         self.store = store
@@ -195,8 +196,12 @@ class InPlaceShards:
         return path
 
 
-def shard_source(store: Store, cache_dir: str | Path | None = None, cache_gb: float = DEFAULT_CACHE_GB,
-                 use_cache_for_local: bool = False) -> ShardSource:
+def shard_source(
+    store: Store,
+    cache_dir: str | Path | None = None,
+    cache_gb: float = DEFAULT_CACHE_GB,
+    use_cache_for_local: bool = False,
+) -> ShardSource:
     """In place for a local store (unless `use_cache_for_local`), else a node-local `ShardCache`."""
     if isinstance(store, LocalStore) and not use_cache_for_local:
         return InPlaceShards(store)

@@ -83,8 +83,10 @@ class RunManifest(_Model):
     policy_key: str | None = Field(default=None, description="key of the final SB3 policy (SB3 zip)")
     versions: dict[str, str] = Field(default_factory=dict, description="versions of the packages that trained it")
     learner_wrappers: list[dict[str, Any]] | None = Field(
-        default=None, description="the library's learner wrappers its policy trained behind (ldm_core.autorl.learner); "
-        "None: written before they were recorded (the built-in catalog's apply)")
+        default=None,
+        description="the library's learner wrappers its policy trained behind (ldm_core.autorl.learner); "
+        "None: written before they were recorded (the built-in catalog's apply)",
+    )
 
 
 class DatasetRun(_Model):
@@ -109,8 +111,10 @@ class DatasetManifest(_Model):
 
     format_version: int = FORMAT_VERSION
     name: str
-    store: str = Field(description="URI of the store it was built in (informational: readers use the store "
-                                   "holding the manifest, so a copied or moved store reads itself)")
+    store: str = Field(
+        description="URI of the store it was built in (informational: readers use the store "
+        "holding the manifest, so a copied or moved store reads itself)"
+    )
     sweeps: list[str] = Field(default_factory=list)
     runs: list[DatasetRun]
     rules: dict[str, Any] = Field(default_factory=dict)

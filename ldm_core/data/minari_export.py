@@ -89,16 +89,18 @@ def run_episodes(store: Store, run: RunManifest, action_space: spaces.Space) -> 
             repeated = np.zeros(stop - start + 1, dtype=bool)
             repeated[-1] = True
             ref = arrays.ref_action[np.r_[start:stop, stop - 1]]
-            episodes.append(EpisodeBuffer(
-                id=len(episodes),
-                observations=_observations(arrays, start, stop),
-                actions=[unflatten_action(action_space, a) for a in arrays.action[start:stop]],
-                rewards=arrays.reward[start:stop].tolist(),
-                terminations=arrays.terminated[start:stop].tolist(),
-                truncations=truncated.tolist(),
-                # A list, not a 1-D array: Minari's Arrow storage cannot read back 1-D array infos.
-                infos={"ref_action": ref, "final_observation_repeated": repeated.tolist()},
-            ))
+            episodes.append(
+                EpisodeBuffer(
+                    id=len(episodes),
+                    observations=_observations(arrays, start, stop),
+                    actions=[unflatten_action(action_space, a) for a in arrays.action[start:stop]],
+                    rewards=arrays.reward[start:stop].tolist(),
+                    terminations=arrays.terminated[start:stop].tolist(),
+                    truncations=truncated.tolist(),
+                    # A list, not a 1-D array: Minari's Arrow storage cannot read back 1-D array infos.
+                    infos={"ref_action": ref, "final_observation_repeated": repeated.tolist()},
+                )
+            )
     return episodes
 
 
@@ -138,8 +140,9 @@ def export_minari(store: Store, dataset: DatasetManifest, directory: str | Path)
     exported = []
     with _minari_root(root), warnings.catch_warnings():
         # Minari warns about every optional metadata field left empty; these have no value to give here.
-        warnings.filterwarnings("ignore", message=r"`(code_permalink|author_email|eval_env)` is set to None",
-                                category=UserWarning)
+        warnings.filterwarnings(
+            "ignore", message=r"`(code_permalink|author_email|eval_env)` is set to None", category=UserWarning
+        )
         for entry in dataset.included:
             run = RunManifest.model_validate(store.get_json(entry.manifest_key))
             action_space = space_from_json(run.action_space)
@@ -155,12 +158,15 @@ def export_minari(store: Store, dataset: DatasetManifest, directory: str | Path)
                 observation_space=observation_space(run),
                 algorithm_name=f"LDM reference run, candidate {run.candidate}",
                 author="LDM",
-                description=(f"Reference-policy run {run.run_id} of env {run.env_id} (library {run.library}), "
-                             f"candidate {run.candidate}, seed {run.seed}, from LDM dataset {dataset.name}. "
-                             "Observations are LDM's flattened representation; infos['ref_action'] holds the "
-                             "final policy's relabel."),
+                description=(
+                    f"Reference-policy run {run.run_id} of env {run.env_id} (library {run.library}), "
+                    f"candidate {run.candidate}, seed {run.seed}, from LDM dataset {dataset.name}. "
+                    "Observations are LDM's flattened representation; infos['ref_action'] holds the "
+                    "final policy's relabel."
+                ),
                 data_format="arrow",
             )
-            exported.append(ExportedRun(run.run_id, dataset_id, created.total_episodes, created.total_steps,
-                                        root / dataset_id))
+            exported.append(
+                ExportedRun(run.run_id, dataset_id, created.total_episodes, created.total_steps, root / dataset_id)
+            )
     return exported

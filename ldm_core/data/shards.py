@@ -88,8 +88,9 @@ def fixed_values(col: pa.Array, dtype: npt.DTypeLike, shape: tuple[int, ...]) ->
     count = n * int(np.prod(shape))
     if count == 0:
         return np.zeros((n, *shape), dt)
-    return np.frombuffer(col.buffers()[1], dtype=dt, offset=col.offset * col.type.byte_width,
-                         count=count).reshape(n, *shape)
+    return np.frombuffer(col.buffers()[1], dtype=dt, offset=col.offset * col.type.byte_width, count=count).reshape(
+        n, *shape
+    )
 
 
 def to_table(arrays: StreamArrays, obs_dims: int, act_dims: int, version: int = FORMAT_VERSION) -> pa.Table:
@@ -158,8 +159,16 @@ def _put_shard(store: Store, key: str, table: pa.Table) -> ShardInfo:
 class StreamWriter:
     """Writes one stream incrementally: rows are buffered and flushed as full shards (each one atomic put)."""
 
-    def __init__(self, store: Store, run_id: str, index: int, obs_dims: int, act_dims: int,
-                 rows_per_shard: int = DEFAULT_ROWS_PER_SHARD, version: int = FORMAT_VERSION) -> None:
+    def __init__(
+        self,
+        store: Store,
+        run_id: str,
+        index: int,
+        obs_dims: int,
+        act_dims: int,
+        rows_per_shard: int = DEFAULT_ROWS_PER_SHARD,
+        version: int = FORMAT_VERSION,
+    ) -> None:
         if rows_per_shard < 1:
             raise ValueError("rows_per_shard must be >= 1")
         self.store, self.run_id, self.index = store, run_id, index
@@ -240,8 +249,12 @@ def read_shard(store: Store, shard: ShardInfo, schema: pa.Schema | None = None) 
 
 def stream_schema(manifest: RunManifest) -> pa.Schema:
     """The shard schema of a run, from its manifest's layouts and format version."""
-    return shard_schema(len(manifest.obs_layout["sizes"]), len(manifest.action_layout["sizes"]),
-                        bool(manifest.obs_layout.get("image")), manifest.format_version)
+    return shard_schema(
+        len(manifest.obs_layout["sizes"]),
+        len(manifest.action_layout["sizes"]),
+        bool(manifest.obs_layout.get("image")),
+        manifest.format_version,
+    )
 
 
 def read_stream(store: Store, stream: StreamInfo, schema: pa.Schema | None = None) -> pa.Table:
@@ -268,10 +281,15 @@ def to_arrays(table: pa.Table) -> StreamArrays:
     if "image" in table.column_names:
         image = fixed_values(table.column("image").combine_chunks(), np.uint8, IMAGE_SHAPE)
     return StreamArrays(
-        obs=matrix("obs"), action=matrix("action"), ref_action=matrix("ref_action"),
-        reward=table.column("reward").to_numpy(), terminated=table.column("terminated").to_numpy(),
-        truncated=table.column("truncated").to_numpy(), episode=table.column("episode").to_numpy(),
-        image=image, t=table.column("t").to_numpy(),
+        obs=matrix("obs"),
+        action=matrix("action"),
+        ref_action=matrix("ref_action"),
+        reward=table.column("reward").to_numpy(),
+        terminated=table.column("terminated").to_numpy(),
+        truncated=table.column("truncated").to_numpy(),
+        episode=table.column("episode").to_numpy(),
+        image=image,
+        t=table.column("t").to_numpy(),
     )
 
 
@@ -293,9 +311,14 @@ def convert_run(store: Store, manifest: RunManifest, version: int = FORMAT_VERSI
     obs_dims, act_dims = len(manifest.obs_layout["sizes"]), len(manifest.action_layout["sizes"])
     streams = []
     for stream in manifest.streams:
-        shards = [_put_shard(store, shard_key(manifest.run_id, stream.index, i, converted_to=version),
-                             to_table(to_arrays(read_shard(store, sh, old)), obs_dims, act_dims, version))
-                  for i, sh in enumerate(stream.shards)]
+        shards = [
+            _put_shard(
+                store,
+                shard_key(manifest.run_id, stream.index, i, converted_to=version),
+                to_table(to_arrays(read_shard(store, sh, old)), obs_dims, act_dims, version),
+            )
+            for i, sh in enumerate(stream.shards)
+        ]
         streams.append(stream.model_copy(update={"shards": shards}))
     converted = manifest.model_copy(update={"format_version": version, "streams": streams})
     store.put_json(manifest_key(manifest.run_id), converted.model_dump(mode="json"))

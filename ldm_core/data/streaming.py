@@ -107,8 +107,15 @@ class CatalogStream:
 class Catalog:
     """Every unit of a dataset's included streams and its sampling mass, from the manifests alone (no I/O)."""
 
-    def __init__(self, manifests: list[RunManifest], runs: list[RunLayout], context: int, sampling: Sampling,
-                 temperature: float = 1.0, reuse: float = 1.0) -> None:
+    def __init__(
+        self,
+        manifests: list[RunManifest],
+        runs: list[RunLayout],
+        context: int,
+        sampling: Sampling,
+        temperature: float = 1.0,
+        reuse: float = 1.0,
+    ) -> None:
         self.runs, self.context = runs, context
         self.envs = sorted({r.name for r in runs})
         self.tables = RunTables(runs)
@@ -118,8 +125,9 @@ class Catalog:
             for s in rm.streams:
                 if s.transitions > 0:
                     offsets = np.concatenate([[0], np.cumsum([sh.rows for sh in s.shards])[:-1]]).astype(np.int64)
-                    self.streams.append(CatalogStream(i, s, offsets, obs_dims, act_dims,
-                                                      bool(rm.obs_layout.get("image"))))
+                    self.streams.append(
+                        CatalogStream(i, s, offsets, obs_dims, act_dims, bool(rm.obs_layout.get("image")))
+                    )
         if not self.streams:
             raise DatasetError("the dataset has no included runs with transitions")
         lengths = np.array([s.info.transitions for s in self.streams], dtype=np.int64)
@@ -202,8 +210,9 @@ class RowGroupCache:
 class LazyImages:
     """The image column of a unit, decoded on slicing: `images[a:e]` decodes only the row groups it covers."""
 
-    def __init__(self, pieces: list[tuple[pq.ParquetFile, str, int, int]], cache: RowGroupCache,
-                 offset: int = 0) -> None:
+    def __init__(
+        self, pieces: list[tuple[pq.ParquetFile, str, int, int]], cache: RowGroupCache, offset: int = 0
+    ) -> None:
         # piece: (file, cache name, first row of the piece in the unit, rows used); a piece starts at file row 0
         self.pieces, self.cache, self.offset = pieces, cache, offset  # row i here = row offset + i of the unit
         self.groups = []
@@ -224,7 +233,7 @@ class LazyImages:
                     break
                 rows = self.cache.get(pf, name, g)
                 s_lo, s_hi = max(lo, g_lo), min(hi, g_hi)
-                out[s_lo - a:s_hi - a] = rows[s_lo - g_lo:s_hi - g_lo]
+                out[s_lo - a : s_hi - a] = rows[s_lo - g_lo : s_hi - g_lo]
         return out
 
 
@@ -311,9 +320,20 @@ def load_unit(catalog: Catalog, unit: Unit, source: ShardSource, images: RowGrou
 class StreamingWindows:
     """One rank's window stream over a `Catalog`: micro-batches of `micro` windows, state for exact resume."""
 
-    def __init__(self, catalog: Catalog, source: ShardSource, *, micro_batch: int, seed: int, rank: int = 0,
-                 world: int = 1, buffer_bytes: int = 2 * 2**30, image_cache_bytes: int = 512 * 2**20,
-                 prefetch: int = 2, state: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        catalog: Catalog,
+        source: ShardSource,
+        *,
+        micro_batch: int,
+        seed: int,
+        rank: int = 0,
+        world: int = 1,
+        buffer_bytes: int = 2 * 2**30,
+        image_cache_bytes: int = 512 * 2**20,
+        prefetch: int = 2,
+        state: dict[str, Any] | None = None,
+    ) -> None:
         self.catalog, self.source = catalog, source
         self.micro, self.seed, self.rank, self.world = micro_batch, seed, rank, world
         self.buffer_bytes, self.prefetch = buffer_bytes, prefetch
@@ -350,9 +370,11 @@ class StreamingWindows:
             if not self.plan(epoch):
                 empty += 1
                 if empty > _EMPTY_EPOCHS:
-                    raise DatasetError(f"rank {self.rank} of {self.world} gets no shard: the dataset has "
-                                       f"{len(self.catalog.units)} units; it is small enough to load whole "
-                                       "(raise loaderBufferMB)")
+                    raise DatasetError(
+                        f"rank {self.rank} of {self.world} gets no shard: the dataset has "
+                        f"{len(self.catalog.units)} units; it is small enough to load whole "
+                        "(raise loaderBufferMB)"
+                    )
         return epoch, pos
 
     def _unit(self, epoch: int, pos: int) -> Unit:
@@ -374,8 +396,10 @@ class StreamingWindows:
         while True:
             self.epoch, self.pos = self._next_position(self.epoch, self.pos)
             unit = self._unit(self.epoch, self.pos)
-            if self.resident and (self._resident_bytes + unit.nbytes > self.buffer_bytes
-                                  or len(self.resident) >= len(self.plan(self.epoch))):
+            if self.resident and (
+                self._resident_bytes + unit.nbytes > self.buffer_bytes
+                or len(self.resident) >= len(self.plan(self.epoch))
+            ):
                 break  # full; or it holds a whole epoch's share already (a small dataset is not read twice ahead)
             self.resident.append([self.epoch, self.pos, self.plan(self.epoch)[self.pos][1]])
             self._resident_bytes += unit.nbytes
@@ -423,8 +447,14 @@ class StreamingWindows:
         units = [self.catalog.units[u] for _, u, _, _ in picks]
         self.last_windows = [(u.stream, u.first_row + start) for u, (_, _, start, _) in zip(units, picks, strict=True)]
         run = np.array([self.catalog.streams[u.stream].run for u in units], np.int64)
-        batch = assemble_windows([a for a, _, _, _ in picks], run, np.array([s for _, _, _, s in picks], np.int64),
-                                 self.catalog.context, self.catalog.tables, self.buffers)
+        batch = assemble_windows(
+            [a for a, _, _, _ in picks],
+            run,
+            np.array([s for _, _, _, s in picks], np.int64),
+            self.catalog.context,
+            self.catalog.tables,
+            self.buffers,
+        )
         for data in self._spent:
             data.close()
         self._spent.clear()
@@ -433,9 +463,15 @@ class StreamingWindows:
     # ----------------------------------------------------------------------------------------- state
     def state(self) -> dict[str, Any]:
         """The position after the last batch: enough to continue exactly (plain ints and lists)."""
-        return {"epoch": self.epoch, "pos": self.pos, "draws": self.draws,
-                "resident": [list(r) for r in self.resident], "rank": self.rank, "world": self.world,
-                "buffer_bytes": self.buffer_bytes}
+        return {
+            "epoch": self.epoch,
+            "pos": self.pos,
+            "draws": self.draws,
+            "resident": [list(r) for r in self.resident],
+            "rank": self.rank,
+            "world": self.world,
+            "buffer_bytes": self.buffer_bytes,
+        }
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from `state` (from `state()` of the same rank, world size and buffer size)."""
@@ -466,13 +502,13 @@ class StreamingWindows:
 class BatchPrefetcher:
     """Assembles `(step, micro, batch, state)` ahead in a background thread (bounded queue, in order)."""
 
-    def __init__(self, windows: StreamingWindows, accum: int, start_step: int, stop_step: int | None,
-                 depth: int = 2) -> None:
+    def __init__(
+        self, windows: StreamingWindows, accum: int, start_step: int, stop_step: int | None, depth: int = 2
+    ) -> None:
         self.windows, self.accum = windows, accum
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, depth))
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(start_step, stop_step), daemon=True,
-                                        name="ldm-batches")
+        self._thread = threading.Thread(target=self._run, args=(start_step, stop_step), daemon=True, name="ldm-batches")
         self._thread.start()
 
     def _run(self, start: int, stop: int | None) -> None:

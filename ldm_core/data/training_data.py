@@ -47,8 +47,7 @@ class TrainingData(Protocol):
 
 def _accum(spec: PretrainJobSpec, micro: int, world: int) -> int:
     if spec.batch % (world * micro):
-        raise ValueError(f"batchSize {spec.batch} must be a multiple of processes ({world}) × "
-                         f"microBatchSize ({micro})")
+        raise ValueError(f"batchSize {spec.batch} must be a multiple of processes ({world}) × microBatchSize ({micro})")
     return spec.batch // (world * micro)
 
 
@@ -59,8 +58,16 @@ class InMemoryData:
 
     def __init__(self, dataset: WindowDataset, spec: PretrainJobSpec, micro: int, rank: int, world: int) -> None:
         self.dataset = dataset
-        self.sampler = WindowSampler(dataset, batch_size=spec.batch, micro_batch=micro, seed=spec.seed,
-                                     rank=rank, world=world, sampling=spec.sampling, temperature=spec.temperature)
+        self.sampler = WindowSampler(
+            dataset,
+            batch_size=spec.batch,
+            micro_batch=micro,
+            seed=spec.seed,
+            rank=rank,
+            world=world,
+            sampling=spec.sampling,
+            temperature=spec.temperature,
+        )
         self.envs, self.accum, self.workers = dataset.envs, self.sampler.accum, spec.loaderWorkers
         self._step = 0
 
@@ -125,8 +132,9 @@ class StreamingData:
         self.windows.close()
 
 
-def open_training_data(spec: PretrainJobSpec, context: int, rank: int = 0, world: int = 1, *,
-                       force_streaming: bool = False) -> TrainingData:
+def open_training_data(
+    spec: PretrainJobSpec, context: int, rank: int = 0, world: int = 1, *, force_streaming: bool = False
+) -> TrainingData:
     """The in-memory dataset when it fits `spec.loaderBufferMB`, else this rank's streaming loader."""
     micro = spec.microBatchSize or max(1, spec.batch // world)
     accum = _accum(spec, micro, world)
@@ -138,11 +146,20 @@ def open_training_data(spec: PretrainJobSpec, context: int, rank: int = 0, world
         raise DatasetError("the dataset has no included runs with transitions")
     budget = int(spec.loaderBufferMB * MB)
     if not force_streaming and sum(decoded_bytes(m) for m in manifests) <= budget:
-        return InMemoryData(WindowDataset.load(manifest, context, endpoint=endpoint, region=region), spec, micro,
-                            rank, world)
+        return InMemoryData(
+            WindowDataset.load(manifest, context, endpoint=endpoint, region=region), spec, micro, rank, world
+        )
     catalog = Catalog(manifests, runs, context, spec.sampling, spec.temperature)
     source = shard_source(store, spec.cacheDir, spec.cacheGB)
     # 3/4 of the budget for resident units' vector columns, 1/4 for decoded image row groups
-    windows = StreamingWindows(catalog, source, micro_batch=micro, seed=spec.seed, rank=rank, world=world,
-                               buffer_bytes=budget * 3 // 4, image_cache_bytes=budget // 4)
+    windows = StreamingWindows(
+        catalog,
+        source,
+        micro_batch=micro,
+        seed=spec.seed,
+        rank=rank,
+        world=world,
+        buffer_bytes=budget * 3 // 4,
+        image_cache_bytes=budget // 4,
+    )
     return StreamingData(windows, accum)

@@ -93,8 +93,14 @@ def _check_shard(data: bytes, rows: int, sha256: str, schema, report: Verificati
         report.problems.append(Problem(url, f"columns missing: {', '.join(missing)}"))
 
 
-def verify_dataset(store: Store, name: str, *, deep: bool = True, included_only: bool = False,
-                   on_object: Callable[[str], None] | None = None) -> Verification:
+def verify_dataset(
+    store: Store,
+    name: str,
+    *,
+    deep: bool = True,
+    included_only: bool = False,
+    on_object: Callable[[str], None] | None = None,
+) -> Verification:
     """Check dataset `name` in `store`: its manifest, every run manifest it lists (or only the included runs) and
     every shard (`deep`: its bytes — sha256, rows, columns; else only that it exists, one listing per run) → a
     Verification naming each bad object. `on_object(url)` is called for each object read (a progress bar)."""
@@ -126,14 +132,18 @@ def verify_dataset(store: Store, name: str, *, deep: bool = True, included_only:
             report.problems.append(Problem(url, f"holds run {run.run_id!r}, the dataset lists {entry.run_id!r}"))
         total = sum(s.transitions for s in run.streams)
         if total != run.transitions or (entry.transitions != run.transitions):
-            report.problems.append(Problem(url, f"transitions: manifest {run.transitions}, streams {total}, "
-                                                f"dataset {entry.transitions}"))
+            report.problems.append(
+                Problem(url, f"transitions: manifest {run.transitions}, streams {total}, dataset {entry.transitions}")
+            )
         schema = stream_schema(run)
         present = None if deep else set(store.list(layout.run_prefix(run.run_id)))
         for stream in run.streams:
             if sum(s.rows for s in stream.shards) != stream.transitions:
-                report.problems.append(Problem(url, f"stream {stream.index}: shard rows do not add up to its "
-                                                    f"{stream.transitions} transitions"))
+                report.problems.append(
+                    Problem(
+                        url, f"stream {stream.index}: shard rows do not add up to its {stream.transitions} transitions"
+                    )
+                )
             for shard in stream.shards:
                 report.shards += 1
                 shard_url = store.url(shard.key)

@@ -91,8 +91,9 @@ def open_manifest(uri: str, *, endpoint: str | None = None, region: str | None =
         uri = uri.rstrip("/") + "/manifest.json"
     folder, key = posixpath.split(uri)
     try:
-        manifest = DatasetManifest.model_validate(open_store(folder or ".", endpoint=endpoint, region=region)
-                                                  .get_json(key))
+        manifest = DatasetManifest.model_validate(
+            open_store(folder or ".", endpoint=endpoint, region=region).get_json(key)
+        )
         # runs are read from the store holding this manifest, not the one it was built in (ldm_core.data.verify)
         manifest.store = dataset_store_uri(uri, manifest.store)
         return manifest
@@ -116,8 +117,9 @@ def read_runs(manifest: DatasetManifest, store: Store) -> tuple[list[RunManifest
     return manifests, [run_layout(rm, env_names.index(f"{rm.library}/{rm.env_id}")) for rm in manifests]
 
 
-def stream_weights(stream_len: np.ndarray, stream_run: np.ndarray, n_runs: int, sampling: Sampling,
-                   temperature: float = 1.0) -> np.ndarray:
+def stream_weights(
+    stream_len: np.ndarray, stream_run: np.ndarray, n_runs: int, sampling: Sampling, temperature: float = 1.0
+) -> np.ndarray:
     """Probability of drawing each stream: its run's weight (see the module docstring) × its share of the run."""
     run_trans = np.bincount(stream_run, weights=stream_len, minlength=n_runs)
     run_w: np.ndarray
@@ -207,8 +209,9 @@ class _BatchArrays:
 
     def free(self) -> bool:
         """Nothing outside this set references its arrays (2 = the attribute + getrefcount's argument)."""
-        return all(sys.getrefcount(getattr(self, name)) <= 2 for name in _BATCH_ARRAYS
-                   if getattr(self, name) is not None)
+        return all(
+            sys.getrefcount(getattr(self, name)) <= 2 for name in _BATCH_ARRAYS if getattr(self, name) is not None
+        )
 
     def clear_stale(self, i: int, n: int, d: int, na: int) -> None:
         """Zero the cells of window i that the last fill wrote (rows < rows[i], dims < obs_w/act_w[i]) and the
@@ -229,8 +232,14 @@ class _BatchArrays:
         self.rows[i], self.obs_w[i], self.act_w[i] = n, d, na
 
 
-def assemble_windows(streams: Sequence[StreamArrays], run: np.ndarray, starts: np.ndarray, context: int,
-                     tables: RunTables, buffers: BatchBuffers | None = None) -> Batch:
+def assemble_windows(
+    streams: Sequence[StreamArrays],
+    run: np.ndarray,
+    starts: np.ndarray,
+    context: int,
+    tables: RunTables,
+    buffers: BatchBuffers | None = None,
+) -> Batch:
     """Window i = rows [starts[i], starts[i] + context) of `streams[i]` (a stream of run `run[i]`), as a `Batch`.
 
     `streams[i].image` only needs `[a:e]` slicing, so a lazily decoded image column works as well as an array.
@@ -342,8 +351,14 @@ class WindowDataset:
 
     def assemble(self, stream_idx: np.ndarray, starts: np.ndarray) -> Batch:
         """The windows [start, start + context) of the given streams, as one `Batch`."""
-        return assemble_windows([self.streams[k] for k in stream_idx.tolist()], self.stream_run[stream_idx],
-                                starts, self.context, self.tables, self.buffers)
+        return assemble_windows(
+            [self.streams[k] for k in stream_idx.tolist()],
+            self.stream_run[stream_idx],
+            starts,
+            self.context,
+            self.tables,
+            self.buffers,
+        )
 
 
 class WindowSampler:
@@ -426,7 +441,11 @@ def iterate_batches(
     if workers <= 0:
         return iter(source)
     loader = torch.utils.data.DataLoader(
-        source, batch_size=None, num_workers=workers, prefetch_factor=4, persistent_workers=False,
+        source,
+        batch_size=None,
+        num_workers=workers,
+        prefetch_factor=4,
+        persistent_workers=False,
         multiprocessing_context="fork",
     )
     return iter(loader)

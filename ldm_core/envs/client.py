@@ -42,6 +42,7 @@ class RemoteEnvError(RuntimeError):
 
 # ------------------------------------------------------------------------------------------------ connections
 
+
 class Connection:
     """A request/reply channel to one server session. Subclasses provide `_roundtrip`."""
 
@@ -72,8 +73,10 @@ class Connection:
         info = self.call("hello", None, timeout=max(self.timeout, STARTUP_TIMEOUT_S))
         if info.get("protocol") != wire.PROTOCOL_VERSION:
             self.abort()
-            raise EnvServerError(f"env server {self.name} speaks protocol {info.get('protocol')}, "
-                                 f"this client speaks {wire.PROTOCOL_VERSION}")
+            raise EnvServerError(
+                f"env server {self.name} speaks protocol {info.get('protocol')}, "
+                f"this client speaks {wire.PROTOCOL_VERSION}"
+            )
         self.server_info = info
         return info
 
@@ -106,9 +109,16 @@ class SocketConnection(Connection):
     server; the frames then go through it and the socket only rings (wire.SharedChannel).
     """
 
-    def __init__(self, sock: Any, name: str, timeout: float | None = None,
-                 on_close: Callable[[bool], None] | None = None, describe: Callable[[], str] | None = None,
-                 spin_us: float | None = None, mailboxes: Any = None) -> None:
+    def __init__(
+        self,
+        sock: Any,
+        name: str,
+        timeout: float | None = None,
+        on_close: Callable[[bool], None] | None = None,
+        describe: Callable[[], str] | None = None,
+        spin_us: float | None = None,
+        mailboxes: Any = None,
+    ) -> None:
         super().__init__(name, timeout)
         spin = (wire.spin_from_env() or 0.0) if spin_us is None else spin_us
         if mailboxes is not None:
@@ -162,10 +172,11 @@ def _through_frame(op: str, value: Any) -> tuple[str, Any]:
     data = b"".join(bytes(p) for p in parts)
     head_len, _ = wire.PREFIX.unpack_from(data)
     start = wire.PREFIX.size
-    return wire.decode_frame(data[start:start + head_len], bytearray(data[start + head_len:]))
+    return wire.decode_frame(data[start : start + head_len], bytearray(data[start + head_len :]))
 
 
 # ------------------------------------------------------------------------------------------------ actions
+
 
 def _as_action(space: spaces.Space, action: Any) -> Any:
     """An action in its wire form: arrays of the space's dtype where the cast is lossless, numpy scalars for 0-d.
@@ -179,8 +190,12 @@ def _as_action(space: spaces.Space, action: Any) -> Any:
     if isinstance(space, spaces.Tuple) and isinstance(action, (tuple, list)):
         return tuple(_as_action(sub, a) for sub, a in zip(space.spaces, action, strict=False))
     arr = action if isinstance(action, np.ndarray) else np.asarray(action)
-    if space.dtype is not None and arr.dtype != space.dtype and arr.dtype.kind in "biuf" \
-            and np.can_cast(arr.dtype, space.dtype, "same_kind"):
+    if (
+        space.dtype is not None
+        and arr.dtype != space.dtype
+        and arr.dtype.kind in "biuf"
+        and np.can_cast(arr.dtype, space.dtype, "same_kind")
+    ):
         arr = arr.astype(space.dtype)
     return arr[()] if arr.ndim == 0 else arr
 
@@ -215,8 +230,14 @@ class _Remote:
 class RemoteEnv(_Remote, gym.Env):
     """A `gymnasium.Env` whose env lives behind an env server (no autoreset: call reset after an episode ends)."""
 
-    def __init__(self, connection: Connection, env_id: str, make: dict[str, Any] | None = None,
-                 seed: int | None = None, factory: Callable[[], RemoteEnv] | None = None) -> None:
+    def __init__(
+        self,
+        connection: Connection,
+        env_id: str,
+        make: dict[str, Any] | None = None,
+        seed: int | None = None,
+        factory: Callable[[], RemoteEnv] | None = None,
+    ) -> None:
         reply = self._connect(connection, dict(make or {}, env_id=env_id, num_envs=1, vector=False))
         self.observation_space = space_from_json(reply["observation_space"])
         self.action_space = space_from_json(reply["action_space"])
@@ -226,11 +247,14 @@ class RemoteEnv(_Remote, gym.Env):
         if seed is not None:
             self.action_space.seed(seed)
         entry_point: Any = factory or _no_factory(env_id)  # a factory of this remote env, not a gym EnvCreator
-        self.spec = EnvSpec(id=env_id, entry_point=entry_point,
-                            max_episode_steps=self.remote_spec.get("max_episode_steps"),
-                            reward_threshold=self.remote_spec.get("reward_threshold"),
-                            nondeterministic=self.remote_spec.get("nondeterministic", False),
-                            disable_env_checker=True)
+        self.spec = EnvSpec(
+            id=env_id,
+            entry_point=entry_point,
+            max_episode_steps=self.remote_spec.get("max_episode_steps"),
+            reward_threshold=self.remote_spec.get("reward_threshold"),
+            nondeterministic=self.remote_spec.get("nondeterministic", False),
+            disable_env_checker=True,
+        )
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         """Reset the remote env (the first reset uses the factory's seed if none is given)."""
@@ -257,6 +281,7 @@ class RemoteEnv(_Remote, gym.Env):
 def _no_factory(env_id: str) -> Callable[..., Any]:
     def make(**_: Any) -> Any:
         raise gym.error.Error(f"{env_id} is a remote env: create it with ldm_core.envs.launch.make_env")
+
     return make
 
 
@@ -268,10 +293,17 @@ class RemoteVectorEnv(_Remote, VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, connection: Connection, env_id: str, num_envs: int, make: dict[str, Any] | None = None,
-                 seed: int | None = None) -> None:
-        reply = self._connect(connection, dict(make or {}, env_id=env_id, num_envs=num_envs, vector=True,
-                                               autoreset=True))
+    def __init__(
+        self,
+        connection: Connection,
+        env_id: str,
+        num_envs: int,
+        make: dict[str, Any] | None = None,
+        seed: int | None = None,
+    ) -> None:
+        reply = self._connect(
+            connection, dict(make or {}, env_id=env_id, num_envs=num_envs, vector=True, autoreset=True)
+        )
         self.num_envs = num_envs
         self.single_observation_space = space_from_json(reply["observation_space"])
         self.single_action_space = space_from_json(reply["action_space"])
@@ -279,14 +311,19 @@ class RemoteVectorEnv(_Remote, VectorEnv):
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.metadata = dict(reply["metadata"], autoreset_mode=AutoresetMode.SAME_STEP)
         self.render_mode = reply["render_mode"]
-        self.spec = EnvSpec(id=env_id, entry_point=_no_factory(env_id),
-                            max_episode_steps=self.remote_spec.get("max_episode_steps"), disable_env_checker=True)
+        self.spec = EnvSpec(
+            id=env_id,
+            entry_point=_no_factory(env_id),
+            max_episode_steps=self.remote_spec.get("max_episode_steps"),
+            disable_env_checker=True,
+        )
         self._first_seed = seed
         if seed is not None:
             self.action_space.seed(seed)
 
-    def reset(self, *, seed: int | list[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
         """Reset all sub-envs (seed s → sub-env i gets s + i); `options["reset_mask"]` resets only some."""
         if seed is None and self._first_seed is not None:
             seed, self._first_seed = self._first_seed, None

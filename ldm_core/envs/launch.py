@@ -70,16 +70,35 @@ class ServerProcess:
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         self.log = tempfile.TemporaryFile(mode="w+b")
         spec = lib.spec
-        cmd = [python, "-c", _BOOTSTRAP, str(SERVER_FILE), "--fd", str(child.fileno()), "--api", spec.api,
-               "--imports", ",".join(spec.imports), "--spin-us", str(self.spin_us)]
+        cmd = [
+            python,
+            "-c",
+            _BOOTSTRAP,
+            str(SERVER_FILE),
+            "--fd",
+            str(child.fileno()),
+            "--api",
+            spec.api,
+            "--imports",
+            ",".join(spec.imports),
+            "--spin-us",
+            str(self.spin_us),
+        ]
         fds = [child.fileno()]
         self.mailboxes = _mailboxes(fds, cmd) if shared else None
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.pop("LDM_ENV_SERVER", None)
         try:
-            self.proc = subprocess.Popen(cmd, pass_fds=fds, stdin=subprocess.DEVNULL,
-                                         stdout=self.log, stderr=self.log, env=env, close_fds=True,
-                                         preexec_fn=parent_death_preexec())  # dies with us (ldm_core.procs)
+            self.proc = subprocess.Popen(
+                cmd,
+                pass_fds=fds,
+                stdin=subprocess.DEVNULL,
+                stdout=self.log,
+                stderr=self.log,
+                env=env,
+                close_fds=True,
+                preexec_fn=parent_death_preexec(),
+            )  # dies with us (ldm_core.procs)
         except OSError as exc:
             parent.close()
             self._release_spin()
@@ -198,8 +217,9 @@ def server_cpus(pin: str | None) -> set[int] | None:
     return {current_cpu()}
 
 
-def open_connection(library: str | EnvLibrary, isolation: str | None = None,
-                    timeout: float | None = None, pin: str | None = None) -> Connection:
+def open_connection(
+    library: str | EnvLibrary, isolation: str | None = None, timeout: float | None = None, pin: str | None = None
+) -> Connection:
     """A checked (hello'd) connection to a fresh server session of `library` (`pin`: see the module docstring)."""
     lib = get_library(library)
     address = os.environ.get("LDM_ENV_SERVER")
@@ -208,8 +228,9 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
     else:
         mode = resolve_isolation(lib, isolation)
         if mode == "inprocess":
-            conn = LoopbackConnection(server.Session({"api": lib.spec.api, "imports": lib.spec.imports}),
-                                      lib.metadata.name)
+            conn = LoopbackConnection(
+                server.Session({"api": lib.spec.api, "imports": lib.spec.imports}), lib.metadata.name
+            )
         else:
             python = sys.executable
             if mode == "venv":
@@ -217,9 +238,15 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
 
                 python = str(ensure_venv(lib))
             proc = ServerProcess(python, lib, server_cpus(pin))
-            conn = client.SocketConnection(proc.take_socket(), lib.metadata.name, timeout, on_close=proc.stop,
-                                           describe=proc.describe, spin_us=proc.spin_us,
-                                           mailboxes=proc.mailboxes)
+            conn = client.SocketConnection(
+                proc.take_socket(),
+                lib.metadata.name,
+                timeout,
+                on_close=proc.stop,
+                describe=proc.describe,
+                spin_us=proc.spin_us,
+                mailboxes=proc.mailboxes,
+            )
             weakref.finalize(conn, proc.stop, False)  # an env dropped without close(): its server goes too
     try:
         conn.hello()
@@ -232,7 +259,7 @@ def open_connection(library: str | EnvLibrary, isolation: str | None = None,
 def _tcp_connection(address: str, name: str, timeout: float | None) -> Connection:
     if not address.startswith("tcp://"):
         raise ValueError(f"LDM_ENV_SERVER must look like tcp://host:port, got {address!r}")
-    host, _, port = address[len("tcp://"):].rpartition(":")
+    host, _, port = address[len("tcp://") :].rpartition(":")
     try:
         sock = socket.create_connection((host.strip("[]"), int(port)), timeout=client.STARTUP_TIMEOUT_S)
     except OSError as exc:
@@ -244,8 +271,15 @@ def _tcp_connection(address: str, name: str, timeout: float | None) -> Connectio
 def list_request(lib: EnvLibrary, max_envs: int | None = None) -> dict[str, Any]:
     """The 'list' request enumerating a library's envs from its registry (ids, prefix, regex, exclude, cap)."""
     spec = lib.spec
-    return {"api": spec.api, "imports": spec.imports, "ids": spec.envIds, "prefix": spec.envPrefix,
-            "regex": spec.envRegex, "exclude": spec.exclude, "max": min(spec.maxEnvs, max_envs or spec.maxEnvs)}
+    return {
+        "api": spec.api,
+        "imports": spec.imports,
+        "ids": spec.envIds,
+        "prefix": spec.envPrefix,
+        "regex": spec.envRegex,
+        "exclude": spec.exclude,
+        "max": min(spec.maxEnvs, max_envs or spec.maxEnvs),
+    }
 
 
 def enumerate_envs(library: str | EnvLibrary, max_envs: int | None = None, isolation: str | None = None) -> list[str]:
@@ -261,9 +295,14 @@ def enumerate_envs(library: str | EnvLibrary, max_envs: int | None = None, isola
 def make_options(lib: EnvLibrary, **make_kwargs: Any) -> dict[str, Any]:
     """The library-level part of a 'make' request (API, imports, kwargs, wrappers, time limit)."""
     spec = lib.spec
-    return {"api": spec.api, "imports": spec.imports, "kwargs": dict(spec.makeKwargs, **make_kwargs),
-            "wrappers": spec.wrappers, "max_episode_steps": spec.maxEpisodeSteps,
-            "default_max_episode_steps": spec.defaultMaxEpisodeSteps}
+    return {
+        "api": spec.api,
+        "imports": spec.imports,
+        "kwargs": dict(spec.makeKwargs, **make_kwargs),
+        "wrappers": spec.wrappers,
+        "max_episode_steps": spec.maxEpisodeSteps,
+        "default_max_episode_steps": spec.defaultMaxEpisodeSteps,
+    }
 
 
 def _closing_on_error(conn: Connection, build: Any) -> Any:
@@ -274,8 +313,15 @@ def _closing_on_error(conn: Connection, build: Any) -> Any:
         raise
 
 
-def make_env(library: str | EnvLibrary, env_id: str, seed: int | None = None, isolation: str | None = None,
-             timeout: float | None = None, pin: str | None = None, **make_kwargs: Any) -> RemoteEnv:
+def make_env(
+    library: str | EnvLibrary,
+    env_id: str,
+    seed: int | None = None,
+    isolation: str | None = None,
+    timeout: float | None = None,
+    pin: str | None = None,
+    **make_kwargs: Any,
+) -> RemoteEnv:
     """One env of `library` behind its own server session; `seed` seeds the first reset and the action space.
 
     Extra keyword arguments (e.g. ``render_mode="rgb_array"``) go to the library's ``make``.
@@ -283,31 +329,49 @@ def make_env(library: str | EnvLibrary, env_id: str, seed: int | None = None, is
     lib = get_library(library)
     conn = open_connection(lib, isolation, timeout, pin)
     factory = functools.partial(make_env, lib, env_id, None, isolation, timeout, pin)
-    return _closing_on_error(conn, lambda: RemoteEnv(conn, env_id, make_options(lib, **make_kwargs), seed,
-                                                     factory=factory))
+    return _closing_on_error(
+        conn, lambda: RemoteEnv(conn, env_id, make_options(lib, **make_kwargs), seed, factory=factory)
+    )
 
 
-def make_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
-                 isolation: str | None = None, timeout: float | None = None, pin: str | None = None,
-                 **make_kwargs: Any) -> RemoteVectorEnv:
+def make_vec_env(
+    library: str | EnvLibrary,
+    env_id: str,
+    num_envs: int,
+    seed: int | None = None,
+    isolation: str | None = None,
+    timeout: float | None = None,
+    pin: str | None = None,
+    **make_kwargs: Any,
+) -> RemoteVectorEnv:
     """`num_envs` sub-envs in one server; SAME_STEP autoreset; one round trip per batched step."""
     lib = get_library(library)
     conn = open_connection(lib, isolation, timeout, pin)
-    return _closing_on_error(conn, lambda: RemoteVectorEnv(conn, env_id, num_envs, make_options(lib, **make_kwargs),
-                                                           seed))
+    return _closing_on_error(
+        conn, lambda: RemoteVectorEnv(conn, env_id, num_envs, make_options(lib, **make_kwargs), seed)
+    )
 
 
-def make_sb3_vec_env(library: str | EnvLibrary, env_id: str, num_envs: int, seed: int | None = None,
-                     isolation: str | None = None, monitor: bool = True, timeout: float | None = None,
-                     pin: str | None = None, **make_kwargs: Any) -> Any:
+def make_sb3_vec_env(
+    library: str | EnvLibrary,
+    env_id: str,
+    num_envs: int,
+    seed: int | None = None,
+    isolation: str | None = None,
+    monitor: bool = True,
+    timeout: float | None = None,
+    pin: str | None = None,
+    **make_kwargs: Any,
+) -> Any:
     """An SB3 `VecEnv` over `make_vec_env` (one round trip per step for all sub-envs).
 
     With `monitor` (default) it records episodes like SB3's `VecMonitor` (`info["episode"]`, the ep_rew_mean logs).
     """
     from ldm_core.envs.sb3 import RemoteSB3VecEnv
 
-    venv = RemoteSB3VecEnv(make_vec_env(library, env_id, num_envs, seed, isolation, timeout, pin, **make_kwargs),
-                           monitor=monitor)
+    venv = RemoteSB3VecEnv(
+        make_vec_env(library, env_id, num_envs, seed, isolation, timeout, pin, **make_kwargs), monitor=monitor
+    )
     if seed is not None:
         venv.seed(seed)
     return venv

@@ -44,4 +44,3 @@ def get_library(name: str | EnvLibrary) -> EnvLibrary:
             raise SpecError(f"{path}: expected exactly one EnvLibrary document, found {len(docs)}")
         return docs[0]
     raise KeyError(f"unknown env library {name!r}; built-in: {', '.join(libs)} (or pass an EnvLibrary YAML path)")
-

@@ -107,8 +107,14 @@ def _describe(env: Any) -> dict[str, Any]:
     return out
 
 
-def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_envs: int | None = None,
-                  isolation: str | None = None, progress: bool = True, store: Store | None = None) -> dict[str, Any]:
+def probe_library(
+    library: str | EnvLibrary,
+    store_uri: str | None = None,
+    max_envs: int | None = None,
+    isolation: str | None = None,
+    progress: bool = True,
+    store: Store | None = None,
+) -> dict[str, Any]:
     """Enumerate and check every env of `library`; write and return its catalog.
 
     The catalog goes to `store` if given, else to the store `store_uri` names, else to the library's own
@@ -116,25 +122,45 @@ def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_e
     """
     lib = get_library(library)
     name = lib.metadata.name
-    catalog: dict[str, Any] = {"library": name, "spec": lib.spec.model_dump(mode="json"), "envs": [],
-                               "error": None, "probed_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    catalog: dict[str, Any] = {
+        "library": name,
+        "spec": lib.spec.model_dump(mode="json"),
+        "envs": [],
+        "error": None,
+        "probed_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
     console = Console(stderr=True)
     try:
         conn = open_connection(lib, isolation)
         try:
             catalog["server"] = conn.server_info
             spec = lib.spec
-            ids = conn.call("list", {"api": spec.api, "imports": spec.imports, "ids": spec.envIds,
-                                     "prefix": spec.envPrefix, "regex": spec.envRegex, "exclude": spec.exclude,
-                                     "max": min(spec.maxEnvs, max_envs or spec.maxEnvs)})
+            ids = conn.call(
+                "list",
+                {
+                    "api": spec.api,
+                    "imports": spec.imports,
+                    "ids": spec.envIds,
+                    "prefix": spec.envPrefix,
+                    "regex": spec.envRegex,
+                    "exclude": spec.exclude,
+                    "max": min(spec.maxEnvs, max_envs or spec.maxEnvs),
+                },
+            )
         finally:
             conn.close()
     except Exception as exc:  # install failure, server death, bad selection: reported in the catalog
         catalog["error"] = f"{type(exc).__name__}: {exc}"
         ids = []
-    with Progress(TextColumn(f"[bold]probe {name}[/]"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.description}"), TimeElapsedColumn(), console=console,
-                  disable=not progress or not ids) as bar:
+    with Progress(
+        TextColumn(f"[bold]probe {name}[/]"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.description}"),
+        TimeElapsedColumn(),
+        console=console,
+        disable=not progress or not ids,
+    ) as bar:
         task = bar.add_task("", total=len(ids))
         for env_id in ids:
             bar.update(task, description=env_id)
@@ -144,8 +170,9 @@ def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_e
     catalog["no_time_limit"] = [r["id"] for r in catalog["envs"] if r["ok"] and r.get("time_limit") is None]
     catalog["failed"] = len(catalog["envs"]) - catalog["ok"]
     if store is None:
-        store = open_store(store_uri or lib.spec.storage.uri, endpoint=lib.spec.storage.endpoint,
-                           region=lib.spec.storage.region)
+        store = open_store(
+            store_uri or lib.spec.storage.uri, endpoint=lib.spec.storage.endpoint, region=lib.spec.storage.region
+        )
     store.put_json(catalog_key(name), catalog)
     catalog["catalog_url"] = store.url(catalog_key(name))
     return catalog
@@ -153,10 +180,16 @@ def probe_library(library: str | EnvLibrary, store_uri: str | None = None, max_e
 
 def summarize(catalog: dict[str, Any]) -> dict[str, Any]:
     """The short form of a catalog (what `apply` and the CLI print)."""
-    return {"library": catalog["library"], "envs": len(catalog["envs"]), "ok": catalog["ok"],
-            "failed": catalog["failed"], "error": catalog["error"], "catalog": catalog.get("catalog_url"),
-            "failures": {r["id"]: r["error"] for r in catalog["envs"] if not r["ok"]},
-            "no_time_limit": catalog.get("no_time_limit", [])}
+    return {
+        "library": catalog["library"],
+        "envs": len(catalog["envs"]),
+        "ok": catalog["ok"],
+        "failed": catalog["failed"],
+        "error": catalog["error"],
+        "catalog": catalog.get("catalog_url"),
+        "failures": {r["id"]: r["error"] for r in catalog["envs"] if not r["ok"]},
+        "no_time_limit": catalog.get("no_time_limit", []),
+    }
 
 
 def apply_library(resource: EnvLibrary) -> dict[str, Any]:

@@ -77,8 +77,11 @@ class RemoteSB3VecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def _end_episode(self, i: int) -> dict[str, Any]:
-        episode = {"r": self.episode_returns[i], "l": self.episode_lengths[i],
-                   "t": round(time.time() - self.t_start, 6)}
+        episode = {
+            "r": self.episode_returns[i],
+            "l": self.episode_lengths[i],
+            "t": round(time.time() - self.t_start, 6),
+        }
         self.episode_returns[i] = 0
         self.episode_lengths[i] = 0
         return episode
@@ -93,8 +96,12 @@ class RemoteSB3VecEnv(VecEnv):
 
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
         """Only attributes known on the client side (render_mode, spec, spaces) are available remotely."""
-        known = {"render_mode": self.render_mode, "spec": self.venv.spec,
-                 "observation_space": self.observation_space, "action_space": self.action_space}
+        known = {
+            "render_mode": self.render_mode,
+            "spec": self.venv.spec,
+            "observation_space": self.observation_space,
+            "action_space": self.action_space,
+        }
         if attr_name not in known:
             raise AttributeError(f"remote sub-envs do not expose {attr_name!r}")
         return [known[attr_name]] * len(list(self._get_indices(indices)))

@@ -41,8 +41,9 @@ else:  # run as a file in a foreign interpreter: load the sibling wire package b
     import importlib.util
 
     _WIRE_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "wire")
-    _spec = importlib.util.spec_from_file_location("ldm_env_wire", os.path.join(_WIRE_DIR, "__init__.py"),
-                                                   submodule_search_locations=[_WIRE_DIR])
+    _spec = importlib.util.spec_from_file_location(
+        "ldm_env_wire", os.path.join(_WIRE_DIR, "__init__.py"), submodule_search_locations=[_WIRE_DIR]
+    )
     if _spec is None or _spec.loader is None:
         raise ImportError("cannot load the wire package from %s" % _WIRE_DIR)
     wire = importlib.util.module_from_spec(_spec)
@@ -175,8 +176,12 @@ class Session:
     # -- ops ---------------------------------------------------------------------------------------------------
     def op_hello(self, value):
         """Versions, so the client can refuse an incompatible server."""
-        info = {"protocol": wire.PROTOCOL_VERSION, "python": sys.version.split()[0], "numpy": np.__version__,
-                "pid": os.getpid()}
+        info = {
+            "protocol": wire.PROTOCOL_VERSION,
+            "python": sys.version.split()[0],
+            "numpy": np.__version__,
+            "pid": os.getpid(),
+        }
         try:
             info["gym"] = "%s %s" % (self.api, _gym_module(self.api).__version__)
         except ImportError as exc:
@@ -187,8 +192,15 @@ class Session:
         """Enumerate env ids: {imports, ids, prefix, regex, exclude, max}."""
         value = dict(self.defaults, **_fields("list", value))
         self.api = value.get("api", self.api)
-        return list_env_ids(self.api, value.get("imports"), value.get("ids") or (), value.get("prefix"),
-                            value.get("regex"), value.get("exclude"), value.get("max"))
+        return list_env_ids(
+            self.api,
+            value.get("imports"),
+            value.get("ids") or (),
+            value.get("prefix"),
+            value.get("regex"),
+            value.get("exclude"),
+            value.get("max"),
+        )
 
     def op_make(self, value):
         """Create `num_envs` sub-envs: {env_id, num_envs, vector, autoreset, api, imports, kwargs, wrappers,
@@ -214,8 +226,10 @@ class Session:
         registry = gym.envs.registry
         known = registry.keys() if hasattr(registry, "keys") else [s.id for s in registry.all()]
         if env_id not in known:
-            raise EnvCallError("unknown env id %r (not registered by %s after importing %s)"
-                               % (env_id, gym.__name__, ", ".join(value.get("imports") or []) or "nothing"))
+            raise EnvCallError(
+                "unknown env id %r (not registered by %s after importing %s)"
+                % (env_id, gym.__name__, ", ".join(value.get("imports") or []) or "nothing")
+            )
         # the library's default TimeLimit, for an env registered without one (CliffWalking-v1 …)
         default_limit = int(value.get("default_max_episode_steps") or 0)
         if "max_episode_steps" in kwargs or _registered_limit(registry, env_id):
@@ -235,20 +249,25 @@ class Session:
         self._step0 = self._steps[0]
         self.act_space = env.action_space
         self.act_kind = wire.space_kind(self.act_space)
-        self._discrete = (int(getattr(self.act_space, "start", 0)), int(self.act_space.n)) \
-            if self.act_kind == "Discrete" else None
+        self._discrete = (
+            (int(getattr(self.act_space, "start", 0)), int(self.act_space.n)) if self.act_kind == "Discrete" else None
+        )
         spec = getattr(env, "spec", None)
         metadata = getattr(env, "metadata", {}) or {}
         return {
             "observation_space": wire.space_to_json(env.observation_space),
             "action_space": wire.space_to_json(env.action_space),
-            "spec": {"id": env_id,
-                     "max_episode_steps": default_limit or getattr(spec, "max_episode_steps", None),
-                     "time_limit_default": bool(default_limit),
-                     "reward_threshold": getattr(spec, "reward_threshold", None),
-                     "nondeterministic": bool(getattr(spec, "nondeterministic", False))},
-            "metadata": {"render_modes": list(metadata.get("render_modes", metadata.get("render.modes", []))),
-                         "render_fps": metadata.get("render_fps")},
+            "spec": {
+                "id": env_id,
+                "max_episode_steps": default_limit or getattr(spec, "max_episode_steps", None),
+                "time_limit_default": bool(default_limit),
+                "reward_threshold": getattr(spec, "reward_threshold", None),
+                "nondeterministic": bool(getattr(spec, "nondeterministic", False)),
+            },
+            "metadata": {
+                "render_modes": list(metadata.get("render_modes", metadata.get("render.modes", []))),
+                "render_fps": metadata.get("render_fps"),
+            },
             "render_mode": getattr(env, "render_mode", None),
             "num_envs": num,
         }
@@ -265,8 +284,9 @@ class Session:
         options = value.get("options")
         if not self.vector:
             return self.envs[0].reset(seed=seed, options=options)
-        seeds = seed if isinstance(seed, list) else [None if seed is None else int(seed) + i
-                                                      for i in range(len(self.envs))]
+        seeds = (
+            seed if isinstance(seed, list) else [None if seed is None else int(seed) + i for i in range(len(self.envs))]
+        )
         mask = None
         if options and "reset_mask" in options:
             options = dict(options)
@@ -313,8 +333,13 @@ class Session:
         if errors:
             raise EnvCallError("; ".join(errors))
         self._last_obs = obs
-        return [_stack(obs), np.array(rewards, dtype=np.float64), np.array(terminated, dtype=bool),
-                np.array(truncated, dtype=bool), infos]
+        return [
+            _stack(obs),
+            np.array(rewards, dtype=np.float64),
+            np.array(terminated, dtype=bool),
+            np.array(truncated, dtype=bool),
+            infos,
+        ]
 
     def _split_actions(self, value):
         """A batch of actions → one action per sub-env, validated (vectorised for Discrete and Box batches)."""
@@ -323,8 +348,9 @@ class Session:
         if self.act_kind in ("Discrete", "Box") and isinstance(value, np.ndarray):
             expected = (n,) + tuple(space.shape)
             if value.shape != expected:
-                raise EnvCallError("invalid actions: shape %s, expected %s for %d sub-envs of %s"
-                                   % (value.shape, expected, n, space))
+                raise EnvCallError(
+                    "invalid actions: shape %s, expected %s for %d sub-envs of %s" % (value.shape, expected, n, space)
+                )
             if self.act_kind == "Box":
                 return list(value)
             start, count = self._discrete
@@ -360,8 +386,11 @@ class Session:
         where = "" if index is None else " (sub-env %d)" % index
         if self.act_kind == "Box":
             if np.shape(action) != tuple(space.shape):
-                raise EnvCallError("invalid action%s: shape %s, expected %s for %s"
-                                   % (where, np.shape(action), tuple(space.shape), space), index)
+                raise EnvCallError(
+                    "invalid action%s: shape %s, expected %s for %s"
+                    % (where, np.shape(action), tuple(space.shape), space),
+                    index,
+                )
             return action
         try:
             ok = space.contains(action)
@@ -386,8 +415,11 @@ class Session:
         try:
             return "ok", getattr(self, "op_" + op)(value)
         except Exception as exc:
-            return "error", {"type": type(exc).__name__, "message": str(exc),
-                             "traceback": traceback.format_exc(limit=8)}
+            return "error", {
+                "type": type(exc).__name__,
+                "message": str(exc),
+                "traceback": traceback.format_exc(limit=8),
+            }
 
 
 def _fields(op, value):
@@ -443,8 +475,9 @@ def _reply(framed, op, value):
     except OSError:
         return False
     except Exception as exc:  # raised while encoding, before any byte was sent
-        return _send_quietly(framed, "error", _protocol_error("the reply has no wire form: %s: %s"
-                                                              % (type(exc).__name__, exc)))
+        return _send_quietly(
+            framed, "error", _protocol_error("the reply has no wire form: %s: %s" % (type(exc).__name__, exc))
+        )
 
 
 def _send_quietly(framed, op, value):
@@ -537,13 +570,15 @@ class TcpLimits:
 
 
 def _tcp_server(address, defaults, spin, limits):
-    host, _, port = address[len("tcp://"):].rpartition(":")
+    host, _, port = address[len("tcp://") :].rpartition(":")
     listener = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     listener.bind((host.strip("[]") or "0.0.0.0", int(port)))
     listener.listen(64)
-    sys.stderr.write("ldm env server listening on %s (at most %d connections, frames up to %d bytes)\n"
-                     % (address, limits.max_connections, limits.max_frame))
+    sys.stderr.write(
+        "ldm env server listening on %s (at most %d connections, frames up to %d bytes)\n"
+        % (address, limits.max_connections, limits.max_frame)
+    )
     sys.stderr.flush()
     slots = threading.BoundedSemaphore(limits.max_connections)
     connections = _Connections()
@@ -573,9 +608,16 @@ def _accept_forever(listener, defaults, spin, limits, slots, connections):
             conn.close()
             continue
         if not slots.acquire(blocking=False):
-            _send_quietly(framed, "error", {"type": "ServerBusy", "traceback": "", "message":
-                                            "the env server already serves %d connections (--max-connections)"
-                                            % limits.max_connections})
+            _send_quietly(
+                framed,
+                "error",
+                {
+                    "type": "ServerBusy",
+                    "traceback": "",
+                    "message": "the env server already serves %d connections (--max-connections)"
+                    % limits.max_connections,
+                },
+            )
             framed.close()
             continue
         worker = threading.Thread(target=_serve_slot, args=(framed, defaults, slots, connections))
@@ -619,6 +661,7 @@ def _positive(kind):
         if not value > 0:
             raise argparse.ArgumentTypeError("%r must be positive" % text)
         return value
+
     return parse
 
 
@@ -627,31 +670,57 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description="LDM env server (docs/env-protocol.md)")
     parser.add_argument("--fd", type=int, help="serve one connection on this inherited socket fd")
     parser.add_argument("--listen", help="tcp://HOST:PORT to accept connections on")
-    parser.add_argument("--api", default=os.environ.get("LDM_ENV_API", "gymnasium"),
-                        choices=["gymnasium", "gym26", "gym21"], help="the hosted library's API")
-    parser.add_argument("--imports", default=os.environ.get("LDM_ENV_IMPORTS", ""),
-                        help="comma-separated modules to import (they register the envs)")
-    parser.add_argument("--shm-fd", type=int, help="with --fd: frames go through this shared-memory file's two "
-                                                   "mailboxes, the socket is the doorbell (wire.SharedChannel)")
-    parser.add_argument("--spin-us", type=float, default=_spin_from_env(),
-                        help="µs to poll for the next request before blocking (default: $LDM_ENV_SPIN_US if a "
-                             "number, else 0)")
-    parser.add_argument("--max-frame-mb", type=_positive(float),
-                        default=_number_from_env(wire.MAX_FRAME_ENV, wire.DEFAULT_SERVER_MAX_FRAME_MB),
-                        help="largest request accepted, MiB; a larger one closes its connection (default: $%s, "
-                             "else %s)" % (wire.MAX_FRAME_ENV, wire.DEFAULT_SERVER_MAX_FRAME_MB))
-    parser.add_argument("--frame-timeout-s", type=_positive(float),
-                        default=_number_from_env(FRAME_TIMEOUT_ENV, DEFAULT_FRAME_TIMEOUT_S),
-                        help="TCP: seconds a request may take to arrive once begun (default: $%s, else %s)"
-                             % (FRAME_TIMEOUT_ENV, DEFAULT_FRAME_TIMEOUT_S))
-    parser.add_argument("--idle-timeout-s", type=_positive(float),
-                        default=_number_from_env(IDLE_TIMEOUT_ENV, DEFAULT_IDLE_TIMEOUT_S),
-                        help="TCP: seconds a connection may wait for its next request before it is closed "
-                             "(default: $%s, else %s)" % (IDLE_TIMEOUT_ENV, DEFAULT_IDLE_TIMEOUT_S))
-    parser.add_argument("--max-connections", type=_positive(int),
-                        default=_number_from_env(MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS),
-                        help="TCP: connections served at once; one more gets a ServerBusy error (default: $%s, "
-                             "else %s)" % (MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS))
+    parser.add_argument(
+        "--api",
+        default=os.environ.get("LDM_ENV_API", "gymnasium"),
+        choices=["gymnasium", "gym26", "gym21"],
+        help="the hosted library's API",
+    )
+    parser.add_argument(
+        "--imports",
+        default=os.environ.get("LDM_ENV_IMPORTS", ""),
+        help="comma-separated modules to import (they register the envs)",
+    )
+    parser.add_argument(
+        "--shm-fd",
+        type=int,
+        help="with --fd: frames go through this shared-memory file's two "
+        "mailboxes, the socket is the doorbell (wire.SharedChannel)",
+    )
+    parser.add_argument(
+        "--spin-us",
+        type=float,
+        default=_spin_from_env(),
+        help="µs to poll for the next request before blocking (default: $LDM_ENV_SPIN_US if a number, else 0)",
+    )
+    parser.add_argument(
+        "--max-frame-mb",
+        type=_positive(float),
+        default=_number_from_env(wire.MAX_FRAME_ENV, wire.DEFAULT_SERVER_MAX_FRAME_MB),
+        help="largest request accepted, MiB; a larger one closes its connection (default: $%s, "
+        "else %s)" % (wire.MAX_FRAME_ENV, wire.DEFAULT_SERVER_MAX_FRAME_MB),
+    )
+    parser.add_argument(
+        "--frame-timeout-s",
+        type=_positive(float),
+        default=_number_from_env(FRAME_TIMEOUT_ENV, DEFAULT_FRAME_TIMEOUT_S),
+        help="TCP: seconds a request may take to arrive once begun (default: $%s, else %s)"
+        % (FRAME_TIMEOUT_ENV, DEFAULT_FRAME_TIMEOUT_S),
+    )
+    parser.add_argument(
+        "--idle-timeout-s",
+        type=_positive(float),
+        default=_number_from_env(IDLE_TIMEOUT_ENV, DEFAULT_IDLE_TIMEOUT_S),
+        help="TCP: seconds a connection may wait for its next request before it is closed "
+        "(default: $%s, else %s)" % (IDLE_TIMEOUT_ENV, DEFAULT_IDLE_TIMEOUT_S),
+    )
+    parser.add_argument(
+        "--max-connections",
+        type=_positive(int),
+        default=_number_from_env(MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS),
+        help="TCP: connections served at once; one more gets a ServerBusy error (default: $%s, "
+        "else %s)" % (MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS),
+    )
     args = parser.parse_args(argv)
     install_stop_handlers()
     try:
@@ -676,8 +745,12 @@ def _serve(parser, args):
         else:
             serve_connection(wire.FramedSocket(sock, None, spin, max_frame), defaults)
     elif args.listen:
-        _tcp_server(args.listen, defaults, spin,
-                    TcpLimits(max_frame, args.frame_timeout_s, args.idle_timeout_s, args.max_connections))
+        _tcp_server(
+            args.listen,
+            defaults,
+            spin,
+            TcpLimits(max_frame, args.frame_timeout_s, args.idle_timeout_s, args.max_connections),
+        )
     else:
         parser.error("one of --fd or --listen is required")
 

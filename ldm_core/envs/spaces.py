@@ -113,7 +113,7 @@ def _layout(space: spaces.Space, max_dims: int, allow_image: bool, what: str) ->
             raise UnsupportedSpace(f"{what} space {leaf} is not supported")
         if isinstance(leaf, (spaces.Discrete, spaces.MultiDiscrete, spaces.MultiBinary)):
             out.low += [0.0] * (len(out.sizes) - len(out.low))
-            out.high += [float(s - 1) for s in out.sizes[len(out.high):]]
+            out.high += [float(s - 1) for s in out.sizes[len(out.high) :]]
     if out.dims > max_dims:
         raise UnsupportedSpace(f"{what} space has {out.dims} dims; the model takes at most {max_dims}: {space}")
     if any(s > MAX_CATEGORIES for s in out.sizes):
@@ -173,8 +173,10 @@ def flatten_obs(space: spaces.Space, obs: Any) -> tuple[np.ndarray, np.ndarray |
 
 def flatten_action(space: spaces.Space, action: Any) -> np.ndarray:
     """One action → float32 vector of its dims (categories as their 0-based index)."""
-    parts = [np.asarray(x, dtype=np.float64).ravel() - _scalar_offsets(leaf)
-             for leaf, x in zip(_leaves(space), _values(space, action))]
+    parts = [
+        np.asarray(x, dtype=np.float64).ravel() - _scalar_offsets(leaf)
+        for leaf, x in zip(_leaves(space), _values(space, action))
+    ]
     return np.concatenate(parts).astype(np.float32)
 
 
@@ -191,7 +193,7 @@ def unflatten_action(space: spaces.Space, vec: np.ndarray) -> Any:
             return tuple(build(sub) for sub in sp.spaces)
         if isinstance(sp, spaces.Box):
             n = int(np.prod(sp.shape))
-            v = np.clip(vec[pos:pos + n].reshape(sp.shape), sp.low, sp.high).astype(sp.dtype)
+            v = np.clip(vec[pos : pos + n].reshape(sp.shape), sp.low, sp.high).astype(sp.dtype)
             pos += n
             return v
         if isinstance(sp, spaces.Discrete):
@@ -200,12 +202,12 @@ def unflatten_action(space: spaces.Space, vec: np.ndarray) -> Any:
             return np.int64(k)
         if isinstance(sp, spaces.MultiDiscrete):
             n = int(np.prod(sp.shape))
-            v = np.clip(np.rint(vec[pos:pos + n]).reshape(sp.shape), 0, sp.nvec - 1) + sp.start
+            v = np.clip(np.rint(vec[pos : pos + n]).reshape(sp.shape), 0, sp.nvec - 1) + sp.start
             pos += n
             return v.astype(sp.dtype)
         if isinstance(sp, spaces.MultiBinary):
             n = int(np.prod(sp.shape))
-            v = (vec[pos:pos + n] > 0.5).reshape(sp.shape).astype(sp.dtype)
+            v = (vec[pos : pos + n] > 0.5).reshape(sp.shape).astype(sp.dtype)
             pos += n
             return v
         raise UnsupportedSpace(f"action space {sp} is not supported")

@@ -40,14 +40,20 @@ def find_python(version: str) -> str:
     candidates += sorted(str(p) for p in pyenv_root.glob(f"versions/{version}.*/bin/python{version}"))
     for exe in candidates:
         try:
-            out = subprocess.run([exe, "-c", "import sys; print('%d.%d' % sys.version_info[:2])"],
-                                 capture_output=True, text=True, timeout=30)
+            out = subprocess.run(
+                [exe, "-c", "import sys; print('%d.%d' % sys.version_info[:2])"],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
         except (OSError, subprocess.TimeoutExpired):
             continue
         if out.returncode == 0 and out.stdout.strip() == version:
             return exe
-    raise VenvError(f"no Python {version} interpreter found (looked for python{version} on PATH and in "
-                    f"{pyenv_root}/versions); install it or change spec.python")
+    raise VenvError(
+        f"no Python {version} interpreter found (looked for python{version} on PATH and in "
+        f"{pyenv_root}/versions); install it or change spec.python"
+    )
 
 
 def venv_key(lib: EnvLibrary) -> str:
@@ -95,8 +101,20 @@ def _build(lib: EnvLibrary, target: Path) -> None:
         packages = list(lib.spec.packages)
         if not any(p.replace(" ", "").lower().startswith("numpy") for p in packages):
             packages.append("numpy")
-        _run([str(venv_python(tmp)), "-m", "pip", "install", "--disable-pip-version-check", "--no-input",
-              "-q", *packages], f"pip install {' '.join(packages)}", lib)
+        _run(
+            [
+                str(venv_python(tmp)),
+                "-m",
+                "pip",
+                "install",
+                "--disable-pip-version-check",
+                "--no-input",
+                "-q",
+                *packages,
+            ],
+            f"pip install {' '.join(packages)}",
+            lib,
+        )
         tmp.rename(target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -106,8 +106,14 @@ class ShadowPolicy:
         self.driver.reset(env_specs)
         self.shadow.reset(env_specs)
 
-    def act(self, obs: Sequence[Any], prev_action: Sequence[Any] | None, prev_reward: Sequence[float],
-            prev_terminated: Sequence[bool], prev_truncated: Sequence[bool]) -> list[Any]:
+    def act(
+        self,
+        obs: Sequence[Any],
+        prev_action: Sequence[Any] | None,
+        prev_reward: Sequence[float],
+        prev_terminated: Sequence[bool],
+        prev_truncated: Sequence[bool],
+    ) -> list[Any]:
         """The driver's actions; the shadow's are compared with them."""
         actions = self.driver.act(obs, prev_action, prev_reward, prev_terminated, prev_truncated)
         if self.shadow_error is not None:
@@ -131,8 +137,15 @@ class ShadowPolicy:
         return actions
 
 
-def hint(teacher_return: float | None, last10: float, first10: float, agree_teacher: float | None,
-         agree_model: float | None, model_top: float | None, model_edge: float | None) -> str:
+def hint(
+    teacher_return: float | None,
+    last10: float,
+    first10: float,
+    agree_teacher: float | None,
+    agree_model: float | None,
+    model_top: float | None,
+    model_edge: float | None,
+) -> str:
     """A one-line reading of an env's diagnosis (which part most likely fails)."""
     parts = []
     span = abs(last10 - first10) or abs(last10) or 1.0
@@ -178,12 +191,23 @@ def load_teachers(store: Any, anchor_runs: dict[str, str]) -> tuple[dict[str, Te
 
 def _same_protocol(final: Any, rollouts: int, episodes: int, seed: int, max_steps: int | None) -> bool:
     return final is not None and (final.rollouts, final.episodes, final.seed, final.max_steps) == (
-        rollouts, episodes, seed, max_steps)
+        rollouts,
+        episodes,
+        seed,
+        max_steps,
+    )
 
 
-def evaluate_with_teachers(policy: Any, envs: Sequence[tuple[str, str]], teachers: dict[str, TeacherRun],
-                           rollouts: int, episodes: int, seed: int, max_steps: int | None,
-                           **rollout_kw: Any) -> tuple[list[Any], dict[str, Any]]:
+def evaluate_with_teachers(
+    policy: Any,
+    envs: Sequence[tuple[str, str]],
+    teachers: dict[str, TeacherRun],
+    rollouts: int,
+    episodes: int,
+    seed: int,
+    max_steps: int | None,
+    **rollout_kw: Any,
+) -> tuple[list[Any], dict[str, Any]]:
     """The evaluation's LDM rollouts (teacher shadowing) and the teacher-driven pass → (the LDM's `EnvReturns`,
     'library/env_id' → `Diagnosis` for the envs with a teacher)."""
     from ldm_core.autorl.teacher import TeacherPolicy, run_learner_wrappers
@@ -193,13 +217,28 @@ def evaluate_with_teachers(policy: Any, envs: Sequence[tuple[str, str]], teacher
     models = {k: t.model for k, t in teachers.items()}
     wrappers = {k: run_learner_wrappers(t.manifest) for k, t in teachers.items()}
     model_pass = ShadowPolicy(policy, TeacherPolicy(models, wrappers), model_drives=True)
-    returns = run_rollouts(model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind,
-                           **rollout_kw)
+    returns = run_rollouts(
+        model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind, **rollout_kw
+    )
     with_teacher = [e for e in envs if f"{e[0]}/{e[1]}" in teachers]
     teacher_pass = ShadowPolicy(TeacherPolicy(models, wrappers), policy, model_drives=False)
-    teacher_returns = {f"{r.library}/{r.env_id}": r for r in run_rollouts(
-        teacher_pass, with_teacher, rollouts, episodes, seed, max_steps, on_slots=teacher_pass.bind, **rollout_kw)
-    } if with_teacher else {}
+    teacher_returns = (
+        {
+            f"{r.library}/{r.env_id}": r
+            for r in run_rollouts(
+                teacher_pass,
+                with_teacher,
+                rollouts,
+                episodes,
+                seed,
+                max_steps,
+                on_slots=teacher_pass.bind,
+                **rollout_kw,
+            )
+        }
+        if with_teacher
+        else {}
+    )
     out = {}
     for key, t in teachers.items():
         if key not in teacher_returns:
@@ -216,13 +255,28 @@ def evaluate_with_teachers(policy: Any, envs: Sequence[tuple[str, str]], teacher
             t_return, source, t_returns = None, f"teacher rollouts failed: {tr.error}", []
         m_edge, m_top = action_shape_stats(space, mine.driver)
         t_edge, t_top = action_shape_stats(space, theirs.driver)
-        d = Diagnosis(teacher_return=t_return, teacher_source=source, teacher_returns=t_returns,
-                      agreement_teacher_states=theirs.agreement, agreement_model_states=mine.agreement,
-                      steps_teacher_states=theirs.steps, steps_model_states=mine.steps,
-                      model_edge_fraction=m_edge, model_top_class_fraction=m_top, teacher_edge_fraction=t_edge,
-                      teacher_top_class_fraction=t_top)
-        d.hint = hint(t_return, m.stats.last10_mean, m.stats.first10_mean, d.agreement_teacher_states,
-                      d.agreement_model_states, m_top, m_edge)
+        d = Diagnosis(
+            teacher_return=t_return,
+            teacher_source=source,
+            teacher_returns=t_returns,
+            agreement_teacher_states=theirs.agreement,
+            agreement_model_states=mine.agreement,
+            steps_teacher_states=theirs.steps,
+            steps_model_states=mine.steps,
+            model_edge_fraction=m_edge,
+            model_top_class_fraction=m_top,
+            teacher_edge_fraction=t_edge,
+            teacher_top_class_fraction=t_top,
+        )
+        d.hint = hint(
+            t_return,
+            m.stats.last10_mean,
+            m.stats.first10_mean,
+            d.agreement_teacher_states,
+            d.agreement_model_states,
+            m_top,
+            m_edge,
+        )
         out[key] = d
     return returns, out
 

@@ -49,14 +49,24 @@ def select_envs(dataset: DatasetManifest, requested: list[str]) -> list[tuple[st
     keys = requested or sorted(runs)
     missing = [k for k in keys if k not in runs]
     if missing:
-        raise EvaluationError(f"evaluation.envs: {missing} have no included reference run in dataset "
-                              f"{dataset.name!r} (it has: {', '.join(sorted(runs)) or 'none'})")
+        raise EvaluationError(
+            f"evaluation.envs: {missing} have no included reference run in dataset "
+            f"{dataset.name!r} (it has: {', '.join(sorted(runs)) or 'none'})"
+        )
     return [tuple(k.split("/", 1)) for k in keys]  # type: ignore[misc]
 
 
-def evaluate_model(model_uri: str, dataset_uri: str, spec: EvaluationSpec, store: Store, name: str,
-                   device: str = "cpu", force: bool = False, progress: bool = True,
-                   make_env: Any = None) -> EvaluationResult:
+def evaluate_model(
+    model_uri: str,
+    dataset_uri: str,
+    spec: EvaluationSpec,
+    store: Store,
+    name: str,
+    device: str = "cpu",
+    force: bool = False,
+    progress: bool = True,
+    make_env: Any = None,
+) -> EvaluationResult:
     """Evaluate the model at `model_uri` by `spec`; record and report go to `store` under `eval/<name>/`.
 
     `make_env(library, env_id, seed)` opens an env (default: the library by name, `ldm_core.envs.launch`)."""
@@ -71,13 +81,23 @@ def evaluate_model(model_uri: str, dataset_uri: str, spec: EvaluationSpec, store
     dataset = open_manifest(dataset_uri)
     envs = select_envs(dataset, spec.envs)
     runs = included_runs_by_env(dataset)
-    anchors_of = {f"{lib}/{env}": choose_anchors(AnchorRun(x.run_id, x.candidate, x.first10_mean, x.last10_mean)
-                                                 for x in runs[f"{lib}/{env}"]) for lib, env in envs}
+    anchors_of = {
+        f"{lib}/{env}": choose_anchors(
+            AnchorRun(x.run_id, x.candidate, x.first10_mean, x.last10_mean) for x in runs[f"{lib}/{env}"]
+        )
+        for lib, env in envs
+    }
     teachers, no_teacher = load_teachers(open_store(dataset.store), {k: a.run_id for k, a in anchors_of.items()})
     policy = Policy(load_model(model_uri, device=device), device=device)
     t0 = time.perf_counter()
-    with Progress(TextColumn("[bold]evaluation"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.description}"), disable=not progress) as bar:
+    with Progress(
+        TextColumn("[bold]evaluation"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.description}"),
+        disable=not progress,
+    ) as bar:
         task = bar.add_task("", total=(len(envs) + len(teachers)) * spec.rollouts * spec.episodes)
 
         def on_episode(env_key: str, rollout: int, episode: int, ret: float) -> None:
@@ -85,22 +105,51 @@ def evaluate_model(model_uri: str, dataset_uri: str, spec: EvaluationSpec, store
 
         extra = {"make_env": make_env} if make_env is not None else {}
         # the LDM's rollouts with the teacher queried on its states, then the teacher's own (diagnosis)
-        returns, diagnoses = evaluate_with_teachers(policy, envs, teachers, spec.rollouts, spec.episodes, spec.seed,
-                                                    spec.maxStepsPerEpisode, on_episode=on_episode, **extra)
+        returns, diagnoses = evaluate_with_teachers(
+            policy,
+            envs,
+            teachers,
+            spec.rollouts,
+            spec.episodes,
+            spec.seed,
+            spec.maxStepsPerEpisode,
+            on_episode=on_episode,
+            **extra,
+        )
     env_results = []
     for r in returns:
         env_key = f"{r.library}/{r.env_id}"  # not `key`: that is the record's key, written below
         anchors = anchors_of[env_key]
         diagnosis = diagnoses.get(env_key) or (
-            Diagnosis(teacher_source=no_teacher[env_key]) if env_key in no_teacher else None)
-        env_results.append(EnvResult(
-            library=r.library, env_id=r.env_id, episode_returns=r.returns, episode_lengths=r.lengths,
-            poor=anchors.poor, reference=anchors.reference, anchor_run=anchors.run_id,
-            anchor_candidate=anchors.candidate, runs_on_env=len(runs[env_key]), error=r.error, diagnosis=diagnosis))
+            Diagnosis(teacher_source=no_teacher[env_key]) if env_key in no_teacher else None
+        )
+        env_results.append(
+            EnvResult(
+                library=r.library,
+                env_id=r.env_id,
+                episode_returns=r.returns,
+                episode_lengths=r.lengths,
+                poor=anchors.poor,
+                reference=anchors.reference,
+                anchor_run=anchors.run_id,
+                anchor_candidate=anchors.candidate,
+                runs_on_env=len(runs[env_key]),
+                error=r.error,
+                diagnosis=diagnosis,
+            )
+        )
     result = EvaluationResult(
-        name=name, model=model_uri, dataset=dataset_uri, rollouts=spec.rollouts, episodes=spec.episodes,
-        seed=spec.seed, max_steps_per_episode=spec.maxStepsPerEpisode, envs=env_results,
-        wall_s=time.perf_counter() - t0, created=datetime.now(UTC).isoformat(timespec="seconds"))
+        name=name,
+        model=model_uri,
+        dataset=dataset_uri,
+        rollouts=spec.rollouts,
+        episodes=spec.episodes,
+        seed=spec.seed,
+        max_steps_per_episode=spec.maxStepsPerEpisode,
+        envs=env_results,
+        wall_s=time.perf_counter() - t0,
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+    )
     store.put_json(key, result.model_dump(mode="json"))
     write_report(store, result)
     return result
@@ -120,8 +169,10 @@ def resolve_model(model: str) -> tuple[str, Store]:
         if out.exists("config.json"):
             parent = posixpath.dirname(uri.rstrip("/")) or "."
             return uri, open_store(parent)
-    raise EvaluationError(f"no model at {' or '.join(candidates)}: expected a PretrainJob output (with "
-                          f"{MODEL_DIR}/config.json) or a checkpoint folder (with config.json)")
+    raise EvaluationError(
+        f"no model at {' or '.join(candidates)}: expected a PretrainJob output (with "
+        f"{MODEL_DIR}/config.json) or a checkpoint folder (with config.json)"
+    )
 
 
 def trained_on(store: Store) -> str:
@@ -134,13 +185,22 @@ def trained_on(store: Store) -> str:
         raise EvaluationError(f"{store.url(SUMMARY_KEY)} does not name the training dataset: pass --dataset") from None
 
 
-def run_evaluation(resource: PretrainJob, device: str = "cpu", force: bool = False,
-                   progress: bool = True) -> dict[str, Any]:
+def run_evaluation(
+    resource: PretrainJob, device: str = "cpu", force: bool = False, progress: bool = True
+) -> dict[str, Any]:
     """Evaluate a trained PretrainJob by its `spec.evaluation` (defaults when absent); returns the summary."""
     spec = resource.spec
     model_uri, store = resolve_model(spec.output)
-    result = evaluate_model(model_uri, spec.dataset, spec.evaluation or EvaluationSpec(), store,
-                            resource.metadata.name, device=device, force=force, progress=progress)
+    result = evaluate_model(
+        model_uri,
+        spec.dataset,
+        spec.evaluation or EvaluationSpec(),
+        store,
+        resource.metadata.name,
+        device=device,
+        force=force,
+        progress=progress,
+    )
     return report_summary(store, result)
 
 
@@ -149,6 +209,9 @@ def report_summary(store: Store, result: EvaluationResult) -> dict[str, Any]:
     from ldm_core.evaluate.result import report_prefix
 
     prefix = report_prefix(result.name)
-    return {**store.get_json(prefix + "summary.json"), "report": store.url(prefix + "report.md"),
-            "html": store.url(prefix + "report.html"), "png": store.url(prefix + "threshold.png")}
-
+    return {
+        **store.get_json(prefix + "summary.json"),
+        "report": store.url(prefix + "report.md"),
+        "html": store.url(prefix + "report.html"),
+        "png": store.url(prefix + "threshold.png"),
+    }

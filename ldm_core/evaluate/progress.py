@@ -77,8 +77,14 @@ def resource_json(spec: Any, name: str) -> str:
     """The PretrainJob document (JSON) of a spec, as the evaluation process reads it."""
     from ldm_core.specs.common import GROUP_VERSION
 
-    return json.dumps({"apiVersion": GROUP_VERSION, "kind": "PretrainJob", "metadata": {"name": name},
-                       "spec": spec.model_dump(mode="json", exclude_none=True)})
+    return json.dumps(
+        {
+            "apiVersion": GROUP_VERSION,
+            "kind": "PretrainJob",
+            "metadata": {"name": name},
+            "spec": spec.model_dump(mode="json", exclude_none=True),
+        }
+    )
 
 
 def save_snapshot(model: Any, store: Store, step: int) -> None:
@@ -94,8 +100,11 @@ def launch(resource_json: str, model: Any, store: Store, step: int) -> RunningEv
     log = Path(tempfile.mkstemp(prefix=f"ldm-progress-{step:08d}-", suffix=".log")[1])
     with log.open("wb") as fh:
         # `python -m ldm_core.cli` is `ldmctl` in this very interpreter (whose scripts may not be on PATH).
-        proc = subprocess.Popen([sys.executable, "-m", "ldm_core.cli", *eval_command(resource_json, step)],
-                                stdout=subprocess.DEVNULL, stderr=fh)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ldm_core.cli", *eval_command(resource_json, step)],
+            stdout=subprocess.DEVNULL,
+            stderr=fh,
+        )
     return RunningEvaluation(step, proc, log)
 
 
@@ -119,8 +128,16 @@ def evaluate_snapshot(spec: Any, step: int, device: str = "cpu", make_env: Any =
 
     store = open_store(spec.output, endpoint=spec.storage.endpoint, region=spec.storage.region)
     sub = store.sub(progress_prefix(step))
-    result = evaluate_model(sub.url(MODEL), spec.dataset, spec.evaluation or EvaluationSpec(), sub,
-                            progress_evaluation_name(step), device=device, progress=False, make_env=make_env)
+    result = evaluate_model(
+        sub.url(MODEL),
+        spec.dataset,
+        spec.evaluation or EvaluationSpec(),
+        sub,
+        progress_evaluation_name(step),
+        device=device,
+        progress=False,
+        make_env=make_env,
+    )
     return {"step": step, **headline_counts(result.scores)}
 
 
@@ -128,8 +145,11 @@ def headline_counts(scores: Sequence[float | None]) -> dict[str, int]:
     """envs, envs scored, and envs at ≥ 80% / ≥ 100% of reference."""
     from ldm_core.evaluate.scores import count_at_least
 
-    return {"envs": len(scores), "scored": sum(x is not None for x in scores),
-            **{f"at_least_{p}pct": count_at_least(scores, p) for p in HEADLINES}}
+    return {
+        "envs": len(scores),
+        "scored": sum(x is not None for x in scores),
+        **{f"at_least_{p}pct": count_at_least(scores, p) for p in HEADLINES},
+    }
 
 
 def _cumulative_transitions(store: Store) -> dict[int, int]:
@@ -199,8 +219,10 @@ def _csv(curves: dict[str, list[dict[str, Any]]]) -> bytes:
     w.writerow(["model", "step", "transitions", "envs", "scored"] + [f"at_least_{p}pct" for p in HEADLINES])
     for label, rows in curves.items():
         for r in rows:
-            w.writerow([label, r["step"], r["transitions"], r["envs"], r["scored"]]
-                       + [r[f"at_least_{p}pct"] for p in HEADLINES])
+            w.writerow(
+                [label, r["step"], r["transitions"], r["envs"], r["scored"]]
+                + [r[f"at_least_{p}pct"] for p in HEADLINES]
+            )
     return buf.getvalue().encode()
 
 
@@ -226,4 +248,3 @@ def compare_progress(out: Store, jobs: Sequence[tuple[str, Store]], name: str = 
     for ext, data in files.items():
         out.put_bytes(compare_key(f"{name}-progress", ext), data)
     return {ext: out.url(compare_key(f"{name}-progress", ext)) for ext in files}
-

@@ -66,13 +66,37 @@ def env_table(result: EvaluationResult) -> Table:
     for e in sorted(result.envs, key=lambda e: (e.library, e.env_id)):
         note = e.error or ("reference == poor: not scored" if e.anchors.degenerate else "")
         flat = [r for ro in e.episode_returns for r in ro]
-        rows.append([
-            e.library, e.env_id, _fmt(e.mean_return), str(len(flat)), _fmt(e.poor), _fmt(e.reference),
-            _pct(e.score), _fmt(e.diagnosis.teacher_return if e.diagnosis else None), _pct(e.teacher_score),
-            e.anchor_candidate or "", note,
-        ])
-    return Table(["library", "env", "LDM return", "episodes", "poor", "reference", "normalized", "teacher",
-                  "vs teacher", "anchor candidate", "note"], rows)
+        rows.append(
+            [
+                e.library,
+                e.env_id,
+                _fmt(e.mean_return),
+                str(len(flat)),
+                _fmt(e.poor),
+                _fmt(e.reference),
+                _pct(e.score),
+                _fmt(e.diagnosis.teacher_return if e.diagnosis else None),
+                _pct(e.teacher_score),
+                e.anchor_candidate or "",
+                note,
+            ]
+        )
+    return Table(
+        [
+            "library",
+            "env",
+            "LDM return",
+            "episodes",
+            "poor",
+            "reference",
+            "normalized",
+            "teacher",
+            "vs teacher",
+            "anchor candidate",
+            "note",
+        ],
+        rows,
+    )
 
 
 def diagnosis_table(result: EvaluationResult) -> Table:
@@ -83,11 +107,33 @@ def diagnosis_table(result: EvaluationResult) -> Table:
         d = e.diagnosis
         if d is None:
             continue
-        rows.append([e.key, _fmt(d.teacher_return), d.teacher_source, _pct(d.agreement_teacher_states),
-                     _pct(d.agreement_model_states), _pct(d.model_top_class_fraction), _pct(d.model_edge_fraction),
-                     _pct(d.teacher_top_class_fraction), d.hint])
-    return Table(["env", "teacher return", "teacher from", "agree (teacher states)", "agree (model states)",
-                  "model top class", "model edge bins", "teacher top class", "hint"], rows)
+        rows.append(
+            [
+                e.key,
+                _fmt(d.teacher_return),
+                d.teacher_source,
+                _pct(d.agreement_teacher_states),
+                _pct(d.agreement_model_states),
+                _pct(d.model_top_class_fraction),
+                _pct(d.model_edge_fraction),
+                _pct(d.teacher_top_class_fraction),
+                d.hint,
+            ]
+        )
+    return Table(
+        [
+            "env",
+            "teacher return",
+            "teacher from",
+            "agree (teacher states)",
+            "agree (model states)",
+            "model top class",
+            "model edge bins",
+            "teacher top class",
+            "hint",
+        ],
+        rows,
+    )
 
 
 def library_table(result: EvaluationResult) -> Table:
@@ -100,8 +146,9 @@ def library_table(result: EvaluationResult) -> Table:
         s = summarize([e.score for e in by_lib[lib]], n_boot=200)
         scored = [x for x in (e.score for e in by_lib[lib]) if x is not None]
         mean = sum(scored) / len(scored) if scored else None
-        rows.append([lib, str(s.envs), str(s.scored)] + [str(s.counts[p]) for p in HEADLINE_PCT]
-                    + [_pct(s.iqm), _pct(mean)])
+        rows.append(
+            [lib, str(s.envs), str(s.scored)] + [str(s.counts[p]) for p in HEADLINE_PCT] + [_pct(s.iqm), _pct(mean)]
+        )
     return Table(["library", "envs", "scored"] + [f"≥ {p}%" for p in HEADLINE_PCT] + ["IQM", "mean"], rows)
 
 
@@ -150,15 +197,56 @@ def scores_csv(result: EvaluationResult) -> str:
     """CSV of the per-env numbers (machine-readable twin of the env table)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["library", "env_id", "mean_return", "episodes", "poor", "reference", "normalized",
-                "anchor_run", "anchor_candidate", "runs_on_env", "error", "teacher_return", "teacher_normalized",
-                "agreement_teacher_states", "agreement_model_states", "model_top_class", "model_edge_bins"])
+    w.writerow(
+        [
+            "library",
+            "env_id",
+            "mean_return",
+            "episodes",
+            "poor",
+            "reference",
+            "normalized",
+            "anchor_run",
+            "anchor_candidate",
+            "runs_on_env",
+            "error",
+            "teacher_return",
+            "teacher_normalized",
+            "agreement_teacher_states",
+            "agreement_model_states",
+            "model_top_class",
+            "model_edge_bins",
+        ]
+    )
     for e in result.envs:
         d = e.diagnosis
-        w.writerow([e.library, e.env_id, e.mean_return, sum(len(r) for r in e.episode_returns), e.poor,
-                    e.reference, e.score, e.anchor_run, e.anchor_candidate, e.runs_on_env, e.error or ""]
-                   + ([d.teacher_return, e.teacher_score, d.agreement_teacher_states, d.agreement_model_states,
-                       d.model_top_class_fraction, d.model_edge_fraction] if d else [None] * 6))
+        w.writerow(
+            [
+                e.library,
+                e.env_id,
+                e.mean_return,
+                sum(len(r) for r in e.episode_returns),
+                e.poor,
+                e.reference,
+                e.score,
+                e.anchor_run,
+                e.anchor_candidate,
+                e.runs_on_env,
+                e.error or "",
+            ]
+            + (
+                [
+                    d.teacher_return,
+                    e.teacher_score,
+                    d.agreement_teacher_states,
+                    d.agreement_model_states,
+                    d.model_top_class_fraction,
+                    d.model_edge_fraction,
+                ]
+                if d
+                else [None] * 6
+            )
+        )
     return buf.getvalue()
 
 
@@ -169,24 +257,36 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
         + (f"; episodes capped at {result.max_steps_per_episode} steps" if result.max_steps_per_episode else "")
         + ".",
         f"Normalized score = (LDM mean return − poor) / (reference − poor). {ANCHOR_RULE}",
-        "Teacher-normalised score (\"vs teacher\") = (LDM mean return − poor) / (teacher − poor), the teacher "
+        'Teacher-normalised score ("vs teacher") = (LDM mean return − poor) / (teacher − poor), the teacher '
         "being the anchor run's final deterministic policy — the one that relabelled the data — run by this same "
         "protocol (stored with the run when the protocols match): how much of its teacher the model recovers. "
         "The paper's score can pass 100% when the training curve's last 10% is below what the final policy does.",
     ]
     missing = [e.key for e in result.envs if e.diagnosis is None or e.diagnosis.teacher_return is None]
     if missing:
-        notes.append(f"{len(missing)} env(s) without a teacher return (no saved policy, or its rollouts failed): "
-                     f"no teacher-normalised score: {', '.join(missing)}.")
-    below = [e.key for e in result.envs if e.key not in missing and e.diagnosis is not None
-             and e.diagnosis.teacher_return is not None and e.diagnosis.teacher_return <= e.poor]
+        notes.append(
+            f"{len(missing)} env(s) without a teacher return (no saved policy, or its rollouts failed): "
+            f"no teacher-normalised score: {', '.join(missing)}."
+        )
+    below = [
+        e.key
+        for e in result.envs
+        if e.key not in missing
+        and e.diagnosis is not None
+        and e.diagnosis.teacher_return is not None
+        and e.diagnosis.teacher_return <= e.poor
+    ]
     if below:
-        notes.append(f"{len(below)} env(s) whose teacher does no better than the poor anchor: no teacher-normalised "
-                     f"score: {', '.join(below)}.")
+        notes.append(
+            f"{len(below)} env(s) whose teacher does no better than the poor anchor: no teacher-normalised "
+            f"score: {', '.join(below)}."
+        )
     degenerate = [e.key for e in result.envs if e.error is None and e.anchors.degenerate]
     if degenerate:
-        notes.append(f"{len(degenerate)} env(s) with reference == poor are listed but not scored (the ratio is "
-                     f"undefined) and left out of the curve, counts and IQM: {', '.join(degenerate)}.")
+        notes.append(
+            f"{len(degenerate)} env(s) with reference == poor are listed but not scored (the ratio is "
+            f"undefined) and left out of the curve, counts and IQM: {', '.join(degenerate)}."
+        )
     failed = [f"{e.key} ({e.error})" for e in result.envs if e.error is not None]
     if failed:
         notes.append(f"{len(failed)} env(s) failed during evaluation and are not scored: {'; '.join(failed)}.")
@@ -199,14 +299,21 @@ def summary_dict(result: EvaluationResult, summary: Summary, teacher: Summary | 
     """Headline figures as JSON (`teacher`: the summary of the teacher-normalised scores)."""
     teacher = teacher or summarize(result.teacher_scores)
     return {
-        "name": result.name, "model": result.model, "dataset": result.dataset,
-        "envs": summary.envs, "scored": summary.scored, "not_scored": summary.degenerate,
+        "name": result.name,
+        "model": result.model,
+        "dataset": result.dataset,
+        "envs": summary.envs,
+        "scored": summary.scored,
+        "not_scored": summary.degenerate,
         **{f"at_least_{p}pct": summary.counts[p] for p in HEADLINE_PCT},
-        "iqm": summary.iqm, "iqm_ci95": list(summary.iqm_ci) if summary.iqm_ci else None,
-        "scores": {e.key: e.score for e in result.envs}, "eval_wall_s": result.wall_s,
+        "iqm": summary.iqm,
+        "iqm_ci95": list(summary.iqm_ci) if summary.iqm_ci else None,
+        "scores": {e.key: e.score for e in result.envs},
+        "eval_wall_s": result.wall_s,
         "teacher_scored": teacher.scored,
         **{f"teacher_at_least_{p}pct": teacher.counts[p] for p in HEADLINE_PCT},
-        "teacher_iqm": teacher.iqm, "teacher_iqm_ci95": list(teacher.iqm_ci) if teacher.iqm_ci else None,
+        "teacher_iqm": teacher.iqm,
+        "teacher_iqm_ci95": list(teacher.iqm_ci) if teacher.iqm_ci else None,
         "teacher_scores": {e.key: e.teacher_score for e in result.envs},
     }
 
@@ -226,29 +333,36 @@ def _headline(summary: Summary, teacher: Summary) -> list[str]:
     ]
 
 
-def render_markdown(result: EvaluationResult, summary: Summary, png_name: str = "threshold.png",
-                    teacher: Summary | None = None) -> str:
+def render_markdown(
+    result: EvaluationResult, summary: Summary, png_name: str = "threshold.png", teacher: Summary | None = None
+) -> str:
     """The report as Markdown (`png_name`: where the curve image is; the HTML page passes it inlined)."""
     teacher = teacher or summarize(result.teacher_scores)
     diagnosis = diagnosis_table(result)
     parts = [
         f"# LDM evaluation report — {result.name}",
-        f"Model `{result.model}` · dataset `{result.dataset}` · evaluated {result.created} "
-        f"({result.wall_s:.0f} s)",
-        "## Headline", "\n".join(f"- {h}" for h in _headline(summary, teacher)),
-        "## Performance-threshold curve", f"![threshold curve]({png_name})",
+        f"Model `{result.model}` · dataset `{result.dataset}` · evaluated {result.created} ({result.wall_s:.0f} s)",
+        "## Headline",
+        "\n".join(f"- {h}" for h in _headline(summary, teacher)),
+        "## Performance-threshold curve",
+        f"![threshold curve]({png_name})",
         "Number of envs whose normalized score is at least x% of reference (data: `threshold.csv`).",
-        "## Per library", library_table(result).markdown(),
-        "## Per environment", env_table(result).markdown(),
+        "## Per library",
+        library_table(result).markdown(),
+        "## Per environment",
+        env_table(result).markdown(),
         *(["## Diagnosis: model vs teacher", DIAGNOSIS_RULE, diagnosis.markdown()] if diagnosis.rows else []),
-        "## Notes", "\n".join(f"- {n}" for n in _notes(result, summary)),
+        "## Notes",
+        "\n".join(f"- {n}" for n in _notes(result, summary)),
     ]
     return "\n\n".join(parts) + "\n"
 
 
-_CSS = ("body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;padding:0 1em;color:#222}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}"
-        "th{background:#f3f3f3}img{max-width:100%}code{background:#f3f3f3;padding:1px 4px}")
+_CSS = (
+    "body{font-family:system-ui,sans-serif;max-width:1000px;margin:2em auto;padding:0 1em;color:#222}"
+    "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}"
+    "th{background:#f3f3f3}img{max-width:100%}code{background:#f3f3f3;padding:1px 4px}"
+)
 
 
 def render_html(result: EvaluationResult, summary: Summary, png: bytes, teacher: Summary | None = None) -> str:
@@ -257,16 +371,21 @@ def render_html(result: EvaluationResult, summary: Summary, png: bytes, teacher:
 
     img = "data:image/png;base64," + base64.b64encode(png).decode()
     body = markdown.markdown(render_markdown(result, summary, img, teacher), extensions=["tables"])
-    return (f"<!doctype html><html><head><meta charset='utf-8'><title>LDM report — {html.escape(result.name)}"
-            f"</title><style>{_CSS}</style></head><body>{body}</body></html>")
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>LDM report — {html.escape(result.name)}"
+        f"</title><style>{_CSS}</style></head><body>{body}</body></html>"
+    )
 
 
 def write_report(store: Store, result: EvaluationResult) -> dict[str, str]:
     """Write every report file of `result` to `store`; returns {file name: URI}."""
     summary, teacher = summarize(result.scores), summarize(result.teacher_scores)
-    png = plot_curves({result.name: summary.curve}, summary.scored,
-                      f"{result.name}: {summary.counts[80]}/{summary.scored} envs ≥ 80%, "
-                      f"{summary.counts[100]}/{summary.scored} ≥ 100%")
+    png = plot_curves(
+        {result.name: summary.curve},
+        summary.scored,
+        f"{result.name}: {summary.counts[80]}/{summary.scored} envs ≥ 80%, "
+        f"{summary.counts[100]}/{summary.scored} ≥ 100%",
+    )
     prefix = report_prefix(result.name)
     files: dict[str, bytes] = {
         "threshold.png": png,
@@ -293,12 +412,24 @@ def compare(store: Store, results: Sequence[EvaluationResult], name: str = "comp
     png = plot_curves(curves, total, "Performance-threshold curves")
     table = Table(
         ["model", "envs scored"] + [f"≥ {p}%" for p in HEADLINE_PCT] + ["IQM", "IQM 95% CI"],
-        [[n, str(s.scored)] + [str(s.counts[p]) for p in HEADLINE_PCT] + [
-            _pct(s.iqm), f"{_pct(s.iqm_ci[0])} – {_pct(s.iqm_ci[1])}" if s.iqm_ci else "—"]
-         for n, s in summaries.items()],
+        [
+            [n, str(s.scored)]
+            + [str(s.counts[p]) for p in HEADLINE_PCT]
+            + [_pct(s.iqm), f"{_pct(s.iqm_ci[0])} – {_pct(s.iqm_ci[1])}" if s.iqm_ci else "—"]
+            for n, s in summaries.items()
+        ],
     )
-    md = "\n\n".join([f"# LDM comparison — {name}", f"![threshold curves]({name}.png)", table.markdown(),
-                      "Models: " + ", ".join(f"`{r.name}` = `{r.model}`" for r in results)]) + "\n"
+    md = (
+        "\n\n".join(
+            [
+                f"# LDM comparison — {name}",
+                f"![threshold curves]({name}.png)",
+                table.markdown(),
+                "Models: " + ", ".join(f"`{r.name}` = `{r.model}`" for r in results),
+            ]
+        )
+        + "\n"
+    )
     store.put_bytes(compare_key(name, "png"), png)
     store.put_bytes(compare_key(name, "csv"), curves_csv(curves).encode())
     store.put_bytes(compare_key(name, "md"), md.encode())

@@ -115,5 +115,3 @@ class EvaluationResult(_Model):
     def teacher_scores(self) -> list[float | None]:
         """Teacher-normalised score per env, in `envs` order."""
         return [e.teacher_score for e in self.envs]
-
-

@@ -66,8 +66,14 @@ class Actor(Protocol):
     def reset(self, env_specs: Sequence[tuple[gym.Space, gym.Space]]) -> None:
         """Start over with one slot per (observation_space, action_space)."""
 
-    def act(self, obs: Sequence[Any], prev_action: Sequence[Any] | None, prev_reward: Sequence[float],
-            prev_terminated: Sequence[bool], prev_truncated: Sequence[bool]) -> list[Any]:
+    def act(
+        self,
+        obs: Sequence[Any],
+        prev_action: Sequence[Any] | None,
+        prev_reward: Sequence[float],
+        prev_terminated: Sequence[bool],
+        prev_truncated: Sequence[bool],
+    ) -> list[Any]:
         """One action per slot whose observation is not None."""
         ...
 
@@ -79,10 +85,17 @@ def _fail(slots: list[_Slot], target: EnvReturns, message: str) -> None:
             s.done = True
 
 
-def run_rollouts(policy: Actor, envs: Sequence[tuple[str, str]], rollouts: int = 2, episodes: int = 10,
-                 seed: int = 1000, max_steps: int | None = None, make_env: EnvFactory = _api_env,
-                 on_episode: Callable[[str, int, int, float], None] | None = None,
-                 on_slots: Callable[[list[str]], None] | None = None) -> list[EnvReturns]:
+def run_rollouts(
+    policy: Actor,
+    envs: Sequence[tuple[str, str]],
+    rollouts: int = 2,
+    episodes: int = 10,
+    seed: int = 1000,
+    max_steps: int | None = None,
+    make_env: EnvFactory = _api_env,
+    on_episode: Callable[[str, int, int, float], None] | None = None,
+    on_slots: Callable[[list[str]], None] | None = None,
+) -> list[EnvReturns]:
     """Evaluate `policy` on every ('library', 'env_id') of `envs` by the protocol above.
 
     `on_episode(key, rollout, episode, return)` is called after each finished episode (progress display).
@@ -140,8 +153,14 @@ def run_rollouts(policy: Actor, envs: Sequence[tuple[str, str]], rollouts: int =
     return results
 
 
-def _step(s: _Slot, action: Any, episodes: int, max_steps: int | None, seed: int,
-          on_episode: Callable[[str, int, int, float], None] | None) -> None:
+def _step(
+    s: _Slot,
+    action: Any,
+    episodes: int,
+    max_steps: int | None,
+    seed: int,
+    on_episode: Callable[[str, int, int, float], None] | None,
+) -> None:
     obs, reward, terminated, truncated, _ = s.env.step(action)
     s.episode_return += float(reward)
     s.episode_steps += 1

@@ -100,8 +100,9 @@ def iqm(values: Sequence[float] | np.ndarray) -> float:
     return float(trim_mean(x, 0.25))
 
 
-def bootstrap_ci(values: Sequence[float] | np.ndarray, stat=iqm, n_boot: int = 2000, level: float = 0.95,
-                 seed: int = 0) -> tuple[float, float]:
+def bootstrap_ci(
+    values: Sequence[float] | np.ndarray, stat=iqm, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float]:
     """Percentile bootstrap CI of `stat` over envs (`scipy.stats.bootstrap`, resampling envs with replacement),
     seeded for reproducibility. A single env gives the degenerate interval (x, x)."""
     x = np.asarray(values, dtype=np.float64)
@@ -109,8 +110,15 @@ def bootstrap_ci(values: Sequence[float] | np.ndarray, stat=iqm, n_boot: int = 2
         raise ValueError("bootstrap of no values")
     if x.size == 1:
         return float(x[0]), float(x[0])
-    res = bootstrap((x,), stat, n_resamples=n_boot, confidence_level=level, method="percentile",
-                    vectorized=False, rng=np.random.default_rng(seed))
+    res = bootstrap(
+        (x,),
+        stat,
+        n_resamples=n_boot,
+        confidence_level=level,
+        method="percentile",
+        vectorized=False,
+        rng=np.random.default_rng(seed),
+    )
     return float(res.confidence_interval.low), float(res.confidence_interval.high)
 
 

@@ -52,8 +52,9 @@ def manifest(resource: Resource, namespace: str | None = None) -> dict[str, Any]
     return doc
 
 
-def dry_run_documents(resources: list[Resource], children: bool = False, values_file: Any = None,
-                      observe_store: str | None = None) -> tuple[list[dict[str, Any]], list[str]]:
+def dry_run_documents(
+    resources: list[Resource], children: bool = False, values_file: Any = None, observe_store: str | None = None
+) -> tuple[list[dict[str, Any]], list[str]]:
     """(every document a dry run shows, notes): the resources validated against our CRDs and, with `children`,
     what the operator's first pass creates for them under a Helm install with `values_file`
     (`ldm_core.kube.dryrun`), each validated as the API server would."""
@@ -85,8 +86,9 @@ def apply_resources(resources: list[Resource]) -> list[tuple[str, str]]:
             if exc.status != 409:
                 raise
             patch = {"spec": doc["spec"], "metadata": {"labels": doc["metadata"].get("labels", {})}}
-            api.patch_namespaced_custom_object(API_GROUP, API_VERSION, ns, plural, name, patch,
-                                               _request_timeout=_timeout())
+            api.patch_namespaced_custom_object(
+                API_GROUP, API_VERSION, ns, plural, name, patch, _request_timeout=_timeout()
+            )
             verb = "configured"
         applied.append((f"{resource.kind.lower()}.{API_GROUP}/{name}", verb))
     return applied
@@ -99,16 +101,24 @@ def list_resources(kind: str, name: str | None = None, namespace: str | None = N
     ns, plural = namespace or default_ns, KIND_INFO[kind].plural
     if name:
         return [api.get_namespaced_custom_object(API_GROUP, API_VERSION, ns, plural, name, _request_timeout=_timeout())]
-    return api.list_namespaced_custom_object(API_GROUP, API_VERSION, ns, plural,
-                                             _request_timeout=_timeout()).get("items", [])
+    return api.list_namespaced_custom_object(API_GROUP, API_VERSION, ns, plural, _request_timeout=_timeout()).get(
+        "items", []
+    )
 
 
 def delete_resource(kind: str, name: str, namespace: str | None = None) -> None:
     """Delete one resource; its children go with it (owner references, foreground propagation)."""
     kind = _kind_of(kind)
     api, _, default_ns = _api()
-    api.delete_namespaced_custom_object(API_GROUP, API_VERSION, namespace or default_ns, KIND_INFO[kind].plural,
-                                        name, body={"propagationPolicy": "Foreground"}, _request_timeout=_timeout())
+    api.delete_namespaced_custom_object(
+        API_GROUP,
+        API_VERSION,
+        namespace or default_ns,
+        KIND_INFO[kind].plural,
+        name,
+        body={"propagationPolicy": "Foreground"},
+        _request_timeout=_timeout(),
+    )
 
 
 def unit_logs(kind: str, name: str, namespace: str | None = None, container: str = "", tail: int = 200) -> str:
@@ -116,12 +126,14 @@ def unit_logs(kind: str, name: str, namespace: str | None = None, container: str
     kind = _kind_of(kind)
     _, core, default_ns = _api()
     ns = namespace or default_ns
-    pods = core.list_namespaced_pod(ns, label_selector=f"ldm.dev/owner-kind={kind},ldm.dev/owner={name}",
-                                    _request_timeout=_timeout()).items
+    pods = core.list_namespaced_pod(
+        ns, label_selector=f"ldm.dev/owner-kind={kind},ldm.dev/owner={name}", _request_timeout=_timeout()
+    ).items
     chunks = []
     for pod in sorted(pods, key=lambda p: p.metadata.name):
-        for c in ([container] if container else [c.name for c in pod.spec.containers]):
-            text = core.read_namespaced_pod_log(pod.metadata.name, ns, container=c, tail_lines=tail,
-                                                _request_timeout=_timeout())
+        for c in [container] if container else [c.name for c in pod.spec.containers]:
+            text = core.read_namespaced_pod_log(
+                pod.metadata.name, ns, container=c, tail_lines=tail, _request_timeout=_timeout()
+            )
             chunks.append(f"==> {pod.metadata.name}/{c} <==\n{text}")
     return "\n".join(chunks)

@@ -29,16 +29,35 @@ class KindInfo:
 
 
 KIND_INFO: dict[str, KindInfo] = {
-    "EnvLibrary": KindInfo("EnvLibrary", "envlibraries", "envlibrary", ("envlib", "el"),
-                           (("Image", "string", ".spec.image"),)),
+    "EnvLibrary": KindInfo(
+        "EnvLibrary", "envlibraries", "envlibrary", ("envlib", "el"), (("Image", "string", ".spec.image"),)
+    ),
     # Not "cs": kubectl resolves that to the built-in componentstatuses first.
-    "CandidateSweep": KindInfo("CandidateSweep", "candidatesweeps", "candidatesweep", ("sweep", "csweep"),
-                               (("Library", "string", ".spec.library"),)),
-    "RefPolicyRun": KindInfo("RefPolicyRun", "refpolicyruns", "refpolicyrun", ("refrun", "rpr"),
-                             (("Env", "string", ".spec.envId"), ("Candidate", "string", ".spec.candidate"))),
-    "PretrainJob": KindInfo("PretrainJob", "pretrainjobs", "pretrainjob", ("ptjob", "pj"),
-                            (("Preset", "string", ".spec.preset"), ("Nodes", "integer", ".spec.nodes"),
-                             ("GPUs", "integer", ".spec.gpusPerNode"))),
+    "CandidateSweep": KindInfo(
+        "CandidateSweep",
+        "candidatesweeps",
+        "candidatesweep",
+        ("sweep", "csweep"),
+        (("Library", "string", ".spec.library"),),
+    ),
+    "RefPolicyRun": KindInfo(
+        "RefPolicyRun",
+        "refpolicyruns",
+        "refpolicyrun",
+        ("refrun", "rpr"),
+        (("Env", "string", ".spec.envId"), ("Candidate", "string", ".spec.candidate")),
+    ),
+    "PretrainJob": KindInfo(
+        "PretrainJob",
+        "pretrainjobs",
+        "pretrainjob",
+        ("ptjob", "pj"),
+        (
+            ("Preset", "string", ".spec.preset"),
+            ("Nodes", "integer", ".spec.nodes"),
+            ("GPUs", "integer", ".spec.gpusPerNode"),
+        ),
+    ),
 }
 
 # Cross-field rules that pydantic expresses as model validators: at least one of these fields must be set
@@ -144,7 +163,10 @@ def openapi_schema(model: type[BaseModel]) -> dict[str, Any]:
     status = _structural(props["status"], defs, defaults=False)  # status is written by the operator
     status["x-kubernetes-preserve-unknown-fields"] = True
     status["properties"]["observedGeneration"] = {
-        "type": "integer", "format": "int64", "description": "metadata.generation of the spec the status describes"}
+        "type": "integer",
+        "format": "int64",
+        "description": "metadata.generation of the spec the status describes",
+    }
     return {
         "type": "object",
         "description": (model.__doc__ or "").strip(),
@@ -182,14 +204,16 @@ def crd(kind: str) -> dict[str, Any]:
                 "shortNames": list(info.short_names),
                 "categories": ["ldm"],
             },
-            "versions": [{
-                "name": API_VERSION,
-                "served": True,
-                "storage": True,
-                "subresources": {"status": {}},
-                "additionalPrinterColumns": columns,
-                "schema": {"openAPIV3Schema": openapi_schema(KINDS[kind])},
-            }],
+            "versions": [
+                {
+                    "name": API_VERSION,
+                    "served": True,
+                    "storage": True,
+                    "subresources": {"status": {}},
+                    "additionalPrinterColumns": columns,
+                    "schema": {"openAPIV3Schema": openapi_schema(KINDS[kind])},
+                }
+            ],
         },
     }
 

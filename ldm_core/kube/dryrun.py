@@ -68,8 +68,9 @@ def _owner_doc(resource: Resource, namespace: str) -> dict[str, Any]:
     return doc
 
 
-def first_children(resources: list[Resource], settings: ClusterSettings, namespace: str = "default",
-                   observe_store: str | None = None) -> list[dict[str, Any]]:
+def first_children(
+    resources: list[Resource], settings: ClusterSettings, namespace: str = "default", observe_store: str | None = None
+) -> list[dict[str, Any]]:
     """The objects the operator's first pass creates for each resource (probe / trial / reference-run Jobs with
     their env-server sidecars, PyTorchJobs, RefPolicyRuns), in the order of `resources`.
 

@@ -29,8 +29,10 @@ try:
     import aiohttp.web
     import kmock
 except ImportError as exc:  # pragma: no cover  (the hint is the point)
-    raise ImportError(f"the kmock API emulator is not installed ({exc}); install the test extras: "
-                      "pip install -e '.[test]' (or: pip install kmock)") from None
+    raise ImportError(
+        f"the kmock API emulator is not installed ({exc}); install the test extras: "
+        "pip install -e '.[test]' (or: pip install kmock)"
+    ) from None
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.specs import API_GROUP, API_VERSION, GROUP_VERSION
@@ -80,8 +82,16 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
                     self.rejected.append(meta.get("name", ""))
                     code, message = rule
                     return aiohttp.web.json_response(
-                        {"kind": "Status", "apiVersion": "v1", "status": "Failure", "message": message,
-                         "reason": "Forbidden" if code == 403 else "Invalid", "code": code}, status=code)
+                        {
+                            "kind": "Status",
+                            "apiVersion": "v1",
+                            "status": "Failure",
+                            "message": message,
+                            "reason": "Forbidden" if code == 403 else "Invalid",
+                            "code": code,
+                        },
+                        status=code,
+                    )
             if not meta.get("name") and meta.get("generateName"):
                 meta["name"] = meta["generateName"] + uuid.uuid4().hex[:5]
             if request.namespace:
@@ -112,8 +122,9 @@ class Cluster:
             self.emulator = emulator
             emulator.resources.load_bundled()
             verbs = {"get", "list", "watch", "create", "patch", "update", "delete"}
-            kinds = {f"{API_GROUP}/{API_VERSION}/{info.plural}": (kind, info.singular)
-                     for kind, info in KIND_INFO.items()}
+            kinds = {
+                f"{API_GROUP}/{API_VERSION}/{info.plural}": (kind, info.singular) for kind, info in KIND_INFO.items()
+            }
             kinds["kubeflow.org/v1/pytorchjobs"] = ("PyTorchJob", "pytorchjob")
             for key, (kind, singular) in kinds.items():
                 info: Any = dict(kind=kind, singular=singular, namespaced=True, subresources={"status"}, verbs=verbs)
@@ -129,8 +140,12 @@ class Cluster:
 
     def request(self, method: str, path: str, body: Any = None, content_type: str = "application/json") -> Any:
         data = json.dumps(body).encode() if body is not None else None
-        req = urllib.request.Request(self.url + path, data=data, method=method,
-                                     headers={"Content-Type": content_type, "User-Agent": CLIENT_AGENT})
+        req = urllib.request.Request(
+            self.url + path,
+            data=data,
+            method=method,
+            headers={"Content-Type": content_type, "User-Agent": CLIENT_AGENT},
+        )
         # Generous: on a loaded 2-core machine the in-process emulator also serves the operator's every pass.
         with urllib.request.urlopen(req, timeout=60) as resp:
             return json.loads(resp.read() or b"null")
@@ -152,17 +167,27 @@ class Cluster:
         self.request("PATCH", path, {"status": status}, "application/merge-patch+json")
 
     def kubeconfig(self, path: Path) -> Path:
-        path.write_text(json.dumps({
-            "apiVersion": "v1", "kind": "Config", "current-context": "kmock",
-            "clusters": [{"name": "kmock", "cluster": {"server": self.url}}],
-            "users": [{"name": "u", "user": {"token": "test-token"}}],
-            "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "u", "namespace": NS}}],
-        }))
+        path.write_text(
+            json.dumps(
+                {
+                    "apiVersion": "v1",
+                    "kind": "Config",
+                    "current-context": "kmock",
+                    "clusters": [{"name": "kmock", "cluster": {"server": self.url}}],
+                    "users": [{"name": "u", "user": {"token": "test-token"}}],
+                    "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "u", "namespace": NS}}],
+                }
+            )
+        )
         return path
 
 
-_PLURALS = {"Job": ("batch/v1", "jobs"), "PyTorchJob": ("kubeflow.org/v1", "pytorchjobs"),
-            "Event": ("v1", "events"), **{k: (GROUP_VERSION, i.plural) for k, i in KIND_INFO.items()}}
+_PLURALS = {
+    "Job": ("batch/v1", "jobs"),
+    "PyTorchJob": ("kubeflow.org/v1", "pytorchjobs"),
+    "Event": ("v1", "events"),
+    **{k: (GROUP_VERSION, i.plural) for k, i in KIND_INFO.items()},
+}
 
 
 def _collection(api_version: str, kind: str) -> str:
@@ -184,10 +209,12 @@ def wait_for(what: str, probe: Callable[[], Any], timeout: float = TIMEOUT) -> A
 # The operator image carries none of these (issue 13): the operator runs with their import made impossible, so
 # any pass that would import one fails here (`sys.modules[name] = None` makes `import name` raise).
 HEAVY = ("gymnasium", "gym", "scipy", "pyarrow", "torch", "stable_baselines3", "sb3_contrib", "numpy")
-RUN_OPERATOR = ("import runpy, sys\n"
-                f"for name in {HEAVY!r}:\n"
-                "    sys.modules[name] = None\n"
-                "runpy.run_module('ldm_operator', run_name='__main__', alter_sys=True)\n")
+RUN_OPERATOR = (
+    "import runpy, sys\n"
+    f"for name in {HEAVY!r}:\n"
+    "    sys.modules[name] = None\n"
+    "runpy.run_module('ldm_operator', run_name='__main__', alter_sys=True)\n"
+)
 
 
 class Operator:
@@ -202,11 +229,24 @@ class Operator:
 
     def start(self) -> None:
         self.liveness = f"http://127.0.0.1:{free_port()}/healthz"
-        env = {**os.environ, "KUBECONFIG": str(self.kubeconfig), "PYTHONPATH": str(ROOT / "operator"),
-               "LDM_LIVENESS": self.liveness, "LDM_OPERATOR_INTERVAL": "0.3", "LDM_WATCH_TIMEOUT": "5",
-               "LDM_MAX_RETRIES": "1", "LDM_RETRY_BACKOFF_S": "0.2", **self.extra}
-        self.proc = subprocess.Popen([sys.executable, "-c", RUN_OPERATOR], env=env, cwd=ROOT,
-                                     stdout=self.log.open("ab"), stderr=subprocess.STDOUT)
+        env = {
+            **os.environ,
+            "KUBECONFIG": str(self.kubeconfig),
+            "PYTHONPATH": str(ROOT / "operator"),
+            "LDM_LIVENESS": self.liveness,
+            "LDM_OPERATOR_INTERVAL": "0.3",
+            "LDM_WATCH_TIMEOUT": "5",
+            "LDM_MAX_RETRIES": "1",
+            "LDM_RETRY_BACKOFF_S": "0.2",
+            **self.extra,
+        }
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", RUN_OPERATOR],
+            env=env,
+            cwd=ROOT,
+            stdout=self.log.open("ab"),
+            stderr=subprocess.STDOUT,
+        )
 
     def alive(self) -> bool:
         try:

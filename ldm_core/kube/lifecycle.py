@@ -63,8 +63,9 @@ class Decision:
     state: ChildState = "Pending"
 
 
-def decide(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
-           now: dt.datetime | None = None) -> Decision:
+def decide(
+    attempts: list[dict[str, Any]], max_retries: int, backoff_s: float, now: dt.datetime | None = None
+) -> Decision:
     """Decide the next step of a unit from its existing attempts (any order)."""
     if not attempts:
         return Decision("create", 0)
@@ -80,13 +81,14 @@ def decide(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
         return Decision("failed", n, f"failed {n + 1} times; last: {reason}", state=state)
     failed_at = _time(latest)
     now = now or dt.datetime.now(dt.UTC)
-    if failed_at is not None and (now - failed_at).total_seconds() < backoff_s * 2 ** n:
+    if failed_at is not None and (now - failed_at).total_seconds() < backoff_s * 2**n:
         return Decision("wait", n, f"retrying after backoff; last: {reason}", state="Running")
     return Decision("create", n + 1, reason, state="Running")
 
 
-def retry_due_s(attempts: list[dict[str, Any]], max_retries: int, backoff_s: float,
-                now: dt.datetime | None = None) -> float | None:
+def retry_due_s(
+    attempts: list[dict[str, Any]], max_retries: int, backoff_s: float, now: dt.datetime | None = None
+) -> float | None:
     """Seconds until `decide` turns a unit's backoff wait into a retry (None when it is not waiting one out)."""
     if not attempts:
         return None
@@ -96,11 +98,17 @@ def retry_due_s(attempts: list[dict[str, Any]], max_retries: int, backoff_s: flo
     if child_state(latest) != "Failed" or n >= max_retries or failed_at is None:
         return None
     now = now or dt.datetime.now(dt.UTC)
-    return max(0.0, backoff_s * 2 ** n - (now - failed_at).total_seconds())
+    return max(0.0, backoff_s * 2**n - (now - failed_at).total_seconds())
 
 
-def set_condition(conditions: list[dict[str, Any]], type_: str, status: bool, reason: str = "",
-                  message: str = "", now: str | None = None) -> list[dict[str, Any]]:
+def set_condition(
+    conditions: list[dict[str, Any]],
+    type_: str,
+    status: bool,
+    reason: str = "",
+    message: str = "",
+    now: str | None = None,
+) -> list[dict[str, Any]]:
     """Return `conditions` with `type_` set; lastTransitionTime changes only when the status flips."""
     now = now or dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     value = "True" if status else "False"
@@ -109,8 +117,13 @@ def set_condition(conditions: list[dict[str, Any]], type_: str, status: bool, re
         if cond.get("type") == type_:
             found = True
             changed = cond.get("status") != value
-            cond = {**cond, "status": value, "reason": reason, "message": message,
-                    "lastTransitionTime": now if changed else cond.get("lastTransitionTime", now)}
+            cond = {
+                **cond,
+                "status": value,
+                "reason": reason,
+                "message": message,
+                "lastTransitionTime": now if changed else cond.get("lastTransitionTime", now),
+            }
         out.append(cond)
     if not found:
         out.append({"type": type_, "status": value, "reason": reason, "message": message, "lastTransitionTime": now})
@@ -120,8 +133,9 @@ def set_condition(conditions: list[dict[str, Any]], type_: str, status: bool, re
 PHASE_CONDITIONS = ("Running", "Succeeded", "Failed")
 
 
-def phase_conditions(conditions: list[dict[str, Any]], phase: str, reason: str,
-                     message: str = "") -> list[dict[str, Any]]:
+def phase_conditions(
+    conditions: list[dict[str, Any]], phase: str, reason: str, message: str = ""
+) -> list[dict[str, Any]]:
     """Conditions for a phase: the phase's own condition True (with reason), the other phase conditions False."""
     for type_ in PHASE_CONDITIONS:
         active = type_ == phase
@@ -131,9 +145,18 @@ def phase_conditions(conditions: list[dict[str, Any]], phase: str, reason: str,
 
 # Waiting reasons of a container that will not fix themselves (the kubelet keeps retrying, the pod stays Pending
 # or not ready): shown in the parent's status instead of a bare "Pending".
-STUCK_REASONS = frozenset({"ImagePullBackOff", "ErrImagePull", "InvalidImageName", "ErrImageNeverPull",
-                           "CreateContainerConfigError", "CreateContainerError", "RunContainerError",
-                           "CrashLoopBackOff"})
+STUCK_REASONS = frozenset(
+    {
+        "ImagePullBackOff",
+        "ErrImagePull",
+        "InvalidImageName",
+        "ErrImageNeverPull",
+        "CreateContainerConfigError",
+        "CreateContainerError",
+        "RunContainerError",
+        "CrashLoopBackOff",
+    }
+)
 
 
 def waiting_unready(obj: dict[str, Any], grace_s: float = 0.0, now: dt.datetime | None = None) -> bool:
@@ -166,7 +189,10 @@ def pod_problem(pod: dict[str, Any]) -> tuple[str, str]:
             message = waiting.get("message", "")
             return reason, f"container {cs.get('name', '?')}" + (f": {message}" if message else "")
     for cond in status.get("conditions") or []:
-        if cond.get("type") == "PodScheduled" and cond.get("status") == "False" and \
-                cond.get("reason") == "Unschedulable":
+        if (
+            cond.get("type") == "PodScheduled"
+            and cond.get("status") == "False"
+            and cond.get("reason") == "Unschedulable"
+        ):
             return "Unschedulable", cond.get("message", "")
     return "", ""

@@ -43,8 +43,9 @@ PYTORCHJOB_NAME_LIMIT = NAME_LIMIT - len("-worker-") - 4
 NCCL_ENV = (("TORCH_NCCL_ASYNC_ERROR_HANDLING", "1"), ("NCCL_DEBUG", "WARN"))
 # Retry exits of the pod, not of our code: a pod evicted by a node drain or preemption (condition
 # DisruptionTarget) is replaced without using up the unit's attempt.
-DISRUPTION_POLICY = {"rules": [{"action": "Ignore", "onPodConditions": [{"type": "DisruptionTarget",
-                                                                         "status": "True"}]}]}
+DISRUPTION_POLICY = {
+    "rules": [{"action": "Ignore", "onPodConditions": [{"type": "DisruptionTarget", "status": "True"}]}]
+}
 
 R = TypeVar("R", bound=Resource)  # `for_cluster` returns the kind it is given
 
@@ -92,12 +93,24 @@ def pod_selector(child: dict[str, Any]) -> str:
 def owner_reference(owner: dict[str, Any]) -> dict[str, Any]:
     """The controller owner reference pointing at `owner` (a resource body with metadata.uid)."""
     meta = owner["metadata"]
-    return {"apiVersion": owner["apiVersion"], "kind": owner["kind"], "name": meta["name"], "uid": meta["uid"],
-            "controller": True, "blockOwnerDeletion": True}
+    return {
+        "apiVersion": owner["apiVersion"],
+        "kind": owner["kind"],
+        "name": meta["name"],
+        "uid": meta["uid"],
+        "controller": True,
+        "blockOwnerDeletion": True,
+    }
 
 
-def child_metadata(owner: dict[str, Any], unit_key: str, attempt: int, scheduling: Scheduling,
-                   settings: ClusterSettings, name_limit: int = NAME_LIMIT) -> dict[str, Any]:
+def child_metadata(
+    owner: dict[str, Any],
+    unit_key: str,
+    attempt: int,
+    scheduling: Scheduling,
+    settings: ClusterSettings,
+    name_limit: int = NAME_LIMIT,
+) -> dict[str, Any]:
     """Metadata of a child object: name, namespace, labels (incl. the Kueue queue), owner reference."""
     meta = owner["metadata"]
     labels = {
@@ -111,8 +124,11 @@ def child_metadata(owner: dict[str, Any], unit_key: str, attempt: int, schedulin
     queue = scheduling.queueName or settings.queue_name
     if queue:
         labels[QUEUE_LABEL] = queue
-    out: dict[str, Any] = {"name": child_name(owner["kind"], meta["name"], unit_key, attempt, name_limit),
-                           "labels": labels, "annotations": {"ldm.dev/unit-key": unit_key}}
+    out: dict[str, Any] = {
+        "name": child_name(owner["kind"], meta["name"], unit_key, attempt, name_limit),
+        "labels": labels,
+        "annotations": {"ldm.dev/unit-key": unit_key},
+    }
     if meta.get("namespace"):
         out["namespace"] = meta["namespace"]
     if meta.get("uid"):
@@ -129,8 +145,12 @@ def is_relative_path(uri: str) -> bool:
 def effective_storage(storage: StorageRef, settings: ClusterSettings) -> StorageRef:
     """On a cluster, a spec that kept the local default store uses the chart's store instead."""
     if storage.uri == DEFAULT_STORE and settings.storage_uri:
-        return StorageRef(uri=settings.storage_uri, endpoint=settings.s3_endpoint or None,
-                          region=settings.s3_region or None, secretName=settings.s3_secret or None)
+        return StorageRef(
+            uri=settings.storage_uri,
+            endpoint=settings.s3_endpoint or None,
+            region=settings.s3_region or None,
+            secretName=settings.s3_secret or None,
+        )
     return storage
 
 
@@ -144,12 +164,14 @@ def cluster_uri(uri: str, field: str, storage: StorageRef, settings: ClusterSett
     if not is_relative_path(uri):
         return uri
     if not settings.storage_uri:
-        raise SpecError(f"{field}: {uri!r} is a relative local path, which on a cluster would land on the pod's "
-                        "throwaway filesystem; give an s3:// URI, or install the chart with storage.uri set")
+        raise SpecError(
+            f"{field}: {uri!r} is a relative local path, which on a cluster would land on the pod's "
+            "throwaway filesystem; give an s3:// URI, or install the chart with storage.uri set"
+        )
     path = posixpath.normpath(uri)
     default = posixpath.normpath(DEFAULT_STORE)
     if path == default or path.startswith(default + "/"):
-        path = path[len(default):].lstrip("/")
+        path = path[len(default) :].lstrip("/")
     if path.startswith(".."):
         raise SpecError(f"{field}: {uri!r} points outside the store")
     base = storage.uri if not is_relative_path(storage.uri) else settings.storage_uri
@@ -198,8 +220,12 @@ def storage_env(storage: StorageRef, settings: ClusterSettings) -> tuple[list[di
 
 def container_security(read_only_root: bool, settings: ClusterSettings) -> dict[str, Any]:
     """Non-root, no privilege escalation, every capability dropped; the uid only when the chart sets one."""
-    out: dict[str, Any] = {"runAsNonRoot": True, "allowPrivilegeEscalation": False,
-                           "readOnlyRootFilesystem": read_only_root, "capabilities": {"drop": ["ALL"]}}
+    out: dict[str, Any] = {
+        "runAsNonRoot": True,
+        "allowPrivilegeEscalation": False,
+        "readOnlyRootFilesystem": read_only_root,
+        "capabilities": {"drop": ["ALL"]},
+    }
     if settings.run_as_user is not None:
         out["runAsUser"] = settings.run_as_user
     return out
@@ -211,9 +237,14 @@ def _resources(scheduling: Scheduling, default: dict[str, Any]) -> dict[str, Any
     return default
 
 
-def pod_spec(containers: list[dict[str, Any]], scheduling: Scheduling, settings: ClusterSettings,
-             init_containers: list[dict[str, Any]] | None = None, restart_policy: str = "Never",
-             extra_volumes: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+def pod_spec(
+    containers: list[dict[str, Any]],
+    scheduling: Scheduling,
+    settings: ClusterSettings,
+    init_containers: list[dict[str, Any]] | None = None,
+    restart_policy: str = "Never",
+    extra_volumes: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     """A pod spec with the cluster pass-throughs (node selector, tolerations, priority, pull secrets, the
     work units' ServiceAccount for IRSA / Workload Identity).
 
@@ -267,16 +298,24 @@ def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict
     `ldm.dev/read-only-root-filesystem: "false"` says it needs to write outside /tmp.
     """
     port = settings.env_server_port
-    read_only = settings.env_read_only_root and \
-        library.metadata.annotations.get(READ_ONLY_ROOT_ANNOTATION, "true").lower() != "false"
+    read_only = (
+        settings.env_read_only_root
+        and library.metadata.annotations.get(READ_ONLY_ROOT_ANNOTATION, "true").lower() != "false"
+    )
     return {
         "name": "env-server",
         "image": library_image(library, settings),
         "imagePullPolicy": settings.image_pull_policy,
         "restartPolicy": "Always",
         # The image's entrypoint is the env server (ldm_core/envs/server.py); these are its arguments.
-        "args": ["--listen", f"tcp://0.0.0.0:{port}", "--api", library.spec.api,
-                 "--imports", ",".join(library.spec.imports)],
+        "args": [
+            "--listen",
+            f"tcp://0.0.0.0:{port}",
+            "--api",
+            library.spec.api,
+            "--imports",
+            ",".join(library.spec.imports),
+        ],
         "env": [{"name": "HOME", "value": "/tmp"}, {"name": "PYTHONUNBUFFERED", "value": "1"}],
         "ports": [{"name": "env-server", "containerPort": port, "protocol": "TCP"}],
         "startupProbe": {"tcpSocket": {"port": port}, "periodSeconds": 2, "failureThreshold": 150},
@@ -286,12 +325,21 @@ def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict
     }
 
 
-def trainer_container(command: list[str], resource: Resource, args: list[str], settings: ClusterSettings,
-                      image: str | None = None, name: str = "trainer") -> dict[str, Any]:
+def trainer_container(
+    command: list[str],
+    resource: Resource,
+    args: list[str],
+    settings: ClusterSettings,
+    image: str | None = None,
+    name: str = "trainer",
+) -> dict[str, Any]:
     """The LDM container running `ldmctl <command…> --resource <json> <args…>`."""
     env, env_from = storage_env(resource.spec.storage, settings)
-    env += [{"name": "HOME", "value": "/tmp"}, {"name": "MPLCONFIGDIR", "value": "/tmp/matplotlib"},
-            {"name": "PYTHONUNBUFFERED", "value": "1"}]
+    env += [
+        {"name": "HOME", "value": "/tmp"},
+        {"name": "MPLCONFIGDIR", "value": "/tmp/matplotlib"},
+        {"name": "PYTHONUNBUFFERED", "value": "1"},
+    ]
     container: dict[str, Any] = {
         "name": name,
         "image": image or settings.trainer_image,
@@ -309,8 +357,16 @@ def trainer_container(command: list[str], resource: Resource, args: list[str], s
     return container
 
 
-def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: int, kind: str,
-             args: list[str], settings: ClusterSettings, library: EnvLibrary | None = None) -> dict[str, Any]:
+def unit_job(
+    owner: dict[str, Any],
+    resource: Resource,
+    unit_key: str,
+    attempt: int,
+    kind: str,
+    args: list[str],
+    settings: ClusterSettings,
+    library: EnvLibrary | None = None,
+) -> dict[str, Any]:
     """A batch/v1 Job for one work unit of `kind` (`ldmctl internal unit <kind> …`); with `library`, the
     library's env server rides along as sidecar.
 
@@ -345,8 +401,9 @@ def unit_job(owner: dict[str, Any], resource: Resource, unit_key: str, attempt: 
     }
 
 
-def unit_manifest(owner: dict[str, Any], resource: Resource, unit: Any, attempt: int,
-                  settings: ClusterSettings) -> dict[str, Any]:
+def unit_manifest(
+    owner: dict[str, Any], resource: Resource, unit: Any, attempt: int, settings: ClusterSettings
+) -> dict[str, Any]:
     """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): a PyTorchJob for pretraining,
     else a Job running `ldmctl internal unit <kind> --unit <json>`, with the unit's library's env server as its
     sidecar."""
@@ -354,8 +411,7 @@ def unit_manifest(owner: dict[str, Any], resource: Resource, unit: Any, attempt:
         return pytorchjob(owner, resource, attempt, settings)  # type: ignore[arg-type]
     lib_doc = unit.args.get("library")
     library = EnvLibrary.model_validate(lib_doc) if lib_doc else None
-    return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings,
-                    library=library)
+    return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings, library=library)
 
 
 def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
@@ -383,9 +439,9 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     if gpus:
         for part in ("requests", "limits"):
             resources.setdefault(part, {})["nvidia.com/gpu"] = str(gpus)
-    container = trainer_container(["internal", "pretrain"], job, [], settings,
-                                  image=spec.image or settings.pretrain_image,
-                                  name="pytorch")  # the training operator requires this container name
+    container = trainer_container(
+        ["internal", "pretrain"], job, [], settings, image=spec.image or settings.pretrain_image, name="pytorch"
+    )  # the training operator requires this container name
     # torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* set by the training operator.
     container["command"] = ["torchrun", "--no-python", *container["command"]]  # each worker runs ldmctl itself
     container["resources"] = resources
@@ -401,10 +457,16 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
 
     def replica(count: int) -> dict[str, Any]:
         # Each replica its own copy: no object shared between the two (nor YAML aliases when printed).
-        return copy.deepcopy({"replicas": count, "restartPolicy": "Never",
-                              "template": {"metadata": {"labels": template_labels},
-                                           "spec": pod_spec([container], spec.scheduling, settings,
-                                                            restart_policy="Never", extra_volumes=shm)}})
+        return copy.deepcopy(
+            {
+                "replicas": count,
+                "restartPolicy": "Never",
+                "template": {
+                    "metadata": {"labels": template_labels},
+                    "spec": pod_spec([container], spec.scheduling, settings, restart_policy="Never", extra_volumes=shm),
+                },
+            }
+        )
 
     replicas = {"Master": replica(1)}
     if spec.nodes > 1:
@@ -430,8 +492,13 @@ def owned_resource(owner: dict[str, Any], resource: Resource) -> dict[str, Any]:
     meta["name"] = child_resource_name(owner, meta["name"])
     if owner["metadata"].get("namespace"):
         meta["namespace"] = owner["metadata"]["namespace"]
-    meta.setdefault("labels", {}).update({"app.kubernetes.io/managed-by": MANAGED_BY, LABEL_KIND: owner["kind"],
-                                          LABEL_OWNER: dns_slug(owner["metadata"]["name"], 63)})
+    meta.setdefault("labels", {}).update(
+        {
+            "app.kubernetes.io/managed-by": MANAGED_BY,
+            LABEL_KIND: owner["kind"],
+            LABEL_OWNER: dns_slug(owner["metadata"]["name"], 63),
+        }
+    )
     if owner["metadata"].get("uid"):
         meta["labels"][LABEL_OWNER_UID] = owner["metadata"]["uid"]
         meta["ownerReferences"] = [owner_reference(owner)]

@@ -42,11 +42,12 @@ class ClusterSettings(BaseSettings):
     env_server_port: int = 5555
     env_read_only_root: bool = True
     trainer_resources: dict[str, Any] = Field(
-        default_factory=lambda: {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}})
+        default_factory=lambda: {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}
+    )
     envlib_resources: dict[str, Any] = Field(
-        default_factory=lambda: {"requests": {"cpu": "500m", "memory": "1Gi"}, "limits": {"memory": "2Gi"}})
-    pretrain_resources: dict[str, Any] = Field(
-        default_factory=lambda: {"requests": {"cpu": "8", "memory": "64Gi"}})
+        default_factory=lambda: {"requests": {"cpu": "500m", "memory": "1Gi"}, "limits": {"memory": "2Gi"}}
+    )
+    pretrain_resources: dict[str, Any] = Field(default_factory=lambda: {"requests": {"cpu": "8", "memory": "64Gi"}})
     max_retries: int = 2
     retry_backoff_s: float = 30.0
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).
@@ -62,11 +63,14 @@ class ClusterSettings(BaseSettings):
     stuck_after_s: float = 60.0  # a child unready this long has its pods checked for a waiting reason
 
     @classmethod
-    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
-                                   env_settings: PydanticBaseSettingsSource,
-                                   dotenv_settings: PydanticBaseSettingsSource,
-                                   file_secret_settings: PydanticBaseSettingsSource,
-                                   ) -> tuple[PydanticBaseSettingsSource, ...]:
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
         """Keyword arguments, then the process environment (no .env file, no secrets directory)."""
         return init_settings, _EnvSource(settings_cls)
 

@@ -89,8 +89,10 @@ def _name(obj: dict[str, Any]) -> str:
 
 
 def _errors(validator: Any, obj: dict[str, Any]) -> list[str]:
-    return [f"{'.'.join(str(p) for p in e.absolute_path) or '(root)'}: {e.message}"
-            for e in sorted(validator.iter_errors(obj), key=lambda e: list(map(str, e.absolute_path)))]
+    return [
+        f"{'.'.join(str(p) for p in e.absolute_path) or '(root)'}: {e.message}"
+        for e in sorted(validator.iter_errors(obj), key=lambda e: list(map(str, e.absolute_path)))
+    ]
 
 
 def _builtin_errors(obj: dict[str, Any]) -> list[str]:
@@ -111,8 +113,12 @@ def manifest_errors(obj: dict[str, Any]) -> list[str]:
     if api_version == "kubeflow.org/v1" and obj.get("kind") == "PyTorchJob":
         errors = _errors(_pytorchjob_validator(), obj)
         for rtype, rspec in obj.get("spec", {}).get("pytorchReplicaSpecs", {}).items():
-            template = {"apiVersion": "v1", "kind": "PodTemplate", "metadata": {"name": rtype.lower()},
-                        "template": copy.deepcopy(rspec.get("template", {}))}
+            template = {
+                "apiVersion": "v1",
+                "kind": "PodTemplate",
+                "metadata": {"name": rtype.lower()},
+                "template": copy.deepcopy(rspec.get("template", {})),
+            }
             errors += [f"spec.pytorchReplicaSpecs.{rtype}.{e}" for e in _builtin_errors(template)]
         return errors
     return _builtin_errors(obj)

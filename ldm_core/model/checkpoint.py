@@ -64,6 +64,7 @@ def load_model(where: str | Path | Store, device: torch.device | str = "cpu") ->
     model = LDM(cfg)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
-        raise CheckpointError(f"{store.url(WEIGHTS)} does not match its config: missing {missing[:5]}, "
-                              f"unexpected {unexpected[:5]}")
+        raise CheckpointError(
+            f"{store.url(WEIGHTS)} does not match its config: missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )
     return model.to(device).eval()

@@ -113,9 +113,14 @@ class ImageEncoder(nn.Module):
         super().__init__()
         c1, c2, c3 = channels
         self.convs = nn.Sequential(
-            nn.Conv2d(3, c1, 8, stride=4), nn.ReLU(),
-            nn.Conv2d(c1, c2, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(c2, c3, 3, stride=1), nn.ReLU(), nn.Flatten())
+            nn.Conv2d(3, c1, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(c1, c2, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(c2, c3, 3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
         self.out = nn.Linear(c3 * 4 * 4, dim)
 
     def forward(self, img: Tensor) -> Tensor:
@@ -405,6 +410,7 @@ class LDM(nn.Module):
     # -------------------------------------------------------------------------------------------- counting
     def param_breakdown(self) -> dict[str, int]:
         """Parameter counts: embeddings (tables, projection, image CNN, bias), backbone, decoder, total."""
+
         def count(module: nn.Module | None) -> int:
             return 0 if module is None else sum(p.numel() for p in module.parameters())
 
@@ -416,8 +422,9 @@ class LDM(nn.Module):
             "backbone": count(self.layers) + count(self.norm),
             "decoder": count(self.decoder),
         }
-        out["embeddings"] = sum(out[k] for k in ("embedding_tables", "embedding_projection", "image_encoder",
-                                                 "token_bias"))
+        out["embeddings"] = sum(
+            out[k] for k in ("embedding_tables", "embedding_projection", "image_encoder", "token_bias")
+        )
         out["total"] = out["embeddings"] + out["backbone"] + out["decoder"]
         return out
 
@@ -458,8 +465,9 @@ class ChunkedCrossEntropy(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, hidden: Tensor, weight: Tensor, target: Tensor, n_cls: Tensor, n_bins: int,
-                chunk: int) -> tuple[Tensor, Tensor]:
+    def forward(
+        ctx, hidden: Tensor, weight: Tensor, target: Tensor, n_cls: Tensor, n_bins: int, chunk: int
+    ) -> tuple[Tensor, Tensor]:
         """Summed cross-entropy over the real targets and the argmax prediction per (token, dim)."""
         n, a = target.shape
         need_grad = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
@@ -469,9 +477,9 @@ class ChunkedCrossEntropy(torch.autograd.Function):
         classes = torch.arange(n_bins, device=hidden.device)
         preds = []
         for s in range(0, n, chunk):
-            h, tgt = hidden[s:s + chunk], target[s:s + chunk]
+            h, tgt = hidden[s : s + chunk], target[s : s + chunk]
             logits = (h @ weight.t()).float().view(len(h), a, n_bins)
-            logits.masked_fill_(classes >= n_cls[s:s + chunk, :, None], float("-inf"))
+            logits.masked_fill_(classes >= n_cls[s : s + chunk, :, None], float("-inf"))
             lse = logits.logsumexp(-1)
             is_target = (tgt >= 0)[..., None]
             picked = logits.gather(-1, tgt.clamp_min(0)[..., None])
@@ -482,7 +490,7 @@ class ChunkedCrossEntropy(torch.autograd.Function):
                 g = (logits - lse[..., None]).exp_()
                 g.scatter_add_(-1, tgt.clamp_min(0)[..., None], -torch.ones_like(picked))
                 g = (g * is_target).view(len(h), a * n_bins)
-                grad_h[s:s + chunk] = g.to(h.dtype) @ weight.to(h.dtype)
+                grad_h[s : s + chunk] = g.to(h.dtype) @ weight.to(h.dtype)
                 grad_w += (g.t().to(h.dtype) @ h).float()
         ctx.save_for_backward(grad_h, grad_w)
         ctx.weight_dtype = weight.dtype

@@ -69,10 +69,10 @@ class Policy:
         self.act_low = torch.zeros(n, sp.MAX_ACT_DIMS)
         self.act_high = torch.zeros(n, sp.MAX_ACT_DIMS)
         for i, (ol, al) in enumerate(zip(obs_l, act_l)):
-            self.obs_sizes[i, :ol.dims] = torch.tensor(ol.sizes, dtype=torch.long)
-            self.act_sizes[i, :al.dims] = torch.tensor(al.sizes, dtype=torch.long)
-            self.act_low[i, :al.dims] = torch.tensor(al.low, dtype=torch.float32)
-            self.act_high[i, :al.dims] = torch.tensor(al.high, dtype=torch.float32)
+            self.obs_sizes[i, : ol.dims] = torch.tensor(ol.sizes, dtype=torch.long)
+            self.act_sizes[i, : al.dims] = torch.tensor(al.sizes, dtype=torch.long)
+            self.act_low[i, : al.dims] = torch.tensor(al.low, dtype=torch.float32)
+            self.act_high[i, : al.dims] = torch.tensor(al.high, dtype=torch.float32)
         self.has_image = torch.tensor([layout.image for layout in obs_l], dtype=torch.bool)
         dtype = next(self.model.parameters()).dtype
         self.cache = KVCache(cfg, n, dev, dtype)
@@ -85,9 +85,15 @@ class Policy:
 
     # ------------------------------------------------------------------------------------------------ act
     @torch.inference_mode()
-    def act(self, obs: Sequence[Any], prev_action: Sequence[Any] | None, prev_reward: Sequence[float],
-            prev_terminated: Sequence[bool], prev_truncated: Sequence[bool],
-            first: Sequence[bool] | None = None) -> list[Any]:
+    def act(
+        self,
+        obs: Sequence[Any],
+        prev_action: Sequence[Any] | None,
+        prev_reward: Sequence[float],
+        prev_terminated: Sequence[bool],
+        prev_truncated: Sequence[bool],
+        first: Sequence[bool] | None = None,
+    ) -> list[Any]:
         """One step for every env with ``obs[i] is not None``: append its transition, return its action."""
         if len(obs) != len(self.specs):
             raise ValueError(f"act got {len(obs)} observations for {len(self.specs)} envs (call reset first)")
@@ -114,13 +120,12 @@ class Policy:
 
     def _slide(self, i: int) -> None:
         keep = self.context - self.slide
-        self.tokens[i, :keep] = self.tokens[i, self.slide:].clone()
+        self.tokens[i, :keep] = self.tokens[i, self.slide :].clone()
         self.length[i] = keep
         if keep:
-            self.model.backbone(self.tokens[i:i + 1, :keep], cache=PrefillView(self.cache, i))
+            self.model.backbone(self.tokens[i : i + 1, :keep], cache=PrefillView(self.cache, i))
 
-    def _step_batch(self, rows: list[int], obs, prev_action, prev_reward, prev_terminated,
-                    prev_truncated) -> Batch:
+    def _step_batch(self, rows: list[int], obs, prev_action, prev_reward, prev_terminated, prev_truncated) -> Batch:
         n = len(rows)
         first = torch.tensor([int(self.length[i]) == 0 for i in rows])
         obs_t = torch.zeros(n, 1, sp.MAX_OBS_DIMS)
@@ -132,22 +137,33 @@ class Policy:
         for j, i in enumerate(rows):
             obs_space, act_space = self.specs[i]
             vec, img = sp.flatten_obs(obs_space, obs[i])
-            obs_t[j, 0, :vec.shape[0]] = torch.from_numpy(vec)
+            obs_t[j, 0, : vec.shape[0]] = torch.from_numpy(vec)
             if img is not None and image is not None:
                 image[j, 0] = torch.tensor(img)
             if not first[j]:
                 if prev_action is None or prev_action[i] is None:
                     raise ValueError(f"env {i}: prev_action is required once its context holds a transition")
-                act_t[j, 0, :self.act_dims[i]] = torch.from_numpy(sp.flatten_action(act_space, prev_action[i]))
+                act_t[j, 0, : self.act_dims[i]] = torch.from_numpy(sp.flatten_action(act_space, prev_action[i]))
                 reward[j, 0] = float(prev_reward[i])
                 term[j, 0] = bool(prev_terminated[i])
                 trunc[j, 0] = bool(prev_truncated[i])
         batch = Batch(
-            obs=obs_t, obs_sizes=self.obs_sizes[rows], image=image, has_image=self.has_image[rows],
-            prev_action=act_t, prev_reward=reward, prev_terminated=term, prev_truncated=trunc,
-            first=first[:, None], act_sizes=self.act_sizes[rows], act_low=self.act_low[rows],
-            act_high=self.act_high[rows], target=torch.zeros(n, 1, sp.MAX_ACT_DIMS),
-            valid=torch.ones(n, 1, dtype=torch.bool), env_index=torch.tensor(rows))
+            obs=obs_t,
+            obs_sizes=self.obs_sizes[rows],
+            image=image,
+            has_image=self.has_image[rows],
+            prev_action=act_t,
+            prev_reward=reward,
+            prev_terminated=term,
+            prev_truncated=trunc,
+            first=first[:, None],
+            act_sizes=self.act_sizes[rows],
+            act_low=self.act_low[rows],
+            act_high=self.act_high[rows],
+            target=torch.zeros(n, 1, sp.MAX_ACT_DIMS),
+            valid=torch.ones(n, 1, dtype=torch.bool),
+            env_index=torch.tensor(rows),
+        )
         return batch.to(self.device)
 
     def _decode(self, rows: list[int], logits: torch.Tensor, n_envs: int) -> list[Any]:
@@ -160,5 +176,5 @@ class Policy:
         vec = torch.where(sizes == 0, cont, classes.float()).cpu().numpy().astype(np.float64)
         out: list[Any] = [None] * n_envs
         for j, i in enumerate(rows):
-            out[i] = sp.unflatten_action(self.specs[i][1], vec[j, :self.act_dims[i]])
+            out[i] = sp.unflatten_action(self.specs[i][1], vec[j, : self.act_dims[i]])
         return out

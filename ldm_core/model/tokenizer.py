@@ -126,8 +126,9 @@ def decode_action(idx: torch.Tensor, low: torch.Tensor, high: torch.Tensor, cfg:
     return value.clamp(min=low, max=high)
 
 
-def action_class_range(low: torch.Tensor, high: torch.Tensor,
-                       cfg: TokenizerConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def action_class_range(
+    low: torch.Tensor, high: torch.Tensor, cfg: TokenizerConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The valid classes [first, last] of continuous action dims with these bounds: the bins holding ``low`` and
     ``high`` (the whole grid for unbounded dims and for the linear code). The deployment mask keeps these."""
     return encode_action(low, low, high, cfg), encode_action(high, low, high, cfg)
@@ -140,5 +141,6 @@ def encode_category(name: str, x: torch.Tensor, sizes: torch.Tensor, where: torc
     if bool(bad.any()):
         pos = tuple(int(i) for i in bad.nonzero()[0])
         raise TokenizationError(
-            f"{name} at index {pos} holds {float(x[pos])}, not a category index in [0, {int(sizes[pos])})")
+            f"{name} at index {pos} holds {float(x[pos])}, not a category index in [0, {int(sizes[pos])})"
+        )
     return idx.clamp(0, MAX_CATEGORIES - 1)

@@ -42,8 +42,10 @@ def newest_dataset(store_uri: str) -> tuple[FoundDataset, list[FoundDataset]]:
     """(the newest curated dataset of the store, every dataset found); NoDataset when there is none."""
     found = list_datasets(open_store(store_uri))
     if not found:
-        raise NoDataset(f"no curated dataset in {store_uri} (looked for {layout.dataset_key('<name>')}): run a "
-                        "CandidateSweep or `ldmctl dataset build` first, or pass --dataset")
+        raise NoDataset(
+            f"no curated dataset in {store_uri} (looked for {layout.dataset_key('<name>')}): run a "
+            "CandidateSweep or `ldmctl dataset build` first, or pass --dataset"
+        )
     return found[-1], found
 
 

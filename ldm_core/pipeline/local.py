@@ -42,14 +42,17 @@ console = Console(stderr=True)
 
 def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> None:
     """Write why a worker failed (error line and traceback) at `key`."""
-    record = {"error": f"{type(exc).__name__}: {exc}",
-              "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
+    record = {
+        "error": f"{type(exc).__name__}: {exc}",
+        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+    }
     store_of(StorageRef.model_validate(storage)).put_json(key, record)
 
 
 # --- the process pool -------------------------------------------------------------------------------------
-def _child(target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None,
-           cpus: set[int] | None) -> None:
+def _child(
+    target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None, cpus: set[int] | None
+) -> None:
     procs.worker_setup()  # dies with its parent, SIGTERM runs cleanup (ldm_core.procs)
     if cpus is not None:
         os.sched_setaffinity(0, cpus)
@@ -92,7 +95,7 @@ def cpu_shares(width: int) -> list[set[int]] | None:
     if len(cpus) < width:
         return [{cpus[k % len(cpus)]} for k in range(width)]
     size = len(cpus) // width
-    return [set(cpus[k * size:(k + 1) * size]) for k in range(width)]
+    return [set(cpus[k * size : (k + 1) * size]) for k in range(width)]
 
 
 class Pool:
@@ -111,8 +114,12 @@ class Pool:
     def spawn(self, tag: Any, target: Callable[..., None], args: tuple) -> None:
         """Start `target(*args, cpus)` in a new process on a free slot."""
         slot = min(set(range(self.width)) - {s for _, s in self.running.values()})
-        proc = self.ctx.Process(target=target, args=(*args, self.shares[slot] if self.shares else None),
-                                daemon=False, name=procs.describe(tag))
+        proc = self.ctx.Process(
+            target=target,
+            args=(*args, self.shares[slot] if self.shares else None),
+            daemon=False,
+            name=procs.describe(tag),
+        )
         proc.start()
         self.running[proc] = (tag, slot)
 
@@ -131,8 +138,15 @@ def run_jobs(jobs: Sequence[Job], parallelism: int | None, title: str) -> dict[s
     {label: error} of failures."""
     pool = Pool(min(parallelism or os.cpu_count() or 1, max(len(jobs), 1)))
     queue, failed = list(jobs), {}
-    with Progress(TextColumn(f"[bold]{title}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  TextColumn("{task.description}"), console=console, transient=False) as progress:
+    with Progress(
+        TextColumn(f"[bold]{title}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.description}"),
+        console=console,
+        transient=False,
+    ) as progress:
         task = progress.add_task("", total=len(jobs))
         while queue or pool.running:
             while queue and pool.free():
@@ -181,8 +195,10 @@ def resolver(documents: Sequence[Resource], stores: Callable[[], Sequence[Store]
             except ObjectNotFound:
                 continue
             return EnvLibrary.model_validate({"metadata": {"name": name}, "spec": catalog["spec"]})
-        raise SpecError(f"spec.library: no EnvLibrary {name!r} in the file, in a probe catalog of the store, or "
-                        f"built in ({', '.join(sorted(builtin))})")
+        raise SpecError(
+            f"spec.library: no EnvLibrary {name!r} in the file, in a probe catalog of the store, or "
+            f"built in ({', '.join(sorted(builtin))})"
+        )
 
     return resolve
 
@@ -234,9 +250,15 @@ class LocalExecutor:
             elif (o, uid) in self.in_flight or a.retry_at > time.monotonic():
                 states[uid] = machine.UnitState("running")
         # a local trainer evaluates its own snapshots in processes (ldm_core.evaluate.progress)
-        return machine.Observed(self.open_store, self.library, states,
-                                {k: s.phase for k, s in self.steps.items()}, self.items,
-                                default_parallelism=self.pool.width, evaluate_snapshots=False)
+        return machine.Observed(
+            self.open_store,
+            self.library,
+            states,
+            {k: s.phase for k, s in self.steps.items()},
+            self.items,
+            default_parallelism=self.pool.width,
+            evaluate_snapshots=False,
+        )
 
     def _apply(self, owner: tuple[str, str], step: machine.Step) -> bool:
         moved = False
@@ -272,13 +294,21 @@ class LocalExecutor:
             console.print(f"[red]failed[/] {owner[0]}/{owner[1]} {unit.kind} {unit.id}: {reason}", highlight=False)
         else:
             a.retry_at = time.monotonic() + self.backoff_s * 2 ** (a.count - 1)
-            console.print(f"[yellow]retrying[/] {owner[0]}/{owner[1]} {unit.kind} {unit.id} "
-                          f"(attempt {a.count + 1}): {reason}", highlight=False)
+            console.print(
+                f"[yellow]retrying[/] {owner[0]}/{owner[1]} {unit.kind} {unit.id} (attempt {a.count + 1}): {reason}",
+                highlight=False,
+            )
 
     def run(self) -> dict[tuple[str, str], machine.Step]:
         """Step and run until every resource is terminal or waits on something no unit here will produce."""
-        with Progress(TextColumn("[bold]{task.fields[name]}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), TextColumn("{task.description}"), console=console) as bar:
+        with Progress(
+            TextColumn("[bold]{task.fields[name]}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.description}"),
+            console=console,
+        ) as bar:
             tasks: dict[tuple[str, str], Any] = {}
             while True:
                 moved = False
@@ -312,8 +342,10 @@ class LocalExecutor:
 def run_resources(resources: Sequence[Resource], parallelism: int | None = None) -> dict[str, Any]:
     """Run every resource of a file with one local executor → {"Kind/name": status summary}."""
     steps = LocalExecutor(list(resources), parallelism).run()
-    return {f"{k}/{n}": {"phase": s.phase, "reason": s.reason, "message": s.message, "progress": s.progress,
-                         **s.status} for (k, n), s in steps.items()}
+    return {
+        f"{k}/{n}": {"phase": s.phase, "reason": s.reason, "message": s.message, "progress": s.progress, **s.status}
+        for (k, n), s in steps.items()
+    }
 
 
 def require(steps: dict[tuple[str, str], machine.Step], key: tuple[str, str]) -> machine.Step:
@@ -340,10 +372,14 @@ def sweep_summary(resource: CandidateSweep, steps: dict[tuple[str, str], machine
     runs_failed = {rid: s.message for (k, rid), s in steps.items() if k == "RefPolicyRun" and s.phase == "Failed"}
     dataset = store.get_json(layout.dataset_key(resource.spec.dataset or name))
     return {
-        "sweep": name, "trials": len(result["trials"]) + len(result["failed"]),
+        "sweep": name,
+        "trials": len(result["trials"]) + len(result["failed"]),
         "trials_failed": {f["id"]: f.get("error", "failed") for f in result["failed"]},
-        "selection": result["selection"], "points": result["ranking"]["points"], "reference_runs": len(run_ids),
-        "runs_failed": runs_failed, "dataset": step.status["dataset"],
+        "selection": result["selection"],
+        "points": result["ranking"]["points"],
+        "reference_runs": len(run_ids),
+        "runs_failed": runs_failed,
+        "dataset": step.status["dataset"],
         "dataset_runs_included": sum(r["included"] for r in dataset["runs"]),
     }
 

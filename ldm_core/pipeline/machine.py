@@ -182,8 +182,7 @@ def _unit_stage(t: Tally, what: str, limit: int | None = None, reason: str = "Un
         uid, why = next(iter(t.failed.items()))
         return Step("Failed", f"{what.capitalize()}Failed", f"{what} {uid}: {why}", t.progress(what))
     if not t.settled:
-        return Step("Running", reason, f"{len(t.running)} {what} unit(s) running", t.progress(what),
-                    t.launch(limit))
+        return Step("Running", reason, f"{len(t.running)} {what} unit(s) running", t.progress(what), t.launch(limit))
     return None
 
 
@@ -191,9 +190,14 @@ def _unit_stage(t: Tally, what: str, limit: int | None = None, reason: str = "Un
 def catalog_summary(catalog: Mapping[str, Any]) -> dict[str, Any]:
     """The short form of a probe catalog for a status (env counts, failures)."""
     envs = catalog.get("envs", [])
-    return {"library": catalog.get("library"), "envs": len(envs), "ok": sum(bool(r.get("ok")) for r in envs),
-            "failed": sum(not r.get("ok") for r in envs), "error": catalog.get("error"),
-            "failures": {r["id"]: r.get("error") for r in envs if not r.get("ok")}}
+    return {
+        "library": catalog.get("library"),
+        "envs": len(envs),
+        "ok": sum(bool(r.get("ok")) for r in envs),
+        "failed": sum(not r.get("ok") for r in envs),
+        "error": catalog.get("error"),
+        "failures": {r["id"]: r.get("error") for r in envs if not r.get("ok")},
+    }
 
 
 def library_step(lib: EnvLibrary, obs: Observed) -> Step:
@@ -204,8 +208,13 @@ def library_step(lib: EnvLibrary, obs: Observed) -> Step:
     if pending:
         return pending
     summary = catalog_summary(store.get_json(probe.done_key))
-    return Step("Succeeded", "Probed", f"{summary['ok']}/{summary['envs']} envs passed the checks", "probe 1/1",
-                status={"summary": summary, "catalog": store.url(probe.done_key)})
+    return Step(
+        "Succeeded",
+        "Probed",
+        f"{summary['ok']}/{summary['envs']} envs passed the checks",
+        "probe 1/1",
+        status={"summary": summary, "catalog": store.url(probe.done_key)},
+    )
 
 
 # --- CandidateSweep -----------------------------------------------------------------------------------------
@@ -215,8 +224,9 @@ def probe_for(sweep: CandidateSweep, library: EnvLibrary) -> EnvLibrary:
     s = sweep.spec
     if s.envs and s.refEnvs:
         envs = list(dict.fromkeys([*s.envs, *s.refEnvs]))
-        spec = library.spec.model_copy(update={"envIds": envs, "envPrefix": None, "envRegex": None,
-                                               "maxEnvs": len(envs), "storage": s.storage})
+        spec = library.spec.model_copy(
+            update={"envIds": envs, "envPrefix": None, "envRegex": None, "maxEnvs": len(envs), "storage": s.storage}
+        )
     else:
         spec = library.spec.model_copy(update={"storage": s.storage})
     return library.model_copy(update={"spec": spec})
@@ -244,8 +254,12 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
     catalog = store.get_json(probe.done_key)
     pool = plan.catalog_spaces(catalog)
     if not pool:
-        return Step("Failed", "NoEnvs", f"library {s.library} has no env that passed the probe: "
-                    f"{catalog_summary(catalog)['failures'] or catalog.get('error')}")
+        return Step(
+            "Failed",
+            "NoEnvs",
+            f"library {s.library} has no env that passed the probe: "
+            f"{catalog_summary(catalog)['failures'] or catalog.get('error')}",
+        )
     try:
         envs = plan.pick_envs(s.envs, list(pool), s.maxEnvs, s.library)
         ref_envs = plan.pick_envs(s.refEnvs, list(pool), s.maxRefEnvs, s.library)
@@ -254,22 +268,34 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
     spaces = {e: pool[e] for e in envs}
 
     trials = plan.plan_trials(sweep, spaces)
-    unit_list = [U.trial_unit(name, library, t.env_id, t.candidate, t.seed, t.budget, t.num_envs, s.storage)
-                 for t in trials]
+    unit_list = U.trial_units(
+        name, library, [(t.env_id, t.candidate, t.seed, t.budget, t.num_envs) for t in trials], s.storage
+    )
     t = tally(unit_list, store, obs)
     if not t.settled:
-        return Step("Running", "TrialsRunning", f"{len(t.running)} trials running, {len(t.failed)} failed",
-                    t.progress("trials"), t.launch(limit))
+        return Step(
+            "Running",
+            "TrialsRunning",
+            f"{len(t.running)} trials running, {len(t.failed)} failed",
+            t.progress("trials"),
+            t.launch(limit),
+        )
     # A trial lost to a passing fault (its retries ran out: storage outage, dead worker) is missing, not a verdict:
     # never rank on a subset of the trials because of it. Deterministic failures are ranked without, and listed.
     lost = [u.id for u in unit_list if u.id in t.failed and not (_failure(store, u) or {}).get("deterministic")]
     if lost:
-        return Step("Failed", "TrialsMissing", f"{len(lost)} of {len(unit_list)} trials have no result after their "
-                    f"retries (first: {lost[0]}: {t.failed[lost[0]]}); not ranking on a subset — apply again to "
-                    f"resume, finished trials are kept", t.progress("trials"))
+        return Step(
+            "Failed",
+            "TrialsMissing",
+            f"{len(lost)} of {len(unit_list)} trials have no result after their "
+            f"retries (first: {lost[0]}: {t.failed[lost[0]]}); not ranking on a subset — apply again to "
+            f"resume, finished trials are kept",
+            t.progress("trials"),
+        )
     actions: list[Action] = []
-    rank = U.rank_unit(sweep, [(u.env_id, u.candidate, u.seed) for u in trials],
-                       plan.incompatible_pairs(sweep, spaces), t.failed)
+    rank = U.rank_unit(
+        sweep, [(u.env_id, u.candidate, u.seed) for u in trials], plan.incompatible_pairs(sweep, spaces), t.failed
+    )
     pending = _unit_stage(tally([rank], store, obs), "ranking")
     if pending:
         pending.progress = f"{t.progress('trials')}, {pending.progress}"
@@ -277,8 +303,9 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
     result = store.get_json(rank.done_key)
     progress = t.progress("trials")
     if not result["selection"]:
-        return Step("Failed", "NoSelection", f"no trial produced a score; failures: {result['failed']}", progress,
-                    actions)
+        return Step(
+            "Failed", "NoSelection", f"no trial produced a score; failures: {result['failed']}", progress, actions
+        )
 
     runs = plan.plan_ref_runs(sweep, result, {e: pool[e] for e in ref_envs}, store)
     run_ids = [r.metadata.name for r in runs]
@@ -301,11 +328,23 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
     status = {"selected": result["selection"], "refRuns": sorted(run_ids)}
     progress += f", refruns {len(done)}/{len(runs)}"
     if active or missing:
-        return Step("Running", "RefRunsRunning", f"{len(active) + len(missing)} reference runs not done, "
-                    f"{len(failed)} failed", progress, actions, status)
+        return Step(
+            "Running",
+            "RefRunsRunning",
+            f"{len(active) + len(missing)} reference runs not done, {len(failed)} failed",
+            progress,
+            actions,
+            status,
+        )
     if failed and not done:
-        return Step("Failed", "RefRunsFailed", f"every reference run failed: {', '.join(failed)}", progress,
-                    actions, {**status, "refRunsFailed": failed})
+        return Step(
+            "Failed",
+            "RefRunsFailed",
+            f"every reference run failed: {', '.join(failed)}",
+            progress,
+            actions,
+            {**status, "refRunsFailed": failed},
+        )
 
     dataset = s.dataset or name
     curate = U.curate_unit(dataset, [name], s.storage, s.curation.model_dump())
@@ -314,9 +353,15 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
         pending.actions = actions + pending.actions
         pending.progress, pending.status = progress + ", " + pending.progress, status
         return pending
-    return Step("Succeeded", "Completed", f"dataset {dataset} curated from {len(done)} reference runs"
-                + (f" ({len(failed)} failed: {', '.join(failed)})" if failed else ""), progress, actions,
-                {**status, "dataset": store.url(curate.done_key), **({"refRunsFailed": failed} if failed else {})})
+    return Step(
+        "Succeeded",
+        "Completed",
+        f"dataset {dataset} curated from {len(done)} reference runs"
+        + (f" ({len(failed)} failed: {', '.join(failed)})" if failed else ""),
+        progress,
+        actions,
+        {**status, "dataset": store.url(curate.done_key), **({"refRunsFailed": failed} if failed else {})},
+    )
 
 
 # --- RefPolicyRun -------------------------------------------------------------------------------------------
@@ -328,9 +373,17 @@ def refrun_step(run: RefPolicyRun, obs: Observed) -> Step:
     if pending:
         return pending
     manifest = store.get_json(unit.done_key)
-    return Step("Succeeded", "Completed", "shards written", "run 1/1",
-                status={"runId": manifest.get("run_id"), "transitions": manifest.get("transitions"),
-                        "manifest": store.url(unit.done_key)})
+    return Step(
+        "Succeeded",
+        "Completed",
+        "shards written",
+        "run 1/1",
+        status={
+            "runId": manifest.get("run_id"),
+            "transitions": manifest.get("transitions"),
+            "manifest": store.url(unit.done_key),
+        },
+    )
 
 
 # --- PretrainJob --------------------------------------------------------------------------------------------
@@ -352,19 +405,23 @@ def dataset_location(job: PretrainJob) -> tuple[StorageRef, str]:
 def _curation_of(sweeps: Sequence[str], obs: Observed) -> dict[str, Any]:
     """The curation settings for a dataset over several sweeps: the final-policy check only if every sweep asks
     for it, the first sweep's tolerance."""
-    specs = [obs.resources[("CandidateSweep", n)].spec.curation for n in sweeps
-             if ("CandidateSweep", n) in obs.resources]
+    specs = [
+        obs.resources[("CandidateSweep", n)].spec.curation for n in sweeps if ("CandidateSweep", n) in obs.resources
+    ]
     if not specs:
         return {}
-    return {"finalPolicyCheck": all(c.finalPolicyCheck for c in specs),
-            "finalPolicyTolerance": specs[0].finalPolicyTolerance}
+    return {
+        "finalPolicyCheck": all(c.finalPolicyCheck for c in specs),
+        "finalPolicyTolerance": specs[0].finalPolicyTolerance,
+    }
 
 
 def _dataset_libraries(ds_ref: StorageRef, ds_key: str, obs: Observed) -> dict[str, EnvLibrary]:
     """The libraries of the included runs of the job's dataset, resolved (what an evaluation unit carries)."""
     manifest = obs.open_store(ds_ref).get_json(ds_key)
-    return {lib: obs.library(lib) for lib in sorted({r["library"] for r in manifest.get("runs", [])
-                                                      if r.get("included")})}
+    return {
+        lib: obs.library(lib) for lib in sorted({r["library"] for r in manifest.get("runs", []) if r.get("included")})
+    }
 
 
 def snapshot_steps(out_store: Store) -> tuple[list[int], set[int]]:
@@ -381,8 +438,13 @@ def snapshot_steps(out_store: Store) -> tuple[list[int], set[int]]:
     return sorted(saved), evaluated & saved
 
 
-def _snapshot_stage(job: PretrainJob, out_store: Store, libraries: Callable[[], dict[str, EnvLibrary]],
-                    obs: Observed, training_done: bool) -> Step | None:
+def _snapshot_stage(
+    job: PretrainJob,
+    out_store: Store,
+    libraries: Callable[[], dict[str, EnvLibrary]],
+    obs: Observed,
+    training_done: bool,
+) -> Step | None:
     """Evaluation during training (`spec.evaluateEvery`) as units: one per snapshot without its evaluation, at
     most `spec.evaluateParallelism` in flight; once training is done and every snapshot is evaluated, the unit
     that writes the progress report. None where the trainer evaluates its own (`obs.evaluate_snapshots` false)
@@ -397,12 +459,19 @@ def _snapshot_stage(job: PretrainJob, out_store: Store, libraries: Callable[[], 
     status: dict[str, Any] = {"snapshots": {"saved": len(saved), "evaluated": len(evaluated) + len(t.done)}}
     if t.failed and training_done:
         uid, why = next(iter(t.failed.items()))
-        return Step("Failed", "ProgressEvaluationFailed", f"evaluation during training {uid}: {why}", progress,
-                    status=status)
+        return Step(
+            "Failed", "ProgressEvaluationFailed", f"evaluation during training {uid}: {why}", progress, status=status
+        )
     if not t.settled:
         failed = f", {len(t.failed)} failed" if t.failed else ""
-        return Step("Running", "EvaluatingSnapshots", f"{len(t.running)} snapshot evaluation(s) running{failed}",
-                    progress, t.launch(job.spec.evaluateParallelism), status)
+        return Step(
+            "Running",
+            "EvaluatingSnapshots",
+            f"{len(t.running)} snapshot evaluation(s) running{failed}",
+            progress,
+            t.launch(job.spec.evaluateParallelism),
+            status,
+        )
     if not training_done or not saved:
         return Step("Succeeded", "NothingToDo", "", progress, status=status)
     report = U.progress_report_unit(job)
@@ -428,8 +497,14 @@ def _alongside(main: Step, snapshots: Step | None) -> Step:
         return Step(main.phase, main.reason, main.message, progress, main.actions, status)
     if main.phase == "Succeeded":
         return Step(snapshots.phase, snapshots.reason, snapshots.message, progress, snapshots.actions, status)
-    return Step(main.phase, main.reason, f"{main.message}; {snapshots.message}", progress,
-                main.actions + snapshots.actions, status)
+    return Step(
+        main.phase,
+        main.reason,
+        f"{main.message}; {snapshots.message}",
+        progress,
+        main.actions + snapshots.actions,
+        status,
+    )
 
 
 def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
@@ -448,12 +523,18 @@ def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
             return Step("Failed", "SweepFailed", f"CandidateSweep {', '.join(failed)} failed", "dataset")
         waiting = [n for n, p in phases.items() if p != "Succeeded"]
         if waiting:
-            return Step("Pending", "WaitingForSweeps", f"waiting for CandidateSweep {', '.join(waiting)}",
-                        f"sweeps {len(phases) - len(waiting)}/{len(phases)}")
+            return Step(
+                "Pending",
+                "WaitingForSweeps",
+                f"waiting for CandidateSweep {', '.join(waiting)}",
+                f"sweeps {len(phases) - len(waiting)}/{len(phases)}",
+            )
         dataset = layout.dataset_name_of_key(ds_key)
         if dataset is None:
-            raise SpecError(f"PretrainJob/{name}: spec.dataset must be <store>/datasets/<name>[/manifest.json] "
-                            f"when spec.sweeps is set, got {job.spec.dataset!r}")
+            raise SpecError(
+                f"PretrainJob/{name}: spec.dataset must be <store>/datasets/<name>[/manifest.json] "
+                f"when spec.sweeps is set, got {job.spec.dataset!r}"
+            )
         curate = U.curate_unit(dataset, list(job.spec.sweeps), ds_ref, _curation_of(job.spec.sweeps, obs))
         pending = _unit_stage(tally([curate], ds_store, obs), "curation")
         if pending:
@@ -465,27 +546,36 @@ def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
     libraries = functools.cache(lambda: _dataset_libraries(ds_ref, ds_key, obs))
     train = U.pretrain_unit(job)
     pending = _unit_stage(tally([train], out_store, obs), "pretrain")
-    snapshots = None if pending is not None and pending.phase == "Failed" else \
-        _snapshot_stage(job, out_store, libraries, obs, training_done=pending is None)
+    snapshots = (
+        None
+        if pending is not None and pending.phase == "Failed"
+        else _snapshot_stage(job, out_store, libraries, obs, training_done=pending is None)
+    )
     if pending:
         return _alongside(pending, snapshots)
     status = {"model": out_store.url(layout.MODEL)}
     if job.spec.evaluation is None:
-        return _alongside(Step("Succeeded", "Completed", "pretraining finished", "pretrain 1/1", status=status),
-                          snapshots)
+        return _alongside(
+            Step("Succeeded", "Completed", "pretraining finished", "pretrain 1/1", status=status), snapshots
+        )
     evaluation = U.evaluate_unit(job, libraries())
     pending = _unit_stage(tally([evaluation], out_store, obs), "evaluation")
     if pending:
         pending.status = status
         return _alongside(pending, snapshots)
-    status.update(evaluation=out_store.url(evaluation.done_key),
-                  report=out_store.url(layout.report_prefix(name) + "report.md"))
-    return _alongside(Step("Succeeded", "Completed", "pretrained and evaluated", "pretrain 1/1, evaluation 1/1",
-                           status=status), snapshots)
+    status.update(
+        evaluation=out_store.url(evaluation.done_key), report=out_store.url(layout.report_prefix(name) + "report.md")
+    )
+    return _alongside(
+        Step("Succeeded", "Completed", "pretrained and evaluated", "pretrain 1/1, evaluation 1/1", status=status),
+        snapshots,
+    )
 
 
 STEPS: dict[str, Callable[[Any, Observed], Step]] = {
-    "EnvLibrary": library_step, "CandidateSweep": sweep_step, "RefPolicyRun": refrun_step,
+    "EnvLibrary": library_step,
+    "CandidateSweep": sweep_step,
+    "RefPolicyRun": refrun_step,
     "PretrainJob": pretrain_step,
 }
 

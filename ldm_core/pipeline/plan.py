@@ -67,8 +67,11 @@ class TrialUnit:
 def catalog_spaces(catalog: Mapping[str, Any]) -> dict[str, tuple[SpaceDoc, SpaceDoc]]:
     """env id → (observation space, action space) JSON descriptions of the usable envs of a probe catalog
     (`ldm_core.envs.probe`, `catalogs/<library>.json`; usable: both spaces fit the model's layout)."""
-    return {r["id"]: (r["observation_space"], r["action_space"])
-            for r in catalog["envs"] if r.get("ok") and r.get("usable", True)}
+    return {
+        r["id"]: (r["observation_space"], r["action_space"])
+        for r in catalog["envs"]
+        if r.get("ok") and r.get("usable", True)
+    }
 
 
 def pick_envs(requested: Sequence[str], available: Sequence[str], limit: int, salt: str) -> list[str]:
@@ -117,8 +120,9 @@ def plan_trials(sweep: CandidateSweep, env_spaces: EnvSpaces) -> list[TrialUnit]
         obs, act = env_spaces[env]
         for cid in sweep_candidates(sweep):
             if incompatibility(get_candidate(cid), obs, act) is None:
-                units += [TrialUnit(sweep.metadata.name, s.library, env, cid, seed, s.budget, s.numEnvs)
-                          for seed in s.seeds]
+                units += [
+                    TrialUnit(sweep.metadata.name, s.library, env, cid, seed, s.budget, s.numEnvs) for seed in s.seeds
+                ]
     return units
 
 
@@ -127,8 +131,9 @@ def pending(units: Sequence[TrialUnit], store: Store) -> list[TrialUnit]:
     return [u for u in units if not store.exists(u.key)]
 
 
-def plan_ref_runs(sweep: CandidateSweep, result: Mapping[str, Any], env_spaces: EnvSpaces,
-                  store: Store | None = None) -> list[RefPolicyRun]:
+def plan_ref_runs(
+    sweep: CandidateSweep, result: Mapping[str, Any], env_spaces: EnvSpaces, store: Store | None = None
+) -> list[RefPolicyRun]:
     """One RefPolicyRun per (reference env, candidate of its top-N backfilled from the ranking), named by its run id
     (`ldm_core.autorl.selection`: each env gets topN compatible candidates; with `store` and the final-policy
     check on, a candidate whose finished run there fails the check is replaced by the next one).
@@ -157,12 +162,21 @@ def plan_ref_runs(sweep: CandidateSweep, result: Mapping[str, Any], env_spaces: 
 
         for cid in per_env_candidates(order, s.topN, compatible, rejected):
             name = run_name(cid)
-            spec = RefPolicyRunSpec(library=s.library, envId=env, candidate=cid, budget=budget, numEnvs=s.numEnvs,
-                                    seed=seed, sweep=sweep.metadata.name, storage=s.storage,
-                                    scheduling=s.scheduling)
+            spec = RefPolicyRunSpec(
+                library=s.library,
+                envId=env,
+                candidate=cid,
+                budget=budget,
+                numEnvs=s.numEnvs,
+                seed=seed,
+                sweep=sweep.metadata.name,
+                storage=s.storage,
+                scheduling=s.scheduling,
+            )
             labels = {"ldm.dev/sweep": sweep.metadata.name, "ldm.dev/candidate": cid}
-            runs.append(RefPolicyRun(metadata=Metadata(name=name, namespace=sweep.metadata.namespace,
-                                                       labels=labels), spec=spec))
+            runs.append(
+                RefPolicyRun(metadata=Metadata(name=name, namespace=sweep.metadata.namespace, labels=labels), spec=spec)
+            )
     return runs
 
 

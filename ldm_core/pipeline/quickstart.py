@@ -61,27 +61,55 @@ class SuiteLibrary:
 # final deterministic policy is worth imitating (docs/quickstart.md, "Why these envs"). Candidates: the
 # paper's ids; the sweep ranks them and the top-N compatible ones train the reference runs of every env.
 SUITE: tuple[SuiteLibrary, ...] = (
-    SuiteLibrary("classic-control", ("CartPole-v1", "Acrobot-v1"), ("CartPole-v1", "Acrobot-v1"), ("C8", "C10"),
-                 budget=4000, ref_budget=50000, num_envs=4, top_n=1),
-    SuiteLibrary("mujoco", ("InvertedPendulum-v5",), ("InvertedPendulum-v5",), ("C8", "C10"),
-                 budget=4000, ref_budget=24000, num_envs=4, top_n=1),
-    SuiteLibrary("toy-text", ("Taxi-v4",), ("Taxi-v4",), ("C7", "C8"),
-                 budget=4000, ref_budget=40000, num_envs=4, top_n=1),
-    SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("MiniGrid-Empty-5x5-v0", "MiniGrid-Empty-Random-5x5-v0"),
-                 ("C8", "C10"), budget=4000, ref_budget=20000, num_envs=2, top_n=1),
+    SuiteLibrary(
+        "classic-control",
+        ("CartPole-v1", "Acrobot-v1"),
+        ("CartPole-v1", "Acrobot-v1"),
+        ("C8", "C10"),
+        budget=4000,
+        ref_budget=50000,
+        num_envs=4,
+        top_n=1,
+    ),
+    SuiteLibrary(
+        "mujoco",
+        ("InvertedPendulum-v5",),
+        ("InvertedPendulum-v5",),
+        ("C8", "C10"),
+        budget=4000,
+        ref_budget=24000,
+        num_envs=4,
+        top_n=1,
+    ),
+    SuiteLibrary(
+        "toy-text", ("Taxi-v4",), ("Taxi-v4",), ("C7", "C8"), budget=4000, ref_budget=40000, num_envs=4, top_n=1
+    ),
+    SuiteLibrary(
+        "minigrid",
+        ("MiniGrid-Empty-5x5-v0",),
+        ("MiniGrid-Empty-5x5-v0", "MiniGrid-Empty-Random-5x5-v0"),
+        ("C8", "C10"),
+        budget=4000,
+        ref_budget=20000,
+        num_envs=2,
+        top_n=1,
+    ),
 )
 
 # The small model and schedule of the quickstart (CPU, minutes) and the paper's (GPU nodes, days).
-QUICK_PRETRAIN: dict[str, Any] = dict(preset="tiny", context=64, steps=600, batchSize=32, lr=1e-3, checkpointEvery=200,
-                      sampling="runs", seed=0)
-FULL_PRETRAIN: dict[str, Any] = dict(preset="308M", steps=100_000, batchSize=1024, lr=2.5e-4, checkpointEvery=1000,
-                     sampling="runs", seed=0)
+QUICK_PRETRAIN: dict[str, Any] = dict(
+    preset="tiny", context=64, steps=600, batchSize=32, lr=1e-3, checkpointEvery=200, sampling="runs", seed=0
+)
+FULL_PRETRAIN: dict[str, Any] = dict(
+    preset="308M", steps=100_000, batchSize=1024, lr=2.5e-4, checkpointEvery=1000, sampling="runs", seed=0
+)
 QUICK_EVAL = EvaluationSpec(rollouts=2, episodes=10, maxStepsPerEpisode=500)
 FULL_EVAL = EvaluationSpec(rollouts=2, episodes=10)
 
 
-def build_resources(store_uri: str = DEFAULT_STORE, full: bool = False, name: str = NAME,
-                    suite: Sequence[SuiteLibrary] = SUITE) -> list[Resource]:
+def build_resources(
+    store_uri: str = DEFAULT_STORE, full: bool = False, name: str = NAME, suite: Sequence[SuiteLibrary] = SUITE
+) -> list[Resource]:
     """The quickstart's resources: one CandidateSweep per suite library, then the PretrainJob (with evaluation)
     that curates their reference runs into its dataset — what `ldmctl apply -f FILE --local` runs too.
 
@@ -93,17 +121,33 @@ def build_resources(store_uri: str = DEFAULT_STORE, full: bool = False, name: st
     out: list[Resource] = []
     for lib in suite:
         spec = CandidateSweepSpec(
-            library=lib.library, envs=[] if full else list(lib.envs), maxEnvs=5,
-            candidates=[] if full else list(lib.candidates), budget=3_000_000 if full else lib.budget,
-            refBudget=3_000_000 if full else lib.ref_budget, numEnvs=lib.num_envs, topN=3 if full else lib.top_n,
-            refEnvs=[] if full else list(lib.ref_envs), maxRefEnvs=250, storage=storage)
+            library=lib.library,
+            envs=[] if full else list(lib.envs),
+            maxEnvs=5,
+            candidates=[] if full else list(lib.candidates),
+            budget=3_000_000 if full else lib.budget,
+            refBudget=3_000_000 if full else lib.ref_budget,
+            numEnvs=lib.num_envs,
+            topN=3 if full else lib.top_n,
+            refEnvs=[] if full else list(lib.ref_envs),
+            maxRefEnvs=250,
+            storage=storage,
+        )
         out.append(CandidateSweep(metadata=Metadata(name=f"{name}-{lib.library}"), spec=spec))
     pretrain = FULL_PRETRAIN if full else QUICK_PRETRAIN
-    out.append(PretrainJob(
-        metadata=Metadata(name=name),
-        spec=PretrainJobSpec(dataset=layout.dataset_uri(store_uri, name), sweeps=[s.metadata.name for s in out],
-                             output=layout.model_output_uri(store_uri, name), storage=storage,
-                             evaluation=FULL_EVAL if full else QUICK_EVAL, **pretrain)))
+    out.append(
+        PretrainJob(
+            metadata=Metadata(name=name),
+            spec=PretrainJobSpec(
+                dataset=layout.dataset_uri(store_uri, name),
+                sweeps=[s.metadata.name for s in out],
+                output=layout.model_output_uri(store_uri, name),
+                storage=storage,
+                evaluation=FULL_EVAL if full else QUICK_EVAL,
+                **pretrain,
+            ),
+        )
+    )
     return out
 
 
@@ -122,20 +166,24 @@ def to_yaml(resources: Sequence[Resource]) -> str:
     docs = [r.model_dump(mode="json", exclude={"status"}, exclude_unset=True) for r in resources]
     for doc, r in zip(docs, resources):  # apiVersion/kind are defaults, never "set"
         doc["apiVersion"], doc["kind"] = r.apiVersion, r.kind
-    return yaml.safe_dump_all([{k: d[k] for k in ("apiVersion", "kind", "metadata", "spec")} for d in docs],
-                              sort_keys=False)
+    return yaml.safe_dump_all(
+        [{k: d[k] for k in ("apiVersion", "kind", "metadata", "spec")} for d in docs], sort_keys=False
+    )
 
 
 def _split(resources: Sequence[Resource]) -> tuple[list[EnvLibrary], list[CandidateSweep], PretrainJob]:
     libraries = [r for r in resources if isinstance(r, EnvLibrary)]
     sweeps = [r for r in resources if isinstance(r, CandidateSweep)]
     jobs = [r for r in resources if isinstance(r, PretrainJob)]
-    others = [f"{r.kind}/{r.metadata.name}" for r in resources
-              if not isinstance(r, (EnvLibrary, CandidateSweep, PretrainJob))]
+    others = [
+        f"{r.kind}/{r.metadata.name}" for r in resources if not isinstance(r, (EnvLibrary, CandidateSweep, PretrainJob))
+    ]
     if len(jobs) != 1 or not sweeps or others:
-        raise SpecError(f"a pipeline file needs CandidateSweeps and exactly one PretrainJob (and optionally the "
-                        f"EnvLibraries they use); got {len(sweeps)} sweeps, {len(jobs)} PretrainJobs"
-                        + (f", and unsupported {others}" if others else ""))
+        raise SpecError(
+            f"a pipeline file needs CandidateSweeps and exactly one PretrainJob (and optionally the "
+            f"EnvLibraries they use); got {len(sweeps)} sweeps, {len(jobs)} PretrainJobs"
+            + (f", and unsupported {others}" if others else "")
+        )
     return libraries, sweeps, jobs[0]
 
 
@@ -162,8 +210,10 @@ def dataset_name(job: PretrainJob) -> str:
     if parts[-1].endswith(".json"):
         parts = parts[:-1]
     if len(parts) < 2 or parts[-2] != "datasets":
-        raise SpecError(f"PretrainJob/{job.metadata.name}: spec.dataset must be <store>/datasets/<name>"
-                        f"[/manifest.json] in a pipeline file, got {job.spec.dataset!r}")
+        raise SpecError(
+            f"PretrainJob/{job.metadata.name}: spec.dataset must be <store>/datasets/<name>"
+            f"[/manifest.json] in a pipeline file, got {job.spec.dataset!r}"
+        )
     return parts[-1]
 
 
@@ -204,8 +254,9 @@ class _StageClock:
         return None
 
 
-def _executor(resources: Sequence[Resource], libraries: Sequence[EnvLibrary],
-              clock: _StageClock | None = None) -> dict[tuple[str, str], machine.Step]:
+def _executor(
+    resources: Sequence[Resource], libraries: Sequence[EnvLibrary], clock: _StageClock | None = None
+) -> dict[tuple[str, str], machine.Step]:
     """Run `resources` with the local executor (one worker per core; each sweep's `parallelism` is the
     planner's)."""
     from ldm_core.pipeline.local import LocalExecutor
@@ -229,12 +280,18 @@ def _dataset_summary(job: PretrainJob, store: Store) -> dict[str, Any]:
 
     ds = load_dataset(store, dataset_name(job))
     if not ds.included:
-        raise RuntimeError(f"dataset {dataset_name(job)}: curation kept no run: "
-                           + "; ".join(f"{r.run_id}: {r.reason}" for r in ds.runs))
-    return {"dataset": job.spec.dataset, "runs": len(ds.runs), "included": len(ds.included),
-            "envs": len({f"{r.library}/{r.env_id}" for r in ds.included}),
-            "transitions": sum(r.transitions for r in ds.included),
-            "dropped": {r.run_id: r.reason for r in ds.runs if not r.included}}
+        raise RuntimeError(
+            f"dataset {dataset_name(job)}: curation kept no run: "
+            + "; ".join(f"{r.run_id}: {r.reason}" for r in ds.runs)
+        )
+    return {
+        "dataset": job.spec.dataset,
+        "runs": len(ds.runs),
+        "included": len(ds.included),
+        "envs": len({f"{r.library}/{r.env_id}" for r in ds.included}),
+        "transitions": sum(r.transitions for r in ds.included),
+        "dropped": {r.run_id: r.reason for r in ds.runs if not r.included},
+    }
 
 
 def _evaluation_summary(job: PretrainJob) -> dict[str, Any]:
@@ -260,8 +317,7 @@ def run_pipeline(resources: Sequence[Resource]) -> dict[str, Any]:
     store = open_store(uris.pop(), endpoint=job.spec.storage.endpoint, region=job.spec.storage.region)
     dataset_name(job)
     if not job.spec.sweeps:
-        job = job.model_copy(update={"spec": job.spec.model_copy(update={"sweeps": [s.metadata.name
-                                                                                     for s in sweeps]})})
+        job = job.model_copy(update={"spec": job.spec.model_copy(update={"sweeps": [s.metadata.name for s in sweeps]})})
     from ldm_core.pipeline.local import require, sweep_summary
 
     clock = _StageClock([s.metadata.name for s in sweeps], job.metadata.name)

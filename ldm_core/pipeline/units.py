@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import traceback
-from collections.abc import Callable, Container, Mapping
+from collections.abc import Callable, Container, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -34,10 +34,17 @@ EXIT_DETERMINISTIC = 2
 
 # Exception classes (by name, so that this module imports none of their heavy modules) whose repetition with the
 # same arguments gives the same error.
-DETERMINISTIC_ERRORS = frozenset({
-    "SpecError", "ValidationError", "IncompatibleCandidate", "RunFailed", "EvaluationError", "UnknownEnv",
-    "DeterministicError",
-})
+DETERMINISTIC_ERRORS = frozenset(
+    {
+        "SpecError",
+        "ValidationError",
+        "IncompatibleCandidate",
+        "RunFailed",
+        "EvaluationError",
+        "UnknownEnv",
+        "DeterministicError",
+    }
+)
 # Env-server error messages that name a spec problem rather than a passing fault.
 _DETERMINISTIC_MESSAGES = ("not registered", "doesn't exist", "unknown env", "no registered env", "namenotfound")
 
@@ -58,8 +65,13 @@ class Unit:
 
     def to_json(self) -> dict[str, Any]:
         """The unit as a JSON document (what `--unit` receives)."""
-        return {"kind": self.kind, "id": self.id, "args": self.args, "done_key": self.done_key,
-                "failure_key": self.failure_key}
+        return {
+            "kind": self.kind,
+            "id": self.id,
+            "args": self.args,
+            "done_key": self.done_key,
+            "failure_key": self.failure_key,
+        }
 
     def arg(self) -> str:
         """Compact JSON for a command line."""
@@ -71,8 +83,13 @@ class Unit:
         d = json.loads(doc) if isinstance(doc, str) else doc
         if d.get("kind") not in UNIT_KINDS:
             raise DeterministicError(f"--unit: kind must be one of {', '.join(UNIT_KINDS)}, got {d.get('kind')!r}")
-        return cls(kind=d["kind"], id=d["id"], args=dict(d.get("args") or {}), done_key=d.get("done_key", ""),
-                   failure_key=d.get("failure_key", ""))
+        return cls(
+            kind=d["kind"],
+            id=d["id"],
+            args=dict(d.get("args") or {}),
+            done_key=d.get("done_key", ""),
+            failure_key=d.get("failure_key", ""),
+        )
 
     @property
     def storage(self) -> StorageRef:
@@ -104,8 +121,13 @@ def _storage_doc(ref: StorageRef) -> dict[str, Any]:
 def probe_unit(library: EnvLibrary, storage: StorageRef) -> Unit:
     """Probe `library` and write its catalog into `storage`."""
     name = library.metadata.name
-    return Unit("probe", "probe", {"library": library_doc(library), "storage": _storage_doc(storage)},
-                layout.catalog_key(name), layout.catalog_failure_key(name))
+    return Unit(
+        "probe",
+        "probe",
+        {"library": library_doc(library), "storage": _storage_doc(storage)},
+        layout.catalog_key(name),
+        layout.catalog_failure_key(name),
+    )
 
 
 def trial_id(env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
@@ -120,17 +142,49 @@ def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int
     return f"{dns_slug(f'{library}-{env_id}', 30)}-{candidate.lower()}-s{seed}-{short_digest(key, 10)}"
 
 
-def trial_unit(sweep: str, library: EnvLibrary, env_id: str, candidate: str, seed: int, budget: int,
-               num_envs: int, storage: StorageRef) -> Unit:
+def trial_unit(
+    sweep: str,
+    library: EnvLibrary,
+    env_id: str,
+    candidate: str,
+    seed: int,
+    budget: int,
+    num_envs: int,
+    storage: StorageRef,
+) -> Unit:
     """One trial of a sweep: a candidate trained on an env with one seed (a changed budget is a new trial)."""
-    tid = trial_id(env_id, candidate, seed, budget, num_envs)
-    args = {"sweep": sweep, "library": library_doc(library), "env_id": env_id, "candidate": candidate,
-            "seed": seed, "budget": budget, "num_envs": num_envs, "storage": _storage_doc(storage)}
-    return Unit("trial", tid, args, layout.trial_key(sweep, tid), layout.trial_failure_key(sweep, tid))
+    return trial_units(sweep, library, [(env_id, candidate, seed, budget, num_envs)], storage)[0]
 
 
-def rank_unit(sweep: CandidateSweep, trials: list[tuple[str, str, int]], incompatible: list[dict[str, str]],
-              errors: Mapping[str, str]) -> Unit:
+def trial_units(
+    sweep: str, library: EnvLibrary, trials: Sequence[tuple[str, str, int, int, int]], storage: StorageRef
+) -> list[Unit]:
+    """The trials (env id, candidate, seed, budget, sub-envs) of a sweep as units. Their library and storage
+    documents are built once and shared: a sweep of 10,000 trials is planned on every pass."""
+    lib, store = library_doc(library), _storage_doc(storage)
+    out = []
+    for env_id, candidate, seed, budget, num_envs in trials:
+        tid = trial_id(env_id, candidate, seed, budget, num_envs)
+        args = {
+            "sweep": sweep,
+            "library": lib,
+            "env_id": env_id,
+            "candidate": candidate,
+            "seed": seed,
+            "budget": budget,
+            "num_envs": num_envs,
+            "storage": store,
+        }
+        out.append(Unit("trial", tid, args, layout.trial_key(sweep, tid), layout.trial_failure_key(sweep, tid)))
+    return out
+
+
+def rank_unit(
+    sweep: CandidateSweep,
+    trials: list[tuple[str, str, int]],
+    incompatible: list[dict[str, str]],
+    errors: Mapping[str, str],
+) -> Unit:
     """Rank a sweep's trials (pairwise Welch tests, `ldm_core.autorl.ranking`) into its `result.json`.
 
     `trials`: the planned (env, candidate, seed) triples (budget, sub-envs and library are the sweep's);
@@ -139,24 +193,41 @@ def rank_unit(sweep: CandidateSweep, trials: list[tuple[str, str, int]], incompa
     name = sweep.metadata.name
     doc = sweep.model_dump(mode="json", exclude={"status"}, exclude_none=True)
     doc["metadata"] = {"name": name}
-    args = {"sweep": doc, "trials": [list(t) for t in trials], "incompatible": list(incompatible),
-            "errors": dict(errors), "storage": _storage_doc(sweep.spec.storage)}
+    args = {
+        "sweep": doc,
+        "trials": [list(t) for t in trials],
+        "incompatible": list(incompatible),
+        "errors": dict(errors),
+        "storage": _storage_doc(sweep.spec.storage),
+    }
     return Unit("rank", "rank", args, layout.sweep_result_key(name), layout.sweep_rank_failure_key(name))
 
 
 def refrun_unit(spec: RefPolicyRunSpec, library: EnvLibrary) -> Unit:
     """One reference-policy run."""
     run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget, spec.numEnvs)
-    args = {"spec": spec.model_dump(mode="json", exclude_none=True), "library": library_doc(library),
-            "storage": _storage_doc(spec.storage)}
+    args = {
+        "spec": spec.model_dump(mode="json", exclude_none=True),
+        "library": library_doc(library),
+        "storage": _storage_doc(spec.storage),
+    }
     return Unit("refrun", "refrun", args, layout.manifest_key(run_id), layout.run_failure_key(run_id))
 
 
 def curate_unit(dataset: str, sweeps: list[str], storage: StorageRef, curation: dict[str, Any] | None = None) -> Unit:
     """Curate the reference runs of `sweeps` into dataset `dataset` (`curation`: a sweep's `spec.curation`)."""
-    return Unit("curate", "curate", {"dataset": dataset, "sweeps": list(sweeps), "storage": _storage_doc(storage),
-                                     "curation": dict(curation or {})},
-                layout.dataset_key(dataset), layout.dataset_failure_key(dataset))
+    return Unit(
+        "curate",
+        "curate",
+        {
+            "dataset": dataset,
+            "sweeps": list(sweeps),
+            "storage": _storage_doc(storage),
+            "curation": dict(curation or {}),
+        },
+        layout.dataset_key(dataset),
+        layout.dataset_failure_key(dataset),
+    )
 
 
 def _job_doc(job: PretrainJob) -> dict[str, Any]:
@@ -173,15 +244,23 @@ def output_ref(job: PretrainJob) -> StorageRef:
 
 def pretrain_unit(job: PretrainJob) -> Unit:
     """Pretrain the job's model (done once the final model's config is in the output store)."""
-    return Unit("pretrain", "pretrain", {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
-                layout.MODEL_CONFIG, layout.pretrain_failure_key("pretrain"))
+    return Unit(
+        "pretrain",
+        "pretrain",
+        {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
+        layout.MODEL_CONFIG,
+        layout.pretrain_failure_key("pretrain"),
+    )
 
 
 def evaluate_unit(job: PretrainJob, libraries: Mapping[str, EnvLibrary]) -> Unit:
     """Evaluate the job's model by its `spec.evaluation` on the dataset's envs (`libraries` resolved)."""
     name = job.metadata.name
-    args = {"job": _job_doc(job), "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
-            "storage": _storage_doc(output_ref(job))}
+    args = {
+        "job": _job_doc(job),
+        "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
+        "storage": _storage_doc(output_ref(job)),
+    }
     return Unit("evaluate", "evaluate", args, layout.evaluation_key(name), layout.evaluation_failure_key(name))
 
 
@@ -191,17 +270,30 @@ PROGRESS_REPORT_ID = "progress-report"
 def progress_unit(job: PretrainJob, step: int, libraries: Mapping[str, EnvLibrary]) -> Unit:
     """Evaluate the snapshot of `step` (evaluation during training, `spec.evaluateEvery`) by `spec.evaluation`
     on the dataset's envs (`libraries` resolved), as `ldm_core.evaluate.progress` does locally."""
-    args = {"job": _job_doc(job), "step": step,
-            "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
-            "storage": _storage_doc(output_ref(job))}
-    return Unit("progress", f"progress-{step:08d}", args, layout.progress_evaluation_key(step),
-                layout.progress_evaluation_failure_key(step))
+    args = {
+        "job": _job_doc(job),
+        "step": step,
+        "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
+        "storage": _storage_doc(output_ref(job)),
+    }
+    return Unit(
+        "progress",
+        f"progress-{step:08d}",
+        args,
+        layout.progress_evaluation_key(step),
+        layout.progress_evaluation_failure_key(step),
+    )
 
 
 def progress_report_unit(job: PretrainJob) -> Unit:
     """Write the training-progress figure of the job (`progress/report/`) from its evaluated snapshots."""
-    return Unit("progress", PROGRESS_REPORT_ID, {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
-                layout.progress_report_key("json"), layout.pretrain_failure_key(PROGRESS_REPORT_ID))
+    return Unit(
+        "progress",
+        PROGRESS_REPORT_ID,
+        {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
+        layout.progress_report_key("json"),
+        layout.pretrain_failure_key(PROGRESS_REPORT_ID),
+    )
 
 
 # --- running a unit ---------------------------------------------------------------------------------------
@@ -224,8 +316,15 @@ def _run_trial(unit: Unit, store: Store) -> dict[str, Any]:
     from ldm_core.autorl.trial import run_trial
 
     a = unit.args
-    result = run_trial(unit.id, _library(a["library"]), a["env_id"], a["candidate"], int(a["seed"]),
-                       int(a["budget"]), int(a["num_envs"]))
+    result = run_trial(
+        unit.id,
+        _library(a["library"]),
+        a["env_id"],
+        a["candidate"],
+        int(a["seed"]),
+        int(a["budget"]),
+        int(a["num_envs"]),
+    )
     store.put_json(unit.done_key, result.to_json())
     return {"trial": unit.id, "score": result.score, "result": store.url(unit.done_key)}
 
@@ -237,8 +336,10 @@ def _run_rank(unit: Unit, store: Store) -> dict[str, Any]:
     a = unit.args
     sweep = CandidateSweep.model_validate(a["sweep"])
     s = sweep.spec
-    trials = [TrialUnit(sweep.metadata.name, s.library, env, cid, int(seed), s.budget, s.numEnvs)
-              for env, cid, seed in a["trials"]]
+    trials = [
+        TrialUnit(sweep.metadata.name, s.library, env, cid, int(seed), s.budget, s.numEnvs)
+        for env, cid, seed in a["trials"]
+    ]
     result = sweep_result(sweep, trials, store, a.get("incompatible", []), a.get("errors", {}))
     store.put_json(unit.done_key, result)
     return {"sweep": sweep.metadata.name, "selection": result["selection"], "result": store.url(unit.done_key)}
@@ -247,11 +348,17 @@ def _run_rank(unit: Unit, store: Store) -> dict[str, Any]:
 def _run_refrun(unit: Unit, store: Store) -> dict[str, Any]:
     from ldm_core.autorl.refrun import run_reference
 
-    manifest = run_reference(RefPolicyRunSpec.model_validate(unit.args["spec"]), store,
-                             library=_library(unit.args["library"]))
-    return {"run_id": manifest.run_id, "transitions": manifest.transitions,
-            "first10_mean": manifest.stats.first10_mean, "last10_mean": manifest.stats.last10_mean,
-            "improvement_p": manifest.stats.improvement_p, "manifest": store.url(unit.done_key)}
+    manifest = run_reference(
+        RefPolicyRunSpec.model_validate(unit.args["spec"]), store, library=_library(unit.args["library"])
+    )
+    return {
+        "run_id": manifest.run_id,
+        "transitions": manifest.transitions,
+        "first10_mean": manifest.stats.first10_mean,
+        "last10_mean": manifest.stats.last10_mean,
+        "improvement_p": manifest.stats.improvement_p,
+        "manifest": store.url(unit.done_key),
+    }
 
 
 def _run_curate(unit: Unit, store: Store) -> dict[str, Any]:
@@ -259,10 +366,19 @@ def _run_curate(unit: Unit, store: Store) -> dict[str, Any]:
     from ldm_core.specs.sweep import Curation
 
     curation = Curation.model_validate(unit.args.get("curation") or {})
-    ds = build_dataset(store, unit.args["dataset"], sweeps=unit.args["sweeps"],
-                       final_policy_check=curation.finalPolicyCheck, final_tolerance=curation.finalPolicyTolerance)
-    return {"dataset": store.url(unit.done_key), "runs": len(ds.runs), "included": len(ds.included),
-            "transitions": sum(r.transitions for r in ds.included)}
+    ds = build_dataset(
+        store,
+        unit.args["dataset"],
+        sweeps=unit.args["sweeps"],
+        final_policy_check=curation.finalPolicyCheck,
+        final_tolerance=curation.finalPolicyTolerance,
+    )
+    return {
+        "dataset": store.url(unit.done_key),
+        "runs": len(ds.runs),
+        "included": len(ds.included),
+        "transitions": sum(r.transitions for r in ds.included),
+    }
 
 
 def _run_pretrain(unit: Unit, store: Store) -> dict[str, Any]:
@@ -291,8 +407,15 @@ def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
 
     job = PretrainJob.model_validate(unit.args["job"])
     model_uri, out = resolve_model(job.spec.output)
-    result = evaluate_model(model_uri, job.spec.dataset, job.spec.evaluation or EvaluationSpec(), out,
-                            job.metadata.name, progress=False, make_env=_env_opener(unit))
+    result = evaluate_model(
+        model_uri,
+        job.spec.dataset,
+        job.spec.evaluation or EvaluationSpec(),
+        out,
+        job.metadata.name,
+        progress=False,
+        make_env=_env_opener(unit),
+    )
     return report_summary(out, result)
 
 
@@ -306,8 +429,14 @@ def _run_progress(unit: Unit, store: Store) -> dict[str, Any]:
 
 
 RUNNERS: dict[str, Callable[[Unit, Store], dict[str, Any]]] = {
-    "probe": _run_probe, "trial": _run_trial, "rank": _run_rank, "refrun": _run_refrun, "curate": _run_curate,
-    "pretrain": _run_pretrain, "evaluate": _run_evaluate, "progress": _run_progress,
+    "probe": _run_probe,
+    "trial": _run_trial,
+    "rank": _run_rank,
+    "refrun": _run_refrun,
+    "curate": _run_curate,
+    "pretrain": _run_pretrain,
+    "evaluate": _run_evaluate,
+    "progress": _run_progress,
 }
 
 
@@ -334,8 +463,9 @@ def is_done(unit: Unit, store: Store, present: Container[str] | None = None) -> 
         return False
     if wanted.envIds and not wanted.envPrefix and not wanted.envRegex:
         return set(wanted.envIds) <= {r.get("id") for r in catalog.get("envs", [])}
-    return probed.model_dump(include=set(_SELECTION) - {"storage"}) == \
-        wanted.model_dump(include=set(_SELECTION) - {"storage"})
+    return probed.model_dump(include=set(_SELECTION) - {"storage"}) == wanted.model_dump(
+        include=set(_SELECTION) - {"storage"}
+    )
 
 
 def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
@@ -348,15 +478,19 @@ def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
     from ldm_core.leases import run_claimed
 
     try:  # under the unit's lease: two runs of one spec never run a unit twice (ldm_core.leases)
-        claimed = run_claimed(store, u.done_key or u.failure_key, lambda: RUNNERS[u.kind](u, store),
-                              done=lambda: is_done(u, store))
+        claimed = run_claimed(
+            store, u.done_key or u.failure_key, lambda: RUNNERS[u.kind](u, store), done=lambda: is_done(u, store)
+        )
     except BaseException as exc:
         if not isinstance(exc, (KeyboardInterrupt, SystemExit)):
             record_failure(store, u, exc)
         raise
     if not claimed.ran:
-        return {"unit": u.id, "skipped": f"done by another run ({claimed.holder or 'meanwhile'})",
-                "result": store.url(u.done_key)}
+        return {
+            "unit": u.id,
+            "skipped": f"done by another run ({claimed.holder or 'meanwhile'})",
+            "result": store.url(u.done_key),
+        }
     summary = cast(dict[str, Any], claimed.value)  # what RUNNERS[u.kind] returned
     if u.failure_key:
         store.delete(u.failure_key)
@@ -374,9 +508,13 @@ def is_deterministic(exc: BaseException) -> bool:
 
 def failure_record(unit: Unit, exc: BaseException) -> dict[str, Any]:
     """What is stored about a failed attempt: the error line, whether it is deterministic, the traceback."""
-    return {"unit": unit.id, "kind": unit.kind, "error": f"{type(exc).__name__}: {exc}",
-            "deterministic": is_deterministic(exc),
-            "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))}
+    return {
+        "unit": unit.id,
+        "kind": unit.kind,
+        "error": f"{type(exc).__name__}: {exc}",
+        "deterministic": is_deterministic(exc),
+        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
+    }
 
 
 def record_failure(store: Store, unit: Unit, exc: BaseException) -> None:

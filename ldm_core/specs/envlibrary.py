@@ -38,11 +38,14 @@ class EnvLibrarySpec(Strict):
     makeKwargs: dict[str, Any] = Field(default_factory=dict, description="kwargs passed to every make()")
     wrappers: list[str] = Field(default_factory=list, description="'module:Class' wrappers applied after make()")
     learnerWrappers: list[LearnerWrapper] = Field(
-        default_factory=list, description="wrappers of the learner's view only (e.g. ALE: 84x84 grey frames, 4 "
-                                          "stacked, clipped rewards); the recorder records the env's own observation")
+        default_factory=list,
+        description="wrappers of the learner's view only (e.g. ALE: 84x84 grey frames, 4 "
+        "stacked, clipped rewards); the recorder records the env's own observation",
+    )
     maxEpisodeSteps: int | None = Field(default=None, ge=1, description="override of the TimeLimit")
     defaultMaxEpisodeSteps: int | None = Field(
-        default=None, ge=1, description="TimeLimit of the envs registered without one (the probe lists them)")
+        default=None, ge=1, description="TimeLimit of the envs registered without one (the probe lists them)"
+    )
     image: str | None = Field(default=None, description="container image on Kubernetes")
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)

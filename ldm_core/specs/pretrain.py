@@ -28,44 +28,67 @@ class PretrainJobSpec(Strict):
 
     dataset: str = Field(description="URI of the dataset manifest written by `ldmctl dataset build`")
     sweeps: list[str] = Field(
-        default_factory=list, description="CandidateSweeps whose reference runs are curated into `dataset` "
-        "(<storage.uri>/datasets/<name>/manifest.json) once they succeeded; empty: `dataset` must exist")
+        default_factory=list,
+        description="CandidateSweeps whose reference runs are curated into `dataset` "
+        "(<storage.uri>/datasets/<name>/manifest.json) once they succeeded; empty: `dataset` must exist",
+    )
     output: str = Field(default="./ldm-store/models/ldm", description="URI for checkpoints and metrics")
     preset: Literal["tiny", "32M", "70M", "308M", "736M"] = "308M"
     context: int | None = Field(default=None, ge=2, description="override of the preset's context length")
     actionEncoding: Literal["mu-law", "linear"] = Field(
-        default="mu-law", description="continuous-action code: the paper's fixed μ-law grid with the bins outside "
-                                      "the Box masked, or linear bins inside the Box (docs/pretraining.md)")
+        default="mu-law",
+        description="continuous-action code: the paper's fixed μ-law grid with the bins outside "
+        "the Box masked, or linear bins inside the Box (docs/pretraining.md)",
+    )
     steps: int = Field(default=100_000, ge=1)
-    batchSize: int | None = Field(default=None, ge=1, description="global batch in sequences; default: the preset's "
-                                                               "(1024; 384 for 736M, as in the paper)")
+    batchSize: int | None = Field(
+        default=None,
+        ge=1,
+        description="global batch in sequences; default: the preset's (1024; 384 for 736M, as in the paper)",
+    )
     microBatchSize: int | None = Field(default=None, ge=1, description="per-process batch; accumulation fills the rest")
     lr: float = Field(default=2.5e-4, gt=0)
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = Field(default=1e-8, gt=0)
-    weightDecay: float = Field(default=0.01, ge=0, description="AdamW decay of the matmul weights (torch's default; "
-                                                              "norms, biases and lookup tables: none; docs/choices.md)")
+    weightDecay: float = Field(
+        default=0.01,
+        ge=0,
+        description="AdamW decay of the matmul weights (torch's default; "
+        "norms, biases and lookup tables: none; docs/choices.md)",
+    )
     warmupSteps: int = Field(default=0, ge=0)
     gradClip: float | None = Field(default=1.0, gt=0)
     sampling: Literal["runs", "transitions", "temperature"] = Field(
-        default="runs", description="run weights: uniform over runs, ∝ transitions, or ∝ transitions^(1/temperature)")
+        default="runs", description="run weights: uniform over runs, ∝ transitions, or ∝ transitions^(1/temperature)"
+    )
     temperature: float = Field(default=1.0, gt=0, description="with sampling=temperature: 1 = transitions, ∞ = runs")
     seed: int = 0
     checkpointEvery: int = Field(default=1000, ge=1, description="optimiser steps between checkpoints")
     keepCheckpoints: int = Field(default=3, ge=1, description="checkpoints kept (the newest)")
     loaderWorkers: int = Field(default=0, ge=0, description="window-assembly worker processes per rank (0: inline)")
     loaderBufferMB: float = Field(
-        default=2048, gt=0, description="memory per rank for decoded data: a dataset that fits is loaded whole, "
-        "a larger one is streamed through a buffer of this size (docs/pretraining.md)")
-    cacheDir: str | None = Field(default=None, description="node-local shard cache shared by a node's ranks "
-                                 "(streaming from S3); default $LDM_CACHE_DIR or <tmp>/ldm-shard-cache")
+        default=2048,
+        gt=0,
+        description="memory per rank for decoded data: a dataset that fits is loaded whole, "
+        "a larger one is streamed through a buffer of this size (docs/pretraining.md)",
+    )
+    cacheDir: str | None = Field(
+        default=None,
+        description="node-local shard cache shared by a node's ranks "
+        "(streaming from S3); default $LDM_CACHE_DIR or <tmp>/ldm-shard-cache",
+    )
     cacheGB: float = Field(default=100, gt=0, description="size cap of the node-local shard cache")
     evaluateEvery: int | None = Field(
-        default=None, ge=1, description="optimiser steps between evaluations of intermediate checkpoints by "
-        "`evaluation` (in a separate process; training goes on); None: only the final model")
+        default=None,
+        ge=1,
+        description="optimiser steps between evaluations of intermediate checkpoints by "
+        "`evaluation` (in a separate process; training goes on); None: only the final model",
+    )
     evaluateParallelism: int = Field(
-        default=2, ge=1, description="on a cluster, the most evaluations of intermediate checkpoints (one Job each) "
-        "running at once")
+        default=2,
+        ge=1,
+        description="on a cluster, the most evaluations of intermediate checkpoints (one Job each) running at once",
+    )
     compile: bool = False
     nodes: int = Field(default=1, ge=1)
     gpusPerNode: int = Field(default=0, ge=0, description="0: CPU (gloo)")
@@ -73,7 +96,6 @@ class PretrainJobSpec(Strict):
     evaluation: EvaluationSpec | None = None
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
-
 
     @model_validator(mode="after")
     def _preset_batch(self) -> PretrainJobSpec:

@@ -37,8 +37,7 @@ def _local_catalog(storage: StorageRef, library: str) -> dict | None:
     if parsed.scheme not in ("", "file"):
         return None
     try:
-        return LocalStore(parsed.path if parsed.scheme == "file" else storage.uri).get_json(
-            layout.catalog_key(library))
+        return LocalStore(parsed.path if parsed.scheme == "file" else storage.uri).get_json(layout.catalog_key(library))
     except (ObjectNotFound, StorageError, ValueError):
         return None
 
@@ -46,8 +45,11 @@ def _local_catalog(storage: StorageRef, library: str) -> dict | None:
 def selects(library: EnvLibrary, env_id: str) -> bool:
     """Whether the library's env selection (ids, prefix, regex, minus exclude) can hold `env_id`."""
     s = library.spec
-    chosen = env_id in s.envIds or bool(s.envPrefix and env_id.startswith(s.envPrefix)) \
+    chosen = (
+        env_id in s.envIds
+        or bool(s.envPrefix and env_id.startswith(s.envPrefix))
         or bool(s.envRegex and re.search(s.envRegex, env_id))
+    )
     return chosen and not any(env_id == x or re.fullmatch(x, env_id) for x in s.exclude)
 
 
@@ -63,8 +65,9 @@ class _Checker:
     def error(self, resource: Resource, field: str, message: str) -> None:
         self.errors.append(f"{resource.kind}/{resource.metadata.name}: {field}: {message}")
 
-    def library(self, resource: Resource, field: str, name: str, storage: StorageRef) -> \
-            tuple[EnvLibrary | None, list[str] | None]:
+    def library(
+        self, resource: Resource, field: str, name: str, storage: StorageRef
+    ) -> tuple[EnvLibrary | None, list[str] | None]:
         """The library named `name` (None where it cannot be seen here) and the envs of its probe catalog."""
         catalog = _local_catalog(storage, name)
         envs = None if catalog is None else [e["id"] for e in catalog.get("envs", []) if e.get("ok")]
@@ -73,21 +76,34 @@ class _Checker:
             lib = EnvLibrary.model_validate({"metadata": {"name": name}, "spec": catalog["spec"]})
         if lib is None and self.local:
             known = sorted(set(self.given) | set(self.builtin))
-            self.error(resource, field, f"unknown library {name!r}: not in this file, not built in "
-                       f"({', '.join(known)}), and no probe catalog of it in {storage.uri}")
+            self.error(
+                resource,
+                field,
+                f"unknown library {name!r}: not in this file, not built in "
+                f"({', '.join(known)}), and no probe catalog of it in {storage.uri}",
+            )
         return lib, envs
 
-    def envs(self, resource: Resource, fields: Iterable[tuple[str, str]], lib: EnvLibrary | None,
-             probed: list[str] | None) -> None:
+    def envs(
+        self, resource: Resource, fields: Iterable[tuple[str, str]], lib: EnvLibrary | None, probed: list[str] | None
+    ) -> None:
         """Check each (field, env id)."""
         for where, env_id in fields:
             if probed is not None and env_id not in probed:
-                self.error(resource, where, f"env {env_id!r} is not among the {len(probed)} envs of library "
-                           f"{lib.metadata.name if lib else '?'} that passed the probe")
+                self.error(
+                    resource,
+                    where,
+                    f"env {env_id!r} is not among the {len(probed)} envs of library "
+                    f"{lib.metadata.name if lib else '?'} that passed the probe",
+                )
             elif probed is None and lib is not None and not selects(lib, env_id):
-                self.error(resource, where, f"env {env_id!r} is not in library {lib.metadata.name} (its envIds: "
-                           f"{', '.join(lib.spec.envIds) or '-'}; prefix {lib.spec.envPrefix!r}; regex "
-                           f"{lib.spec.envRegex!r}) — fix the id or add it to the library's envIds")
+                self.error(
+                    resource,
+                    where,
+                    f"env {env_id!r} is not in library {lib.metadata.name} (its envIds: "
+                    f"{', '.join(lib.spec.envIds) or '-'}; prefix {lib.spec.envPrefix!r}; regex "
+                    f"{lib.spec.envRegex!r}) — fix the id or add it to the library's envIds",
+                )
 
     def candidates(self, resource: Resource, field: str, ids: Sequence[str]) -> None:
         known = _known_candidates()
@@ -100,8 +116,13 @@ class _Checker:
             s = r.spec
             self.candidates(r, "spec.candidates", s.candidates)
             lib, probed = self.library(r, "spec.library", s.library, s.storage)
-            self.envs(r, [(f"spec.envs[{i}]", e) for i, e in enumerate(s.envs)]
-                      + [(f"spec.refEnvs[{i}]", e) for i, e in enumerate(s.refEnvs)], lib, probed)
+            self.envs(
+                r,
+                [(f"spec.envs[{i}]", e) for i, e in enumerate(s.envs)]
+                + [(f"spec.refEnvs[{i}]", e) for i, e in enumerate(s.refEnvs)],
+                lib,
+                probed,
+            )
         elif isinstance(r, RefPolicyRun):
             rs = r.spec
             lib, probed = self.library(r, "spec.library", rs.library, rs.storage)

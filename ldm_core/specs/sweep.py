@@ -13,9 +13,11 @@ class Curation(Strict):
     """How the sweep's reference runs are curated into its dataset (`ldm_core.autorl.curate`)."""
 
     finalPolicyCheck: bool = Field(
-        default=True, description="beyond the paper: drop a run whose final deterministic policy (the teacher that "
+        default=True,
+        description="beyond the paper: drop a run whose final deterministic policy (the teacher that "
         "relabels) returns less than its own last-10% training return by more than finalPolicyTolerance of its "
-        "poor→reference span, and backfill the env from the ranking; false: the paper's rules alone")
+        "poor→reference span, and backfill the env from the ranking; false: the paper's rules alone",
+    )
     finalPolicyTolerance: float = Field(default=0.25, ge=0.0, description="fraction of the run's poor→reference span")
 
 
@@ -37,7 +39,8 @@ class CandidateSweepSpec(Strict):
     refEnvs: list[str] = Field(default_factory=list, description="reference-run envs; empty: all library envs")
     maxRefEnvs: int = Field(default=250, ge=1, description="cap on reference-run envs per library")
     dataset: str | None = Field(
-        default=None, pattern=r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$",
+        default=None,
+        pattern=r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$",
         description="curated dataset built from the sweep's reference runs (default: the sweep's name)",
     )
     parallelism: int | None = Field(

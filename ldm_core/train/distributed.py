@@ -63,8 +63,7 @@ def init_distributed(use_cuda: bool | None = None) -> DistContext:
     else:
         device, backend = torch.device("cpu"), "gloo"
     if not dist.is_initialized():
-        dist.init_process_group(backend=backend, rank=rank, world_size=world,
-                                device_id=device if cuda else None)
+        dist.init_process_group(backend=backend, rank=rank, world_size=world, device_id=device if cuda else None)
     return DistContext(rank=rank, world=world, local_rank=local, device=device, backend=backend)
 
 
@@ -82,8 +81,15 @@ def free_port() -> int:
 
 
 def _entry(rank: int, world: int, port: int, fn: Callable[..., Any], args: tuple, result_queue: Any) -> None:
-    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank),
-                       "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    os.environ.update(
+        {
+            "RANK": str(rank),
+            "WORLD_SIZE": str(world),
+            "LOCAL_RANK": str(rank),
+            "MASTER_ADDR": "127.0.0.1",
+            "MASTER_PORT": str(port),
+        }
+    )
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
     out = fn(*args)
     if rank == 0:
@@ -97,6 +103,7 @@ def spawn_local(fn: Callable[..., Any], args: tuple, nprocs: int) -> Any:
     """
     ctx = mp.get_context("spawn")
     queue = ctx.SimpleQueue()
-    mp.start_processes(_entry, args=(nprocs, free_port(), fn, args, queue), nprocs=nprocs, join=True,
-                       start_method="spawn")
+    mp.start_processes(
+        _entry, args=(nprocs, free_port(), fn, args, queue), nprocs=nprocs, join=True, start_method="spawn"
+    )
     return queue.get()

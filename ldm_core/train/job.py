@@ -57,10 +57,12 @@ def load_resource(text_or_path: str) -> PretrainJob:
     import yaml
 
     path = Path(text_or_path)
-    doc = yaml.safe_load(path.read_text()) if not text_or_path.lstrip().startswith("{") and path.is_file() \
+    doc = (
+        yaml.safe_load(path.read_text())
+        if not text_or_path.lstrip().startswith("{") and path.is_file()
         else json.loads(text_or_path)
+    )
     resource = parse_document(doc, source=str(text_or_path)[:80])
     if not isinstance(resource, PretrainJob):
         raise ValueError(f"--resource must be a PretrainJob, got {resource.kind}")
     return resource
-

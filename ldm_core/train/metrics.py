@@ -26,8 +26,15 @@ TENSORBOARD_PREFIX = "tensorboard/"
 class MetricsLogger:
     """Collects step records; writes JSONL to `store`, scalars to TensorBoard, and drives a progress bar."""
 
-    def __init__(self, store: Store, *, start_step: int, total_steps: int, tensorboard_dir: str | Path | None,
-                 progress: bool | None = None) -> None:
+    def __init__(
+        self,
+        store: Store,
+        *,
+        start_step: int,
+        total_steps: int,
+        tensorboard_dir: str | Path | None,
+        progress: bool | None = None,
+    ) -> None:
         self.store = store
         self.lines: list[str] = []
         try:
@@ -38,7 +45,8 @@ class MetricsLogger:
         self.tb = None
         self.tb_dir = None if tensorboard_dir is None else Path(tensorboard_dir).resolve()
         self.mirror_tb = self.tb_dir is not None and not (
-            isinstance(store, LocalStore) and self.tb_dir == store.local_path(TENSORBOARD_PREFIX.rstrip("/")))
+            isinstance(store, LocalStore) and self.tb_dir == store.local_path(TENSORBOARD_PREFIX.rstrip("/"))
+        )
         if self.tb_dir is not None:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -48,8 +56,13 @@ class MetricsLogger:
         self.log_every = 0 if show or progress is False else max(1, total_steps // 100)
         self.total = total_steps
         self.progress = Progress(
-            TextColumn("[bold]pretrain"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-            TimeRemainingColumn(), disable=not show, transient=False,
+            TextColumn("[bold]pretrain"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeRemainingColumn(),
+            disable=not show,
+            transient=False,
         )
         self.task = self.progress.add_task("train", total=total_steps, completed=start_step, info="")
         self.progress.start()

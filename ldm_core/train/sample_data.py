@@ -71,8 +71,16 @@ def _record(env: gym.Env, policy: LinearReference, steps: int, seed: int, epsilo
         ref = policy(vec)
         behaviour = flatten_action(env.action_space, env.action_space.sample()) if rng.random() < epsilon else ref
         obs, reward, term, trunc, _ = env.step(unflatten_action(env.action_space, behaviour))
-        for k, v in (("obs", vec), ("image", img), ("action", behaviour), ("ref", ref), ("rew", reward),
-                     ("term", term), ("trunc", trunc), ("ep", episode)):
+        for k, v in (
+            ("obs", vec),
+            ("image", img),
+            ("action", behaviour),
+            ("ref", ref),
+            ("rew", reward),
+            ("term", term),
+            ("trunc", trunc),
+            ("ep", episode),
+        ):
             cols[k].append(v)
         if term or trunc:
             episode += 1
@@ -80,36 +88,78 @@ def _record(env: gym.Env, policy: LinearReference, steps: int, seed: int, epsilo
     return StreamArrays(
         obs=np.asarray(cols["obs"], np.float32).reshape(steps, -1),
         image=np.asarray(cols["image"], np.uint8) if cols["image"][0] is not None else None,
-        action=np.asarray(cols["action"], np.float32), ref_action=np.asarray(cols["ref"], np.float32),
-        reward=np.asarray(cols["rew"], np.float32), terminated=np.asarray(cols["term"], bool),
-        truncated=np.asarray(cols["trunc"], bool), episode=np.asarray(cols["ep"], np.int32),
+        action=np.asarray(cols["action"], np.float32),
+        ref_action=np.asarray(cols["ref"], np.float32),
+        reward=np.asarray(cols["rew"], np.float32),
+        terminated=np.asarray(cols["term"], bool),
+        truncated=np.asarray(cols["trunc"], bool),
+        episode=np.asarray(cols["ep"], np.int32),
     )
 
 
-def _run_manifest(run_id: str, env_id: str, library: str, obs: Layout, act: Layout, streams: list[StreamInfo],
-                  seed: int, obs_space: dict, act_space: dict) -> RunManifest:
+def _run_manifest(
+    run_id: str,
+    env_id: str,
+    library: str,
+    obs: Layout,
+    act: Layout,
+    streams: list[StreamInfo],
+    seed: int,
+    obs_space: dict,
+    act_space: dict,
+) -> RunManifest:
     total = sum(s.transitions for s in streams)
     return RunManifest(
-        run_id=run_id, library=library, env_id=env_id, candidate="linear-reference", seed=seed, budget=total,
-        num_envs=len(streams), observation_space=obs_space, action_space=act_space, obs_layout=obs.to_json(),
-        action_layout=act.to_json(), transitions=total, streams=streams,
+        run_id=run_id,
+        library=library,
+        env_id=env_id,
+        candidate="linear-reference",
+        seed=seed,
+        budget=total,
+        num_envs=len(streams),
+        observation_space=obs_space,
+        action_space=act_space,
+        obs_layout=obs.to_json(),
+        action_layout=act.to_json(),
+        transitions=total,
+        streams=streams,
         stats=RunStats(episodes=sum(s.episodes for s in streams), first10_mean=0.0, last10_mean=1.0),
-        episode_returns_key=run_returns_key(run_id), created=_now(),
+        episode_returns_key=run_returns_key(run_id),
+        created=_now(),
     )
 
 
 def _dataset(store: Store, name: str, manifests: list[RunManifest]) -> str:
-    runs = [DatasetRun(run_id=m.run_id, manifest_key=manifest_key(m.run_id), library=m.library, env_id=m.env_id,
-                       candidate=m.candidate, transitions=m.transitions, included=True, first10_mean=0.0,
-                       last10_mean=1.0) for m in manifests]
+    runs = [
+        DatasetRun(
+            run_id=m.run_id,
+            manifest_key=manifest_key(m.run_id),
+            library=m.library,
+            env_id=m.env_id,
+            candidate=m.candidate,
+            transitions=m.transitions,
+            included=True,
+            first10_mean=0.0,
+            last10_mean=1.0,
+        )
+        for m in manifests
+    ]
     key = dataset_key(name)
     store.put_json(key, DatasetManifest(name=name, store=store.uri, runs=runs, created=_now()).model_dump())
     return store.url(key)
 
 
-def write_rollout_dataset(store: Store, *, envs: tuple[str, ...] = DEFAULT_ENVS, streams: int = 2,
-                          steps: int = 400, seed: int = 0, epsilon: float = 0.1, rows_per_shard: int = 128,
-                          name: str = "rollouts") -> str:
+def write_rollout_dataset(
+    store: Store,
+    *,
+    envs: tuple[str, ...] = DEFAULT_ENVS,
+    streams: int = 2,
+    steps: int = 400,
+    seed: int = 0,
+    epsilon: float = 0.1,
+    rows_per_shard: int = 128,
+    name: str = "rollouts",
+) -> str:
     """Record `streams` streams of `steps` transitions per env and write a dataset; returns the manifest URI."""
     manifests = []
     for e, env_id in enumerate(envs):
@@ -120,19 +170,36 @@ def write_rollout_dataset(store: Store, *, envs: tuple[str, ...] = DEFAULT_ENVS,
         infos = []
         for k in range(streams):
             arrays = _record(env, policy, steps, seed * 1000 + e * 100 + k, epsilon)
-            infos.append(write_stream(store, run_id, k, arrays, obs_l.dims, act_l.dims,
-                                      rows_per_shard=rows_per_shard))
+            infos.append(write_stream(store, run_id, k, arrays, obs_l.dims, act_l.dims, rows_per_shard=rows_per_shard))
         env.close()
-        m = _run_manifest(run_id, env_id, "gymnasium", obs_l, act_l, infos, seed,
-                          space_to_json(env.observation_space), space_to_json(env.action_space))
+        m = _run_manifest(
+            run_id,
+            env_id,
+            "gymnasium",
+            obs_l,
+            act_l,
+            infos,
+            seed,
+            space_to_json(env.observation_space),
+            space_to_json(env.action_space),
+        )
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)
     return _dataset(store, name, manifests)
 
 
-def write_synthetic_dataset(store: Store, *, runs: int = 4, streams: int = 2, steps: int = 100_000,
-                            obs_dims: int = 17, act_dims: int = 6, image: bool = False, seed: int = 0,
-                            name: str = "synthetic") -> str:
+def write_synthetic_dataset(
+    store: Store,
+    *,
+    runs: int = 4,
+    streams: int = 2,
+    steps: int = 100_000,
+    obs_dims: int = 17,
+    act_dims: int = 6,
+    image: bool = False,
+    seed: int = 0,
+    name: str = "synthetic",
+) -> str:
     """Schema-valid random streams (continuous obs and actions, episodes of 1000 steps); returns the manifest URI."""
     rng = np.random.default_rng(seed)
     obs_l = Layout(sizes=[0] * obs_dims, low=[-10.0] * obs_dims, high=[10.0] * obs_dims, image=image)
@@ -148,8 +215,10 @@ def write_synthetic_dataset(store: Store, *, runs: int = 4, streams: int = 2, st
                 image=rng.integers(0, 256, (steps, *IMAGE_SHAPE), np.uint8) if image else None,
                 action=rng.uniform(-1, 1, (steps, act_dims)).astype(np.float32),
                 ref_action=rng.uniform(-1, 1, (steps, act_dims)).astype(np.float32),
-                reward=rng.standard_normal(steps, np.float32), terminated=(t % 1000) == 999,
-                truncated=np.zeros(steps, bool), episode=(t // 1000).astype(np.int32),
+                reward=rng.standard_normal(steps, np.float32),
+                terminated=(t % 1000) == 999,
+                truncated=np.zeros(steps, bool),
+                episode=(t // 1000).astype(np.int32),
             )
             infos.append(write_stream(store, run_id, k, arrays, obs_dims, act_dims))
         m = _run_manifest(run_id, f"Synthetic{r}-v0", "synthetic", obs_l, act_l, infos, seed, {}, {})

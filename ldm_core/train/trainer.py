@@ -89,8 +89,15 @@ def save_final_model(model: LDM, store: Store) -> str:
 class Trainer:
     """State of one training process: data, model, optimiser, and the step counter."""
 
-    def __init__(self, spec: PretrainJobSpec, ctx: DistContext, *, dataset: WindowDataset | None = None,
-                 tensorboard_dir: str | Path | None = None, progress: bool | None = None) -> None:
+    def __init__(
+        self,
+        spec: PretrainJobSpec,
+        ctx: DistContext,
+        *,
+        dataset: WindowDataset | None = None,
+        tensorboard_dir: str | Path | None = None,
+        progress: bool | None = None,
+    ) -> None:
         self.spec, self.ctx = spec, ctx
         self.store = output_store(spec)
         torch.manual_seed(spec.seed)  # identical initial weights on every rank
@@ -99,12 +106,14 @@ class Trainer:
         self.config = get_preset(spec.preset, **overrides)
         # the whole dataset in memory when it fits spec.loaderBufferMB, else this rank's streaming loader
         self.data: TrainingData = (
-            InMemoryData(dataset, spec, spec.microBatchSize or max(1, spec.batch // ctx.world), ctx.rank,
-                         ctx.world) if dataset is not None
-            else open_training_data(spec, self.config.context, ctx.rank, ctx.world))
+            InMemoryData(dataset, spec, spec.microBatchSize or max(1, spec.batch // ctx.world), ctx.rank, ctx.world)
+            if dataset is not None
+            else open_training_data(spec, self.config.context, ctx.rank, ctx.world)
+        )
         self.model = LDM(self.config).to(ctx.device)
-        self.optimizer = torch.optim.AdamW(self.model.optimizer_groups(spec.weightDecay), lr=spec.lr,
-                                           betas=spec.betas, eps=spec.eps)
+        self.optimizer = torch.optim.AdamW(
+            self.model.optimizer_groups(spec.weightDecay), lr=spec.lr, betas=spec.betas, eps=spec.eps
+        )
         self.step = 0
         # (`progress` is this method's flag here, hence the class imported by name)
         self.evaluations: list[RunningEvaluation] = []  # background evaluations of snapshots (rank 0)
@@ -112,11 +121,22 @@ class Trainer:
         module: nn.Module = _LossModule(self.model)
         if ctx.distributed:
             module = nn.parallel.DistributedDataParallel(
-                module, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
-                find_unused_parameters=True)  # the image encoder idles on vector-only batches
+                module,
+                device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None,
+                find_unused_parameters=True,
+            )  # the image encoder idles on vector-only batches
         self.module = torch.compile(module) if spec.compile else module
-        self.metrics = MetricsLogger(self.store, start_step=self.step, total_steps=spec.steps,
-                                     tensorboard_dir=tensorboard_dir, progress=progress) if ctx.is_main else None
+        self.metrics = (
+            MetricsLogger(
+                self.store,
+                start_step=self.step,
+                total_steps=spec.steps,
+                tensorboard_dir=tensorboard_dir,
+                progress=progress,
+            )
+            if ctx.is_main
+            else None
+        )
 
     # ----------------------------------------------------------------------------------------- resume
     def _fingerprint(self) -> dict[str, Any]:
@@ -131,7 +151,8 @@ class Trainer:
         if diff:
             raise ResumeMismatch(
                 f"{self.store.url('checkpoints')} holds a checkpoint of a different job "
-                f"(differs in {', '.join(diff)}); use another output or delete it")
+                f"(differs in {', '.join(diff)}); use another output or delete it"
+            )
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.step = int(state["step"])
@@ -142,7 +163,8 @@ class Trainer:
                 raise ResumeMismatch(
                     f"{self.store.url('checkpoints')}: the streaming loader's state is for "
                     f"{len(ranks) if ranks else 'no'} processes, this job runs {self.ctx.world}; resume with the "
-                    "same process count (or use another output)")
+                    "same process count (or use another output)"
+                )
             try:
                 self.data.restore(ranks[self.ctx.rank])
             except LoaderStateMismatch as exc:
@@ -167,15 +189,21 @@ class Trainer:
             return
         if self.metrics:
             self.metrics.flush()
-        state = {"step": self.step, "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
-                 "rng": _rng_state(self.ctx), "loader": loader,
-                 "fingerprint": self._fingerprint()}
+        state = {
+            "step": self.step,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": _rng_state(self.ctx),
+            "loader": loader,
+            "fingerprint": self._fingerprint(),
+        }
         save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
         if progress.is_due(self.spec.evaluateEvery, self.step) and progress.snapshots_only():
             progress.save_snapshot(self.model, self.store, self.step)  # the executor plans its evaluation
         elif progress.is_due(self.spec.evaluateEvery, self.step):  # evaluated in another process; training goes on
-            self.evaluations.append(progress.launch(progress.resource_json(self.spec, "progress"), self.model,
-                                                    self.store, self.step))
+            self.evaluations.append(
+                progress.launch(progress.resource_json(self.spec, "progress"), self.model, self.store, self.step)
+            )
 
     # ------------------------------------------------------------------------------------------- steps
     def _lr(self, step: int) -> float:
@@ -212,8 +240,8 @@ class Trainer:
             stats[1] += m["acc"].double() * m["targets"].double()
             stats[2] += m["targets"].double()
             stats[3] += batch.valid.sum().double()
-            stats[4:4 + n_env].index_add_(0, batch.env_index, m["seq_correct"].double())
-            stats[4 + n_env:].index_add_(0, batch.env_index, m["seq_targets"].double())
+            stats[4 : 4 + n_env].index_add_(0, batch.env_index, m["seq_correct"].double())
+            stats[4 + n_env :].index_add_(0, batch.env_index, m["seq_targets"].double())
         grad_norm = None
         if self.spec.gradClip is not None:
             grad_norm = float(nn.utils.clip_grad_norm_(self.model.parameters(), self.spec.gradClip))
@@ -221,11 +249,19 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
         stats = self._reduce(stats).cpu()
-        per_env = {name: float(stats[4 + e] / stats[4 + n_env + e])
-                   for e, name in enumerate(self.data.envs) if stats[4 + n_env + e] > 0}
-        out = {"step": self.step, "loss": float(stats[0] / self.ctx.world),
-               "accuracy": float(stats[1] / stats[2].clamp_min(1)), "accuracy_per_env": per_env,
-               "lr": self._lr(self.step - 1), "transitions": int(stats[3])}
+        per_env = {
+            name: float(stats[4 + e] / stats[4 + n_env + e])
+            for e, name in enumerate(self.data.envs)
+            if stats[4 + n_env + e] > 0
+        }
+        out = {
+            "step": self.step,
+            "loss": float(stats[0] / self.ctx.world),
+            "accuracy": float(stats[1] / stats[2].clamp_min(1)),
+            "accuracy_per_env": per_env,
+            "lr": self._lr(self.step - 1),
+            "transitions": int(stats[3]),
+        }
         if grad_norm is not None:
             out["grad_norm"] = grad_norm
         return out
@@ -262,11 +298,13 @@ class Trainer:
         if self.ctx.is_main:
             failed = {e.step: err for e in self.evaluations if (err := e.wait()) is not None}
             if failed:
-                raise RuntimeError(f"evaluation during training failed at steps {sorted(failed)}: "
-                                   f"{next(iter(failed.values()))}")
+                raise RuntimeError(
+                    f"evaluation during training failed at steps {sorted(failed)}: {next(iter(failed.values()))}"
+                )
             if (self.evaluations or self.store.list(layout.PROGRESS)) and not progress.snapshots_only():
-                summary["progress"] = progress.write_progress_report(self.store,
-                                                                     posixpath.basename(self.store.uri.rstrip("/")))
+                summary["progress"] = progress.write_progress_report(
+                    self.store, posixpath.basename(self.store.uri.rstrip("/"))
+                )
             summary["model"] = save_final_model(self.model, self.store)
             summary["metrics"] = self.store.url("metrics.jsonl")
             self.metrics.close()  # type: ignore[union-attr]
@@ -274,8 +312,13 @@ class Trainer:
         return summary
 
 
-def train(spec: PretrainJobSpec, *, tensorboard_dir: str | Path | None = None, progress: bool | None = None,
-          stop_after: int | None = None) -> dict[str, Any]:
+def train(
+    spec: PretrainJobSpec,
+    *,
+    tensorboard_dir: str | Path | None = None,
+    progress: bool | None = None,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
     """Run (or resume) the job `spec` in this process, joining a DDP group if torchrun variables are set.
 
     Returns a summary: final step, loss, accuracy (overall and per env), throughput, model and metrics URIs.
@@ -298,5 +341,3 @@ def train(spec: PretrainJobSpec, *, tensorboard_dir: str | Path | None = None, p
         if trainer is not None:
             trainer.data.close()
         shutdown(ctx)
-
-

@@ -27,8 +27,13 @@ RunFn = Callable[[str], float | None]
 class Dispatcher:
     """Runs `run(key)` for dirty keys in `workers` threads, one pass per key at a time, coalescing marks."""
 
-    def __init__(self, run: RunFn, workers: int = 4, error_backoff_s: float = 5.0,
-                 thread_wrapper: Callable[[Callable[[], None]], Callable[[], None]] | None = None) -> None:
+    def __init__(
+        self,
+        run: RunFn,
+        workers: int = 4,
+        error_backoff_s: float = 5.0,
+        thread_wrapper: Callable[[Callable[[], None]], Callable[[], None]] | None = None,
+    ) -> None:
         self._run = run
         self._workers = workers
         self._error_backoff_s = error_backoff_s

@@ -70,7 +70,14 @@ def _reconcile(body: kopf.Body, patch: kopf.Patch, logger: kopf.Logger, **_: Any
 
 if SETTINGS.operator_mode == "poll":
     for _kind, _info in KIND_INFO.items():
-        kopf.timer(API_GROUP, API_VERSION, _info.plural, interval=INTERVAL_S, backoff=INTERVAL_S * 3,
-                   timeout=PASS_TIMEOUT_S, id=f"reconcile-{_info.singular}")(_reconcile)
+        kopf.timer(
+            API_GROUP,
+            API_VERSION,
+            _info.plural,
+            interval=INTERVAL_S,
+            backoff=INTERVAL_S * 3,
+            timeout=PASS_TIMEOUT_S,
+            id=f"reconcile-{_info.singular}",
+        )(_reconcile)
 else:
     from ldm_operator import watch  # noqa: F401  (registers the watch handlers)

@@ -77,11 +77,11 @@ def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
         if kind == "Job":
             # the stubs want a V1Job; the client serialises a dict body as it is (what we render)
             job = _batch().create_namespaced_job(ns, obj, _request_timeout=timeout())  # type: ignore[arg-type]
-            return {"kind": kind, "apiVersion": obj["apiVersion"], **api_client().sanitize_for_serialization(job)}, \
-                True
+            return {"kind": kind, "apiVersion": obj["apiVersion"], **api_client().sanitize_for_serialization(job)}, True
         group, version, plural = PLURALS[kind]
-        created = _objects().create_namespaced_custom_object(group, version, ns, plural, obj,
-                                                             _request_timeout=timeout())
+        created = _objects().create_namespaced_custom_object(
+            group, version, ns, plural, obj, _request_timeout=timeout()
+        )
         return cast(dict[str, Any], created) or obj, True  # custom objects come back as JSON dicts
     except kubernetes.client.ApiException as exc:
         if exc.status != 409:
@@ -95,24 +95,40 @@ def _label_owner_uid(existing: dict[str, Any], rendered: dict[str, Any]) -> dict
     when its controller owner is the one `rendered` names; returns the child as it is now."""
     uid = (rendered["metadata"].get("labels") or {}).get(LABEL_OWNER_UID)
     meta = existing.get("metadata") or {}
-    if not uid or (meta.get("labels") or {}).get(LABEL_OWNER_UID) or \
-            not any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or []):
+    if (
+        not uid
+        or (meta.get("labels") or {}).get(LABEL_OWNER_UID)
+        or not any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or [])
+    ):
         return existing
     patch = {"metadata": {"labels": {LABEL_OWNER_UID: uid}}}
     if existing["kind"] == "Job":
         job = _batch().patch_namespaced_job(meta["name"], meta["namespace"], patch, _request_timeout=timeout())
         return {"kind": "Job", "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
     group, version, plural = PLURALS[existing["kind"]]
-    return cast(dict[str, Any], _objects().patch_namespaced_custom_object(
-        group, version, meta["namespace"], plural, meta["name"], patch, _request_timeout=timeout()))
+    return cast(
+        dict[str, Any],
+        _objects().patch_namespaced_custom_object(
+            group, version, meta["namespace"], plural, meta["name"], patch, _request_timeout=timeout()
+        ),
+    )
 
 
 def patch_status(body: dict[str, Any], status: dict[str, Any]) -> dict[str, Any]:
     """Merge-patch `status` into an LDM resource through its status subresource; returns the resource as stored."""
     meta = body["metadata"]
-    return cast(dict[str, Any], _objects().patch_namespaced_custom_object_status(
-        API_GROUP, API_VERSION, meta["namespace"], KIND_INFO[body["kind"]].plural, meta["name"], {"status": status},
-        _request_timeout=timeout()))
+    return cast(
+        dict[str, Any],
+        _objects().patch_namespaced_custom_object_status(
+            API_GROUP,
+            API_VERSION,
+            meta["namespace"],
+            KIND_INFO[body["kind"]].plural,
+            meta["name"],
+            {"status": status},
+            _request_timeout=timeout(),
+        ),
+    )
 
 
 def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
@@ -122,8 +138,12 @@ def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
             job = _batch().read_namespaced_job(name, namespace, _request_timeout=timeout())
             return {"kind": kind, "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
         group, version, plural = PLURALS[kind]
-        return cast(dict[str, Any], _objects().get_namespaced_custom_object(group, version, namespace, plural, name,
-                                                                            _request_timeout=timeout()))
+        return cast(
+            dict[str, Any],
+            _objects().get_namespaced_custom_object(
+                group, version, namespace, plural, name, _request_timeout=timeout()
+            ),
+        )
     except kubernetes.client.ApiException as exc:
         if exc.status == 404:
             return None
@@ -139,12 +159,18 @@ def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
         items = api_client().sanitize_for_serialization(listed).get("items", [])
     else:
         group, version, plural = PLURALS[kind]
-        objects = _objects().list_namespaced_custom_object(group, version, meta["namespace"], plural,
-                                                           label_selector=selector, _request_timeout=timeout())
+        objects = _objects().list_namespaced_custom_object(
+            group, version, meta["namespace"], plural, label_selector=selector, _request_timeout=timeout()
+        )
         items = cast(dict[str, Any], objects).get("items", [])
-    return [o for o in items
-            if any(r.get("uid") == meta["uid"] and r.get("controller")
-                   for r in o.get("metadata", {}).get("ownerReferences") or [])]
+    return [
+        o
+        for o in items
+        if any(
+            r.get("uid") == meta["uid"] and r.get("controller")
+            for r in o.get("metadata", {}).get("ownerReferences") or []
+        )
+    ]
 
 
 def post_event(body: dict[str, Any], type_: str, reason: str, message: str) -> None:
@@ -153,12 +179,25 @@ def post_event(body: dict[str, Any], type_: str, reason: str, message: str) -> N
     meta = body["metadata"]
     now = dt.datetime.now(dt.UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
     event = {
-        "apiVersion": "v1", "kind": "Event",
+        "apiVersion": "v1",
+        "kind": "Event",
         "metadata": {"generateName": "ldm-event-", "namespace": meta["namespace"]},
-        "involvedObject": {"apiVersion": body["apiVersion"], "kind": body["kind"], "name": meta["name"],
-                           "namespace": meta["namespace"], "uid": meta["uid"]},
-        "type": type_, "reason": reason, "message": message[:1024], "source": {"component": "ldm-operator"},
-        "firstTimestamp": now, "lastTimestamp": now, "eventTime": None, "count": 1, "reportingComponent": "",
+        "involvedObject": {
+            "apiVersion": body["apiVersion"],
+            "kind": body["kind"],
+            "name": meta["name"],
+            "namespace": meta["namespace"],
+            "uid": meta["uid"],
+        },
+        "type": type_,
+        "reason": reason,
+        "message": message[:1024],
+        "source": {"component": "ldm-operator"},
+        "firstTimestamp": now,
+        "lastTimestamp": now,
+        "eventTime": None,
+        "count": 1,
+        "reportingComponent": "",
     }
     core = kubernetes.client.CoreV1Api(api_client())
     try:
@@ -190,8 +229,9 @@ def pod_problems(child: dict[str, Any]) -> tuple[str, str]:
     if not selector:
         return "", ""
     core = kubernetes.client.CoreV1Api(api_client())
-    listed = core.list_namespaced_pod(child["metadata"]["namespace"], label_selector=selector,
-                                      _request_timeout=timeout())
+    listed = core.list_namespaced_pod(
+        child["metadata"]["namespace"], label_selector=selector, _request_timeout=timeout()
+    )
     for pod in api_client().sanitize_for_serialization(listed).get("items", []):
         if not _matches(pod["metadata"].get("labels"), selector):
             continue
@@ -205,8 +245,12 @@ _checked: dict[str, tuple[float, tuple[str, str]]] = {}  # child uid → (when i
 _checked_lock = threading.Lock()
 
 
-def stuck(children_: list[dict[str, Any]], grace_s: float, limit: int = 1, recheck_s: float = 30.0,
-          ) -> tuple[str, str]:
+def stuck(
+    children_: list[dict[str, Any]],
+    grace_s: float,
+    limit: int = 1,
+    recheck_s: float = 30.0,
+) -> tuple[str, str]:
     """(reason, message) of the first child whose pods cannot make progress, or ("", "").
 
     Looks at children that have been unready for `grace_s`; the pods of at most `limit` of them are listed per
@@ -246,22 +290,35 @@ def release_finalizers(namespace: str = "") -> list[str]:
     released = []
     for kind, info in KIND_INFO.items():
         if namespace:
-            listed = _objects().list_namespaced_custom_object(API_GROUP, API_VERSION, namespace, info.plural,
-                                                              _request_timeout=timeout())
+            listed = _objects().list_namespaced_custom_object(
+                API_GROUP, API_VERSION, namespace, info.plural, _request_timeout=timeout()
+            )
         else:
-            listed = _objects().list_cluster_custom_object(API_GROUP, API_VERSION, info.plural,
-                                                           _request_timeout=timeout())
+            listed = _objects().list_cluster_custom_object(
+                API_GROUP, API_VERSION, info.plural, _request_timeout=timeout()
+            )
         for item in cast(dict[str, Any], listed).get("items", []):
             meta = item["metadata"]
             for _ in range(5):
                 finalizers = meta.get("finalizers") or []
                 if FINALIZER not in finalizers:
                     break
-                patch = {"metadata": {"finalizers": [f for f in finalizers if f != FINALIZER],
-                                      "resourceVersion": meta.get("resourceVersion")}}
+                patch = {
+                    "metadata": {
+                        "finalizers": [f for f in finalizers if f != FINALIZER],
+                        "resourceVersion": meta.get("resourceVersion"),
+                    }
+                }
                 try:
-                    _objects().patch_namespaced_custom_object(API_GROUP, API_VERSION, meta["namespace"], info.plural,
-                                                              meta["name"], patch, _request_timeout=timeout())
+                    _objects().patch_namespaced_custom_object(
+                        API_GROUP,
+                        API_VERSION,
+                        meta["namespace"],
+                        info.plural,
+                        meta["name"],
+                        patch,
+                        _request_timeout=timeout(),
+                    )
                     released.append(f"{kind}/{meta['namespace']}/{meta['name']}")
                     break
                 except kubernetes.client.ApiException as exc:
@@ -269,9 +326,9 @@ def release_finalizers(namespace: str = "") -> list[str]:
                         break
                     if exc.status != 409:
                         raise
-                    fresh = _objects().get_namespaced_custom_object(API_GROUP, API_VERSION, meta["namespace"],
-                                                                    info.plural, meta["name"],
-                                                                    _request_timeout=timeout())
+                    fresh = _objects().get_namespaced_custom_object(
+                        API_GROUP, API_VERSION, meta["namespace"], info.plural, meta["name"], _request_timeout=timeout()
+                    )
                     meta = cast(dict[str, Any], fresh)["metadata"]
     return released
 
@@ -285,8 +342,11 @@ def stop_deployment(namespace: str, name: str, wait_s: float) -> None:
     selector = ",".join(f"{k}={v}" for k, v in sorted(labels.items()))
     core = kubernetes.client.CoreV1Api(api_client())
     deadline = time.monotonic() + wait_s
-    while [p for p in core.list_namespaced_pod(namespace, label_selector=selector, _request_timeout=timeout()).items
-           if p.metadata is not None and _matches(p.metadata.labels, selector)]:
+    while [
+        p
+        for p in core.list_namespaced_pod(namespace, label_selector=selector, _request_timeout=timeout()).items
+        if p.metadata is not None and _matches(p.metadata.labels, selector)
+    ]:
         if time.monotonic() > deadline:
             raise TimeoutError(f"the pods of deployment {namespace}/{name} did not stop within {wait_s:.0f}s")
         time.sleep(1.0)

@@ -27,8 +27,10 @@ def resolve_library(name: str, applied: dict[str, Any] | None) -> EnvLibrary:
 
     builtin = builtin_libraries()
     if name not in builtin:
-        raise SpecError(f"spec.library: no EnvLibrary {name!r} in the namespace or the built-in catalog "
-                        f"({', '.join(sorted(builtin))})")
+        raise SpecError(
+            f"spec.library: no EnvLibrary {name!r} in the namespace or the built-in catalog "
+            f"({', '.join(sorted(builtin))})"
+        )
     return builtin[name]
 
 

@@ -60,8 +60,9 @@ def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
     if body["metadata"].get("generation") is not None:
         out["observedGeneration"] = body["metadata"]["generation"]
     out["progress"] = outcome.progress
-    out["conditions"] = phase_conditions(list(status.get("conditions") or []), outcome.phase, outcome.reason,
-                                         outcome.message)
+    out["conditions"] = phase_conditions(
+        list(status.get("conditions") or []), outcome.phase, outcome.reason, outcome.message
+    )
     out.update(outcome.extra)
     return out
 
@@ -74,8 +75,11 @@ def _parse(body: dict[str, Any]) -> Any:
     return parse_document(body, f"{body['kind']}/{body['metadata']['name']}")
 
 
-def _related(body: dict[str, Any], resource: Any, lookup: Lookup,
-             ) -> tuple[dict[tuple[str, str], str], dict[tuple[str, str], Any]]:
+def _related(
+    body: dict[str, Any],
+    resource: Any,
+    lookup: Lookup,
+) -> tuple[dict[tuple[str, str], str], dict[tuple[str, str], Any]]:
     """(kind, planned name) → phase, and → the resource, of what the planner looks at besides `resource`: the
     owner's RefPolicyRuns, and the CandidateSweeps a PretrainJob curates."""
     out: dict[tuple[str, str], str] = {}
@@ -99,18 +103,26 @@ def _create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
         return kube.create(obj)
     except kubernetes.client.ApiException as exc:
         if 400 <= (exc.status or 0) < 500 and exc.status not in (409, 429):
-            raise Rejected(f"the API server rejected {obj['kind']} {obj['metadata'].get('name')}: "
-                           f"{exc.status} {exc.reason}: {(exc.body or '')[:300]}") from None
+            raise Rejected(
+                f"the API server rejected {obj['kind']} {obj['metadata'].get('name')}: "
+                f"{exc.status} {exc.reason}: {(exc.body or '')[:300]}"
+            ) from None
         raise
 
 
-def _unit_manifest(body: dict[str, Any], resource: Any, unit: Unit, attempt: int,
-                   settings: ClusterSettings) -> dict[str, Any]:
+def _unit_manifest(
+    body: dict[str, Any], resource: Any, unit: Unit, attempt: int, settings: ClusterSettings
+) -> dict[str, Any]:
     return manifests.unit_manifest(body, resource, unit, attempt, settings)
 
 
-def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn, lookup: Lookup = kube.API,
-             created: Callable[[dict[str, Any], bool], None] = lambda obj, new: None) -> Outcome:
+def run_pass(
+    body: dict[str, Any],
+    settings: ClusterSettings,
+    event: EventFn,
+    lookup: Lookup = kube.API,
+    created: Callable[[dict[str, Any], bool], None] = lambda obj, new: None,
+) -> Outcome:
     """Reconcile once: observe (through `lookup`), step the planner, apply its actions (`created(obj, new)` is
     told of every child a create left existing, and whether this create made it), return the status to write."""
     try:
@@ -123,7 +135,11 @@ def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn, lo
         obs = machine.Observed(
             open_store=store_of,
             library=lambda name: planning.resolve_library(name, lookup.get("EnvLibrary", namespace, name)),
-            units=states, phases=phases, resources=related, default_parallelism=None)
+            units=states,
+            phases=phases,
+            resources=related,
+            default_parallelism=None,
+        )
         step = machine.step(resource, obs)
         for action in step.actions:
             if isinstance(action, machine.WriteJSON):
@@ -136,8 +152,9 @@ def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn, lo
                 obj, new = _create(_unit_manifest(body, resource, action.unit, attempt, settings))
                 created(obj, new)
                 if new and attempt:
-                    event("Warning", "Retrying", f"unit {action.unit.id}: attempt {attempt + 1} after "
-                                                 f"{decision.reason}")
+                    event(
+                        "Warning", "Retrying", f"unit {action.unit.id}: attempt {attempt + 1} after {decision.reason}"
+                    )
                 elif new:
                     event("Normal", "Created", f"{obj['kind']} {obj['metadata']['name']} for unit {action.unit.id}")
     except SpecError as exc:
@@ -151,8 +168,9 @@ def run_pass(body: dict[str, Any], settings: ClusterSettings, event: EventFn, lo
             extra["pytorchJob"] = latest["metadata"]["name"]
             extra["replicaStatuses"] = (latest.get("status") or {}).get("replicaStatuses", {})
         extra.update(planning.training_progress(resource))
-        step.progress = f"step {extra.get('step', 0)}/{resource.spec.steps}" + \
-            (f", {step.progress}" if step.progress and "pretrain" not in step.progress else "")
+        step.progress = f"step {extra.get('step', 0)}/{resource.spec.steps}" + (
+            f", {step.progress}" if step.progress and "pretrain" not in step.progress else ""
+        )
     if step.phase == "Running":  # a unit whose pod cannot start (ImagePullBackOff, Unschedulable) says so
         stuck_reason, stuck_message = kube.stuck(children, settings.stuck_after_s)
         if stuck_reason:

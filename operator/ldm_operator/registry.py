@@ -35,8 +35,12 @@ def slim(body: Body) -> Body:
     """The part of a child a pass reads (identity, labels, annotations, owner, creation time, `spec.suspend`, status):
     a Job's pod template (the unit's whole JSON argument) is most of its size and is never read back."""
     meta = body.get("metadata") or {}
-    out: Body = {"apiVersion": body.get("apiVersion"), "kind": body.get("kind"),
-                 "metadata": {k: meta[k] for k in _CHILD_META if k in meta}, "status": body.get("status") or {}}
+    out: Body = {
+        "apiVersion": body.get("apiVersion"),
+        "kind": body.get("kind"),
+        "metadata": {k: meta[k] for k in _CHILD_META if k in meta},
+        "status": body.get("status") or {},
+    }
     if "suspend" in (body.get("spec") or {}):
         out["spec"] = {"suspend": body["spec"]["suspend"]}
     return out

@@ -28,8 +28,11 @@ def main() -> int:
     released = kube.release_finalizers(os.environ.get("LDM_NAMESPACE", ""))
     for name in released:
         print(f"released {name}")
-    print(f"operator {release_ns}/{deployment} stopped; finalizer {kube.FINALIZER} removed from {len(released)} "
-          "resources", flush=True)
+    print(
+        f"operator {release_ns}/{deployment} stopped; finalizer {kube.FINALIZER} removed from {len(released)} "
+        "resources",
+        flush=True,
+    )
     return 0
 
 

@@ -80,9 +80,9 @@ def dependents(kind: str, namespace: str, name: str) -> list[str]:
         if body["metadata"].get("namespace") != namespace:
             continue
         spec = body.get("spec") or {}
-        if (kind == "CandidateSweep" and body["kind"] == "PretrainJob" and name in (spec.get("sweeps") or [])) or \
-                (kind == "EnvLibrary" and body["kind"] in ("CandidateSweep", "RefPolicyRun")
-                 and spec.get("library") == name):
+        if (kind == "CandidateSweep" and body["kind"] == "PretrainJob" and name in (spec.get("sweeps") or [])) or (
+            kind == "EnvLibrary" and body["kind"] in ("CandidateSweep", "RefPolicyRun") and spec.get("library") == name
+        ):
             out.append(body["metadata"]["uid"])
     return out
 
@@ -106,8 +106,9 @@ async def on_resource(event: kopf.RawEvent, **_: Any) -> None:
     owner = REGISTRY.drop_child(body) if event["type"] == "DELETED" else REGISTRY.put_child(body)[0]
     if owner and (changed or _phase(old) != _phase(body)):
         _mark(owner)  # a sweep's RefPolicyRun
-    if (body["kind"] == "CandidateSweep" and (changed or _phase(old) != _phase(body))) or \
-            (body["kind"] == "EnvLibrary" and changed):
+    if (body["kind"] == "CandidateSweep" and (changed or _phase(old) != _phase(body))) or (
+        body["kind"] == "EnvLibrary" and changed
+    ):
         _mark_dependents(body)
 
 
@@ -145,8 +146,9 @@ def _index_created(obj: Body) -> None:
         REGISTRY.put_child(obj)
 
 
-def next_wake_s(body: Body, outcome: Outcome, children: list[Body], settings: ClusterSettings,
-                now: dt.datetime | None = None) -> float | None:
+def next_wake_s(
+    body: Body, outcome: Outcome, children: list[Body], settings: ClusterSettings, now: dt.datetime | None = None
+) -> float | None:
     """Seconds until this resource needs a pass although no event may come (None: only events matter)."""
     if outcome.phase in TERMINAL:
         return None
@@ -188,18 +190,29 @@ def reconcile(uid: str) -> float | None:
 
     outcome = run_pass(body, SETTINGS, event, LOOKUP, index_created)
     new = status_of({**body, "status": status}, outcome)
-    log.debug("pass of %s/%s: %s %s %r", body["kind"], body["metadata"]["name"], outcome.phase, outcome.progress,
-              outcome.message)
+    log.debug(
+        "pass of %s/%s: %s %s %r",
+        body["kind"],
+        body["metadata"]["name"],
+        outcome.phase,
+        outcome.progress,
+        outcome.message,
+    )
     if any(status.get(k) != v for k, v in new.items()):
         updated = kube.patch_status(body, new)
         REGISTRY.put_resource(updated)
         REGISTRY.wrote_status(uid, new)
         if status.get("phase") != outcome.phase:
             _mark_readers(updated)
-            event("Warning" if outcome.phase == "Failed" else "Normal", outcome.phase,
-                  outcome.message or outcome.phase)
-            log.info("%s/%s: phase %s -> %s: %s", body["kind"], body["metadata"]["name"], status.get("phase"),
-                     outcome.phase, outcome.message)
+            event("Warning" if outcome.phase == "Failed" else "Normal", outcome.phase, outcome.message or outcome.phase)
+            log.info(
+                "%s/%s: phase %s -> %s: %s",
+                body["kind"],
+                body["metadata"]["name"],
+                status.get("phase"),
+                outcome.phase,
+                outcome.message,
+            )
     if created:
         return 0.0  # the planner stepped before its children existed: one more pass sees them (e.g. "1 running")
     children = [c for kind in CHILD_KINDS for c in LOOKUP.children(kind, body)]
@@ -214,8 +227,9 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
     settings.batching.batch_window = 0.02  # Kopf's wait for more events of one object (default 0.1 s): latency
     for group, version, plural in CHILD_KINDS.values():
         settings.watching.label_selectors[group, version, plural] = LABEL_OWNER_UID
-    DISPATCHER = Dispatcher(reconcile, workers=SETTINGS.operator_workers,
-                            error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval))
+    DISPATCHER = Dispatcher(
+        reconcile, workers=SETTINGS.operator_workers, error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval)
+    )
     DISPATCHER.start()
 
 
@@ -229,5 +243,4 @@ def stop(**_: Any) -> None:
 for _info in KIND_INFO.values():
     kopf.on.event(API_GROUP, API_VERSION, _info.plural, id=f"index-{_info.singular}")(on_resource)
 for _group, _version, _plural in CHILD_KINDS.values():
-    kopf.on.event(_group, _version, _plural, labels={LABEL_OWNER_UID: kopf.PRESENT},
-                  id=f"index-{_plural}")(on_child)
+    kopf.on.event(_group, _version, _plural, labels={LABEL_OWNER_UID: kopf.PRESENT}, id=f"index-{_plural}")(on_child)

@@ -32,7 +32,19 @@ def cluster() -> None:
 def test_infra_flow_runs_a_tiny_sweep() -> None:
     env = {**os.environ, "SKIP_BUILD": os.environ.get("SKIP_BUILD", "")}
     subprocess.run(["bash", str(ROOT / "infra" / "up.sh")], cwd=ROOT, env=env, check=True, timeout=3600)
-    out = subprocess.run(["kubectl", "-n", "ldm-system", "get", "candidatesweep", "kind-tiny",
-                          "-o", "jsonpath={.status.phase} {.status.selected}"],
-                         capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [
+            "kubectl",
+            "-n",
+            "ldm-system",
+            "get",
+            "candidatesweep",
+            "kind-tiny",
+            "-o",
+            "jsonpath={.status.phase} {.status.selected}",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert out.stdout.startswith("Succeeded")

@@ -56,15 +56,19 @@ def _torch_source() -> str | None:
 def images() -> Images:
     """Build (or find in the layer cache) every image the tier runs."""
     if not engine_works(ENGINE):
-        pytest.skip("no container engine: podman is not installed or does not answer `podman info` "
-                    "(.ci/podman-setup.sh sets it up)")
+        pytest.skip(
+            "no container engine: podman is not installed or does not answer `podman info` "
+            "(.ci/podman-setup.sh sets it up)"
+        )
     base = os.environ.get("LDM_BASE", "local")
     if base == "local":
         base = build_local_base(ENGINE)
     tag = os.environ.get("TAG", "dev")
     torch = _torch_source()
-    refs = {name: build_project_image(name, ENGINE, tag, base=base, torch_source=torch)
-            for name in ("operator", "trainer", "pretrain")}
+    refs = {
+        name: build_project_image(name, ENGINE, tag, base=base, torch_source=torch)
+        for name in ("operator", "trainer", "pretrain")
+    }
     envlib = build_envlib(get_library("classic-control"), ENGINE, base=base, registry=ENVLIB_REGISTRY)
     return Images(base=base, registry=ENVLIB_REGISTRY, envlib=envlib, **refs)
 
@@ -80,9 +84,13 @@ def pod_s3(images: Images, tmp_path_factory: pytest.TempPathFactory) -> Iterator
     server.start()
     creds = {"AWS_ACCESS_KEY_ID": "ldm-test", "AWS_SECRET_ACCESS_KEY": "ldm-test-secret"}
     endpoint = f"http://{bridge_gateway()}:{port}"
-    boto3.client("s3", endpoint_url=f"http://127.0.0.1:{port}", region_name="us-east-1",
-                 aws_access_key_id=creds["AWS_ACCESS_KEY_ID"],
-                 aws_secret_access_key=creds["AWS_SECRET_ACCESS_KEY"]).create_bucket(Bucket="ldm")
+    boto3.client(
+        "s3",
+        endpoint_url=f"http://127.0.0.1:{port}",
+        region_name="us-east-1",
+        aws_access_key_id=creds["AWS_ACCESS_KEY_ID"],
+        aws_secret_access_key=creds["AWS_SECRET_ACCESS_KEY"],
+    ).create_bucket(Bucket="ldm")
     yield {"endpoint": endpoint, "local_endpoint": f"http://127.0.0.1:{port}", **creds}
     server.stop()
 
@@ -94,4 +102,3 @@ def s3_env(pod_s3: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> dict[str,
         monkeypatch.setenv(key, pod_s3[key])
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
     return pod_s3
-

@@ -75,15 +75,22 @@ def bridge_gateway() -> str:
 
 def _expand(text: str, env: dict[str, str]) -> str:
     """The kubelet's `$(VAR)` expansion in command/args (`$$(VAR)` escapes; unknown references stay)."""
-    return re.sub(r"\$\$|\$\(([A-Za-z_][A-Za-z0-9_.-]*)\)",
-                  lambda m: "$" if m.group(0) == "$$" else env.get(m.group(1), m.group(0)), text)
+    return re.sub(
+        r"\$\$|\$\(([A-Za-z_][A-Za-z0-9_.-]*)\)",
+        lambda m: "$" if m.group(0) == "$$" else env.get(m.group(1), m.group(0)),
+        text,
+    )
 
 
 class PodRunner:
     """Runs pod specs as podman pods; `secrets` holds the namespace's Secrets (name → {key: value})."""
 
-    def __init__(self, secrets: dict[str, dict[str, str]] | None = None, namespace: str = "default",
-                 log: Callable[[str], None] = lambda _: None) -> None:
+    def __init__(
+        self,
+        secrets: dict[str, dict[str, str]] | None = None,
+        namespace: str = "default",
+        log: Callable[[str], None] = lambda _: None,
+    ) -> None:
         self.secrets = secrets or {}
         self.namespace = namespace
         self.log = log
@@ -137,12 +144,16 @@ class PodRunner:
         if sc.get("runAsNonRoot"):
             effective = str(user) if user is not None else self._image_user(container["image"]).split(":")[0]
             if effective in ("", "0", "root"):
-                raise PodSpecError(f"container {container['name']}: CreateContainerConfigError: container has "
-                                   "runAsNonRoot and image will run as root")
+                raise PodSpecError(
+                    f"container {container['name']}: CreateContainerConfigError: container has "
+                    "runAsNonRoot and image will run as root"
+                )
             if not effective.isdigit():
-                raise PodSpecError(f"container {container['name']}: CreateContainerConfigError: container has "
-                                   f"runAsNonRoot and image has non-numeric user ({effective}), cannot verify "
-                                   "user is non-root")
+                raise PodSpecError(
+                    f"container {container['name']}: CreateContainerConfigError: container has "
+                    f"runAsNonRoot and image has non-numeric user ({effective}), cannot verify "
+                    "user is non-root"
+                )
         if sc.get("readOnlyRootFilesystem"):
             args += ["--read-only", "--read-only-tmpfs=false"]
         if sc.get("allowPrivilegeEscalation") is False:
@@ -153,13 +164,24 @@ class PodRunner:
             args += ["--group-add", str(pod_security["fsGroup"])]
         return args
 
-    def _run_args(self, pod: str, container: dict[str, Any], spec: dict[str, Any], volumes: dict[str, str],
-                  pod_ip: str) -> list[str]:
+    def _run_args(
+        self, pod: str, container: dict[str, Any], spec: dict[str, Any], volumes: dict[str, str], pod_ip: str
+    ) -> list[str]:
         if container.get("imagePullPolicy", "IfNotPresent") == "Always":
             raise PodSpecError(f"container {container['name']}: imagePullPolicy Always needs a registry")
         env = self._env(container, pod, pod_ip)
-        args = ["run", "-d", "--pod", pod, "--name", f"{pod}-{container['name']}", "--pull", "never",
-                "--init=false", *self._security_args(container, spec.get("securityContext", {}))]
+        args = [
+            "run",
+            "-d",
+            "--pod",
+            pod,
+            "--name",
+            f"{pod}-{container['name']}",
+            "--pull",
+            "never",
+            "--init=false",
+            *self._security_args(container, spec.get("securityContext", {})),
+        ]
         for key, value in env.items():
             args += ["--env", f"{key}={value}"]
         if container.get("workingDir"):
@@ -194,8 +216,11 @@ class PodRunner:
             except OSError:
                 return False
         if "exec" in probe:
-            result = subprocess.run(["podman", "exec", f"{pod}-{container_name}", *probe["exec"]["command"]],
-                                    capture_output=True, timeout=timeout + 10)
+            result = subprocess.run(
+                ["podman", "exec", f"{pod}-{container_name}", *probe["exec"]["command"]],
+                capture_output=True,
+                timeout=timeout + 10,
+            )
             return result.returncode == 0
         raise PodSpecError(f"probe {probe} is not implemented by the test kubelet")
 
@@ -212,8 +237,10 @@ class PodRunner:
             if self._state(f"{pod}-{container['name']}") == "exited":
                 return f"container {container['name']} exited before its startup probe succeeded"
             time.sleep(period)
-        return f"container {container['name']}: startup probe failed {probe.get('failureThreshold', 3)} times " \
-               f"against the pod IP {pod_ip}"
+        return (
+            f"container {container['name']}: startup probe failed {probe.get('failureThreshold', 3)} times "
+            f"against the pod IP {pod_ip}"
+        )
 
     @staticmethod
     def _state(name: str) -> str:
@@ -243,8 +270,9 @@ class PodRunner:
             volumes[volume["name"]] = path
         return volumes
 
-    def _start(self, spec: dict[str, Any], pod: str, root: str, result: PodResult, started: list[str],
-               timeout: float) -> list[str]:
+    def _start(
+        self, spec: dict[str, Any], pod: str, root: str, result: PodResult, started: list[str], timeout: float
+    ) -> list[str]:
         """Create the pod, run its init containers and sidecars, start its containers; the sidecars' names.
 
         On a failure before the main containers start, `result` says why (phase Failed)."""
@@ -252,8 +280,9 @@ class PodRunner:
         podman("pod", "create", "--name", pod, "--network", PODMAN_NETWORK)
         podman("pod", "start", pod)
         infra = podman("pod", "inspect", pod, "--format", "{{.InfraContainerID}}").stdout.strip()
-        result.pod_ip = podman("inspect", infra, "--format",
-                               f"{{{{.NetworkSettings.Networks.{PODMAN_NETWORK}.IPAddress}}}}").stdout.strip()
+        result.pod_ip = podman(
+            "inspect", infra, "--format", f"{{{{.NetworkSettings.Networks.{PODMAN_NETWORK}.IPAddress}}}}"
+        ).stdout.strip()
         sidecars: list[str] = []
         for init in spec.get("initContainers", []):
             podman(*self._run_args(pod, init, spec, volumes, result.pod_ip))

@@ -54,10 +54,13 @@ def rendered_deployment(images: Images, s3: dict[str, str], namespace: str) -> d
     trainer_repo, trainer_tag = images.trainer.rsplit(":", 1)
     pretrain_repo, pretrain_tag = images.pretrain.rsplit(":", 1)
     values = {
-        "images": {"operator": {"repository": repo, "tag": tag}, "trainer": {"repository": trainer_repo,
-                                                                             "tag": trainer_tag},
-                   "pretrain": {"repository": pretrain_repo, "tag": pretrain_tag}, "envlibRegistry": images.registry,
-                   "pullPolicy": "Never"},
+        "images": {
+            "operator": {"repository": repo, "tag": tag},
+            "trainer": {"repository": trainer_repo, "tag": trainer_tag},
+            "pretrain": {"repository": pretrain_repo, "tag": pretrain_tag},
+            "envlibRegistry": images.registry,
+            "pullPolicy": "Never",
+        },
         # every namespace: in namespaced mode Kopf lists /api/v1/namespaces, which kmock 0.8 answers with a 500
         "watchNamespace": "",
         "storage": {"uri": "s3://ldm/store", "endpoint": s3["endpoint"], "secretName": SECRET},
@@ -91,11 +94,11 @@ class JobKubelet:
 
     def _run(self, job: dict[str, Any]) -> None:
         name = job["metadata"]["name"]
-        self.cluster.patch_status(job, {"active": 1, "startTime": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                                 time.gmtime())})
+        self.cluster.patch_status(job, {"active": 1, "startTime": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
         try:
-            result = self.runner.run(job["spec"]["template"]["spec"], name=name[:40],
-                                     timeout=job["spec"].get("activeDeadlineSeconds") or 600)
+            result = self.runner.run(
+                job["spec"]["template"]["spec"], name=name[:40], timeout=job["spec"].get("activeDeadlineSeconds") or 600
+            )
         except Exception as exc:  # a pod the kubelet cannot create (bad image, missing Secret …): the Job fails
             result = PodResult(phase="Failed", reason=f"{type(exc).__name__}: {exc}")
         self.results[name] = result
@@ -107,20 +110,28 @@ class JobKubelet:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-def test_operator_image_runs_a_cartpole_sweep_to_succeeded(images: Images, s3_env: dict[str, str],
-                                                           tmp_path: Path) -> None:
+def test_operator_image_runs_a_cartpole_sweep_to_succeeded(
+    images: Images, s3_env: dict[str, str], tmp_path: Path
+) -> None:
     helpers = _kmock_helpers()
     cluster = helpers.Cluster()
     relay = TcpProxy(("127.0.0.1", int(cluster.url.rsplit(":", 1)[1])), host="0.0.0.0")
     ns = helpers.NS
     gateway = bridge_gateway()
-    kubeconfig = json.dumps({
-        "apiVersion": "v1", "kind": "Config", "current-context": "kmock",
-        "clusters": [{"name": "kmock", "cluster": {"server": f"http://{gateway}:{relay.port}"}}],
-        "users": [{"name": "ldm-operator", "user": {"token": "test-token"}}],
-        "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "ldm-operator", "namespace": ns}}]})
-    secrets = {SECRET: {k: s3_env[k] for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")},
-               KUBECONFIG_SECRET: {"config": kubeconfig}}
+    kubeconfig = json.dumps(
+        {
+            "apiVersion": "v1",
+            "kind": "Config",
+            "current-context": "kmock",
+            "clusters": [{"name": "kmock", "cluster": {"server": f"http://{gateway}:{relay.port}"}}],
+            "users": [{"name": "ldm-operator", "user": {"token": "test-token"}}],
+            "contexts": [{"name": "kmock", "context": {"cluster": "kmock", "user": "ldm-operator", "namespace": ns}}],
+        }
+    )
+    secrets = {
+        SECRET: {k: s3_env[k] for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")},
+        KUBECONFIG_SECRET: {"config": kubeconfig},
+    }
     runner = PodRunner(secrets=secrets, namespace=ns)
     deployment = rendered_deployment(images, s3_env, ns)
     pod = deployment["spec"]["template"]["spec"]
@@ -133,8 +144,11 @@ def test_operator_image_runs_a_cartpole_sweep_to_succeeded(images: Images, s3_en
     refruns: list[dict[str, Any]] = []
     try:
         with runner.serving(pod, name="ldm-operator") as running:
-            helpers.wait_for("the operator's liveness probe on its pod IP",
-                             lambda: runner.alive(operator, running.pod_ip), timeout=120)
+            helpers.wait_for(
+                "the operator's liveness probe on its pod IP",
+                lambda: runner.alive(operator, running.pod_ip),
+                timeout=120,
+            )
             kubelet = JobKubelet(cluster, helpers, runner)
             sweep = yaml.safe_load((ROOT / "infra" / "tiny-sweep.yaml").read_text())
             sweep["metadata"]["name"] = "rehearsal"
@@ -143,7 +157,8 @@ def test_operator_image_runs_a_cartpole_sweep_to_succeeded(images: Images, s3_en
             done = helpers.wait_for(
                 "the sweep to reach Succeeded",
                 lambda: helpers.phase_of(cluster, created, "Succeeded") or _failed(cluster, created),
-                timeout=SWEEP_TIMEOUT_S)
+                timeout=SWEEP_TIMEOUT_S,
+            )
             assert (done.get("status") or {}).get("phase") == "Succeeded", json.dumps(done.get("status"), indent=1)
             refruns = cluster.list(GROUP_VERSION, "RefPolicyRun")
     finally:

@@ -43,9 +43,11 @@ def test_operator_image_entrypoint_and_contents(images: Images) -> None:
     cfg = config(images.operator)
     assert cfg["Entrypoint"] == ["python", "-m", "ldm_operator"]
     assert cfg["User"] == "1000:1000"
-    probe = ("import importlib.util as u, os, ldm_operator, kopf, kubernetes, boto3; "
-             "print(os.getuid(), [m for m in ('torch', 'stable_baselines3', 'matplotlib', 'gymnasium', 'scipy', "
-             "'pyarrow', 'numpy') if u.find_spec(m)])")
+    probe = (
+        "import importlib.util as u, os, ldm_operator, kopf, kubernetes, boto3; "
+        "print(os.getuid(), [m for m in ('torch', 'stable_baselines3', 'matplotlib', 'gymnasium', 'scipy', "
+        "'pyarrow', 'numpy') if u.find_spec(m)])"
+    )
     assert run(images.operator, "-c", probe, entrypoint="python").split(None, 1) == ["1000", "[]\n"]
 
 
@@ -63,8 +65,12 @@ def test_trainer_and_pretrain_images(images: Images) -> None:
         # the commands the operator renders (tests/unit/test_cli_internal.py), with the image's `ldmctl` on PATH
         for command in ("unit", "pretrain", "progress-eval"):
             assert "usage" in run(image, "internal", command, "--help", entrypoint="ldmctl").lower(), command
-        versions = run(image, "-c", "import torch, stable_baselines3, os; print(torch.__version__, os.getuid())",
-                       entrypoint="python").split()
+        versions = run(
+            image,
+            "-c",
+            "import torch, stable_baselines3, os; print(torch.__version__, os.getuid())",
+            entrypoint="python",
+        ).split()
         assert versions[0].split("+")[0] == pinned_torch() and versions[1] == "1000"
     # a PyTorchJob replica's command: torchrun starts `ldmctl` itself (--no-python)
     out = run(images.pretrain, "--no-python", "ldmctl", "internal", "pretrain", "--help", entrypoint="torchrun")
@@ -77,8 +83,18 @@ def test_envlib_image_serves_on_the_pod_address_read_only(images: Images, monkey
     assert cfg["User"] == "10001:10001"
     assert "--listen" in run(images.envlib, "--help")
     name = f"envlib-smoke-{int(time.time() * 1000)}"
-    podman("run", "-d", "--name", name, "--read-only", "--read-only-tmpfs=false", "--cap-drop=ALL",
-           "--security-opt", "no-new-privileges", images.envlib)
+    podman(
+        "run",
+        "-d",
+        "--name",
+        name,
+        "--read-only",
+        "--read-only-tmpfs=false",
+        "--cap-drop=ALL",
+        "--security-opt",
+        "no-new-privileges",
+        images.envlib,
+    )
     try:
         ip = podman("inspect", name, "--format", "{{.NetworkSettings.Networks.podman.IPAddress}}").stdout.strip()
         deadline = time.monotonic() + 60

@@ -27,20 +27,40 @@ NS = "ml"
 
 def cluster_settings(images: Images, s3: dict[str, str]) -> ClusterSettings:
     """The chart's settings for this rehearsal: the images just built (local only), the test's S3."""
-    return ClusterSettings(trainer_image=images.trainer, pretrain_image=images.pretrain,
-                           envlib_registry=images.registry, image_pull_policy="Never", storage_uri="s3://ldm/store",
-                           s3_endpoint=s3["endpoint"], s3_secret=SECRET)
+    return ClusterSettings(
+        trainer_image=images.trainer,
+        pretrain_image=images.pretrain,
+        envlib_registry=images.registry,
+        image_pull_policy="Never",
+        storage_uri="s3://ldm/store",
+        s3_endpoint=s3["endpoint"],
+        s3_secret=SECRET,
+    )
 
 
 def trial_job(images: Images, s3: dict[str, str]) -> tuple[dict, object]:
     settings = cluster_settings(images, s3)
     storage = StorageRef(uri="s3://ldm/store", endpoint=s3["endpoint"], secretName=SECRET)
-    sweep = CandidateSweep.model_validate({
-        "apiVersion": GROUP_VERSION, "kind": "CandidateSweep", "metadata": {"name": "pod-trial", "namespace": NS},
-        "spec": {"library": "classic-control", "envs": ["CartPole-v1"], "candidates": ["C1"], "budget": 1024,
-                 "numEnvs": 1, "storage": storage.model_dump(exclude_none=True)}})
-    owner = {"apiVersion": GROUP_VERSION, "kind": "CandidateSweep",
-             "metadata": {"name": "pod-trial", "namespace": NS, "uid": "0e4a3c1e-0000-4000-8000-000000000001"}}
+    sweep = CandidateSweep.model_validate(
+        {
+            "apiVersion": GROUP_VERSION,
+            "kind": "CandidateSweep",
+            "metadata": {"name": "pod-trial", "namespace": NS},
+            "spec": {
+                "library": "classic-control",
+                "envs": ["CartPole-v1"],
+                "candidates": ["C1"],
+                "budget": 1024,
+                "numEnvs": 1,
+                "storage": storage.model_dump(exclude_none=True),
+            },
+        }
+    )
+    owner = {
+        "apiVersion": GROUP_VERSION,
+        "kind": "CandidateSweep",
+        "metadata": {"name": "pod-trial", "namespace": NS, "uid": "0e4a3c1e-0000-4000-8000-000000000001"},
+    }
     unit = trial_unit("pod-trial", get_library("classic-control"), "CartPole-v1", "C1", 0, 1024, 1, storage)
     return manifests.unit_manifest(owner, sweep, unit, 0, settings), unit
 
@@ -52,11 +72,11 @@ def test_trial_job_runs_as_a_pod_and_its_result_lands_in_s3(images: Images, s3_e
     (trainer,) = spec["containers"]
     # what the pod runs is the rendered Job, not something the test made up
     assert sidecar["restartPolicy"] == "Always" and sidecar["startupProbe"]["tcpSocket"]
-    assert sidecar["image"] == manifests.library_image(get_library("classic-control"), cluster_settings(images,
-                                                                                                        s3_env))
+    assert sidecar["image"] == manifests.library_image(get_library("classic-control"), cluster_settings(images, s3_env))
     assert trainer["image"] == images.trainer and trainer["securityContext"]["readOnlyRootFilesystem"] is True
-    runner = PodRunner(secrets={SECRET: {k: s3_env[k] for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}},
-                       namespace=NS)
+    runner = PodRunner(
+        secrets={SECRET: {k: s3_env[k] for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}}, namespace=NS
+    )
     result = runner.run(spec, name="trial", timeout=600)
     assert result.succeeded, f"{result.reason}\n{result.logs}"
     assert result.exit_codes[trainer["name"]] == 0
@@ -73,8 +93,9 @@ def test_a_sidecar_bound_to_loopback_fails_its_startup_probe(images: Images, s3_
     sidecar = spec["initContainers"][0]
     sidecar["args"] = ["--listen", "tcp://127.0.0.1:5555", *sidecar["args"][2:]]
     sidecar["startupProbe"] = {**sidecar["startupProbe"], "periodSeconds": 1, "failureThreshold": 5}
-    result = PodRunner(secrets={SECRET: {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "y"}},
-                       namespace=NS).run(spec, name="loopback", timeout=120)
+    result = PodRunner(secrets={SECRET: {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "y"}}, namespace=NS).run(
+        spec, name="loopback", timeout=120
+    )
     assert result.phase == "Failed" and "startup probe failed" in result.reason, result.reason
     assert "trainer" not in result.exit_codes  # the main container never started
 
@@ -86,4 +107,5 @@ def test_run_as_non_root_is_enforced_like_the_kubelet(images: Images, s3_env: di
     spec["initContainers"][0]["securityContext"]["runAsUser"] = 0
     with pytest.raises(PodSpecError, match="runAsNonRoot"):
         PodRunner(secrets={SECRET: {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "y"}}, namespace=NS).run(
-            spec, name="root", timeout=60)
+            spec, name="root", timeout=60
+        )

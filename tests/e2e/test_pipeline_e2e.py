@@ -25,10 +25,26 @@ pytestmark = pytest.mark.slow
 # A2C learns CartPole measurably within 4k transitions (significant first→last improvement, so curation keeps
 # it); MiniGrid brings a second library and image observations (curation may drop it at this budget).
 TINY_SUITE = (
-    qs.SuiteLibrary("classic-control", ("CartPole-v1",), ("CartPole-v1",), ("C1",), budget=1000,
-                    ref_budget=4000, num_envs=4, top_n=1),
-    qs.SuiteLibrary("minigrid", ("MiniGrid-Empty-5x5-v0",), ("MiniGrid-Empty-5x5-v0",), ("C1",), budget=500,
-                    ref_budget=2000, num_envs=4, top_n=1),
+    qs.SuiteLibrary(
+        "classic-control",
+        ("CartPole-v1",),
+        ("CartPole-v1",),
+        ("C1",),
+        budget=1000,
+        ref_budget=4000,
+        num_envs=4,
+        top_n=1,
+    ),
+    qs.SuiteLibrary(
+        "minigrid",
+        ("MiniGrid-Empty-5x5-v0",),
+        ("MiniGrid-Empty-5x5-v0",),
+        ("C1",),
+        budget=500,
+        ref_budget=2000,
+        num_envs=4,
+        top_n=1,
+    ),
 )
 
 
@@ -53,8 +69,17 @@ def test_whole_pipeline_tiny(tmp_path):
     assert ev["envs"] == st["dataset"]["envs"] and "classic-control/CartPole-v1" in ev["scores"]
     report_dir = "models/e2e/eval/e2e/report/"
     md = store.get_bytes(report_dir + "report.md").decode()
-    for section in ("## Headline", "## Performance-threshold curve", "## Per library", "## Per environment",
-                    "## Notes", "≥ 80%", "≥ 100%", "IQM", "CartPole-v1"):
+    for section in (
+        "## Headline",
+        "## Performance-threshold curve",
+        "## Per library",
+        "## Per environment",
+        "## Notes",
+        "≥ 80%",
+        "≥ 100%",
+        "IQM",
+        "CartPole-v1",
+    ):
         assert section in md, section
     assert store.get_bytes(report_dir + "threshold.png")[:4] == b"\x89PNG"
     assert store.get_bytes(report_dir + "threshold.csv").decode().count("\n") == 152
@@ -79,8 +104,21 @@ def test_whole_pipeline_tiny(tmp_path):
     assert time.perf_counter() - t0 < summary["timings_s"]["total"]
 
     # the CLI evaluates a PretrainJob output on the dataset it was trained on, without being told which
-    res = CliRunner().invoke(app, ["evaluate", str(tmp_path / "store" / "models" / "e2e"), "--name", "cli",
-                                   "--rollouts", "1", "--episodes", "1", "--max-steps", "50"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            str(tmp_path / "store" / "models" / "e2e"),
+            "--name",
+            "cli",
+            "--rollouts",
+            "1",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "50",
+        ],
+    )
     assert res.exit_code == 0, res.output
     cli_record = store.get_json("models/e2e/eval/cli/evaluation.json")
     assert [e["env_id"] for e in cli_record["envs"]] == [e["env_id"] for e in record_envs]

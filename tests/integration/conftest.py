@@ -26,8 +26,9 @@ def operator(cluster: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator
 
     tmp = tmp_path_factory.mktemp("operator")
     # As a Helm install gives it: the chart requires storage.uri (the store of specs that keep the local default).
-    op = Operator(cluster.kubeconfig(tmp / "kubeconfig.json"), tmp / "operator.log",
-                  {"LDM_STORAGE_URI": str(tmp / "store")})
+    op = Operator(
+        cluster.kubeconfig(tmp / "kubeconfig.json"), tmp / "operator.log", {"LDM_STORAGE_URI": str(tmp / "store")}
+    )
     op.start()
     wait_for("the operator's liveness endpoint", op.alive)
     yield op

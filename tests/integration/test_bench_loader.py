@@ -14,9 +14,20 @@ from typer.testing import CliRunner
 
 from ldm_core.cli import app
 
-KEYS = {"dataset_gb", "loader_transitions_per_s", "image_transitions_per_s", "peak_rss_mb", "rss_growth",
-        "cache_hit_rate", "bytes_per_transition", "resume_exact", "baseline_in_memory_transitions_per_s",
-        "cpu_s_per_million_transitions", "baseline_cpu_s_per_million_transitions", "load_average"}
+KEYS = {
+    "dataset_gb",
+    "loader_transitions_per_s",
+    "image_transitions_per_s",
+    "peak_rss_mb",
+    "rss_growth",
+    "cache_hit_rate",
+    "bytes_per_transition",
+    "resume_exact",
+    "baseline_in_memory_transitions_per_s",
+    "cpu_s_per_million_transitions",
+    "baseline_cpu_s_per_million_transitions",
+    "load_average",
+}
 
 
 @pytest.mark.slow  # ~80 s on the shared 2-core VM: five child processes each import torch

@@ -19,8 +19,9 @@ def _run(unit_doc: dict, out, start) -> None:
 
 
 def test_one_trial_unit_run_by_two_processes_trains_once(tmp_path):
-    unit = trial_unit("sw", builtin_libraries()["classic-control"], "CartPole-v1", "C1", 0, 256, 1,
-                      StorageRef(uri=str(tmp_path)))
+    unit = trial_unit(
+        "sw", builtin_libraries()["classic-control"], "CartPole-v1", "C1", 0, 256, 1, StorageRef(uri=str(tmp_path))
+    )
     ctx = mp.get_context("spawn")
     out, start = ctx.Queue(), ctx.Barrier(2)
     procs = [ctx.Process(target=_run, args=(unit.to_json(), out, start)) for _ in range(2)]

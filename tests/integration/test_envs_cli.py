@@ -49,8 +49,12 @@ def test_env_check_verdicts():
 
 def test_apply_local_and_job_entrypoint_probe_a_user_library(tmp_path):
     store = tmp_path / "store"
-    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "my-mujoco"},
-           "spec": {"envRegex": "^(Hopper|Swimmer)-v5$", "storage": {"uri": str(store)}}}
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "EnvLibrary",
+        "metadata": {"name": "my-mujoco"},
+        "spec": {"envRegex": "^(Hopper|Swimmer)-v5$", "storage": {"uri": str(store)}},
+    }
     path = tmp_path / "lib.yaml"
     path.write_text(json.dumps(doc))
     result = runner.invoke(app, ["apply", "-f", str(path), "--local"])
@@ -60,8 +64,13 @@ def test_apply_local_and_job_entrypoint_probe_a_user_library(tmp_path):
     assert catalog["envs"][0]["action_kind"] == "continuous"
     # what the probe Job's container runs (`ldmctl` = `python -m ldm_core.cli`), the planner's unit, a fresh store
     unit = probe_unit(parse_document(doc), StorageRef(uri=str(tmp_path / "job-store")))
-    job = subprocess.run([sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", unit.arg()],
-                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    job = subprocess.run(
+        [sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", unit.arg()],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
     assert job.returncode == 0, job.stderr
     assert json.loads(job.stdout.strip().splitlines()[-1])["envs"] == 2
     assert json.loads((tmp_path / "job-store" / "catalogs" / "my-mujoco.json").read_text())["ok"] == 2

@@ -55,8 +55,14 @@ def faulty(tmp_path, monkeypatch):
     (tmp_path / "ldm_faulty_envs.py").write_text(FAULTY)
     monkeypatch.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     sys.path.insert(0, str(tmp_path))
-    yield parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "faulty"},
-                          "spec": {"imports": ["ldm_faulty_envs"], "envIds": ["Faulty-v0"]}})
+    yield parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "EnvLibrary",
+            "metadata": {"name": "faulty"},
+            "spec": {"imports": ["ldm_faulty_envs"], "envIds": ["Faulty-v0"]},
+        }
+    )
     sys.path.remove(str(tmp_path))
 
 
@@ -149,10 +155,19 @@ def test_server_that_hangs_times_out(faulty):
 
 def test_library_that_fails_to_install_is_reported_and_others_still_work(tmp_path, monkeypatch):
     monkeypatch.setenv("LDM_VENV_CACHE", str(tmp_path / "venvs"))
-    broken = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "broken"},
-                             "spec": {"packages": ["ldm-no-such-package-for-tests==0.0.1"], "isolation": "venv",
-                                      "python": f"{sys.version_info.major}.{sys.version_info.minor}",
-                                      "envIds": ["Nothing-v0"]}})
+    broken = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "EnvLibrary",
+            "metadata": {"name": "broken"},
+            "spec": {
+                "packages": ["ldm-no-such-package-for-tests==0.0.1"],
+                "isolation": "venv",
+                "python": f"{sys.version_info.major}.{sys.version_info.minor}",
+                "envIds": ["Nothing-v0"],
+            },
+        }
+    )
     catalog = probe_library(broken, str(tmp_path / "store"), progress=False)
     assert catalog["error"].startswith("VenvError: library broken: pip install")
     assert "ldm-no-such-package-for-tests" in catalog["error"] and catalog["envs"] == []

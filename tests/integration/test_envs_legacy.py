@@ -87,8 +87,9 @@ def test_image_layout_sidecar_serves_legacy_envs_over_tcp(tmp_path, monkeypatch,
     python = str(ensure_venv(LIB))
     assert subprocess.run([python, "-c", "import ldm_core"], cwd=tmp_path, capture_output=True).returncode != 0
     env = dict(os.environ, LDM_ENV_API="gym26", LDM_ENV_IMPORTS="")
-    address, _ = start_tcp_server([python, str(tmp_path / "server.py")], env=env, cwd=tmp_path,
-                                  stderr=subprocess.DEVNULL)
+    address, _ = start_tcp_server(
+        [python, str(tmp_path / "server.py")], env=env, cwd=tmp_path, stderr=subprocess.DEVNULL
+    )
     monkeypatch.setenv("LDM_ENV_SERVER", address)
     remote = make_env(LIB, "Acrobot-v1", seed=4)
     try:
@@ -108,7 +109,7 @@ def _malformed_frames_get_errors_and_the_server_goes_on(address):
 
     from ldm_core.envs import wire
 
-    host, _, port = address[len("tcp://"):].rpartition(":")
+    host, _, port = address[len("tcp://") :].rpartition(":")
     framed = wire.FramedSocket(socket.create_connection((host, int(port)), timeout=10), timeout=30)
     try:
         for name, (head, payload, message) in MALFORMED.items():

@@ -48,8 +48,9 @@ def _rollout(env, seed, steps):
     return out
 
 
-@pytest.mark.parametrize("library,env_id", [("classic-control", "Pendulum-v1"), ("toy-text", "FrozenLake-v1"),
-                                            ("atari", "ALE/Pong-v5")])
+@pytest.mark.parametrize(
+    "library,env_id", [("classic-control", "Pendulum-v1"), ("toy-text", "FrozenLake-v1"), ("atari", "ALE/Pong-v5")]
+)
 @pytest.mark.parametrize("isolation", ["inprocess", "subprocess"])
 def test_same_seed_same_trajectory_locally_and_remotely(library, env_id, isolation):
     if library == "atari":
@@ -69,8 +70,9 @@ def test_same_seed_same_trajectory_locally_and_remotely(library, env_id, isolati
 
 def test_vector_env_matches_sync_vector_env_same_step():
     n, steps = 4, 120
-    local = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1") for _ in range(n)],
-                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    local = gym.vector.SyncVectorEnv(
+        [lambda: gym.make("CartPole-v1") for _ in range(n)], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP
+    )
     remote = make_vec_env("classic-control", "CartPole-v1", n)
     assert remote.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
     assert remote.observation_space == local.observation_space and remote.action_space == local.action_space
@@ -250,8 +252,10 @@ def _server_spin_us(env) -> float:
     return float(args[args.index("--spin-us") + 1])
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/self/cmdline") or not hasattr(os, "sched_setaffinity"),
-                    reason="reads a child's command line from /proc and sets CPU affinity (Linux)")
+@pytest.mark.skipif(
+    not os.path.exists("/proc/self/cmdline") or not hasattr(os, "sched_setaffinity"),
+    reason="reads a child's command line from /proc and sets CPU affinity (Linux)",
+)
 def test_auto_polling_is_one_connection_per_process_with_a_spare_cpu(monkeypatch):
     from ldm_core.envs.launch import AUTO_SPIN_US
 

@@ -89,9 +89,12 @@ def test_tcp_server_stops_on_signal_and_closes_its_envs(start_tcp_server, marker
         pytest.skip("no PID namespace here (`unshare --user --pid` is refused)")
     closed, env = marker
     prefix = PID_NAMESPACE if pid1 else []
-    address, proc = start_tcp_server([*prefix, sys.executable, str(SERVER_FILE), "--api", "gymnasium",
-                                      "--imports", "gymnasium"], env=env, stderr=subprocess.PIPE)
-    host, port = address[len("tcp://"):].rsplit(":", 1)
+    address, proc = start_tcp_server(
+        [*prefix, sys.executable, str(SERVER_FILE), "--api", "gymnasium", "--imports", "gymnasium"],
+        env=env,
+        stderr=subprocess.PIPE,
+    )
+    host, port = address[len("tcp://") :].rsplit(":", 1)
     framed = wire.FramedSocket(socket.create_connection((host, int(port))), timeout=30)
     hello = _make(framed)
     if pid1:
@@ -113,8 +116,21 @@ def test_child_server_stops_on_sigterm_and_closes_its_envs(marker) -> None:
     """A child server (`--fd`, the local isolation mode) stops the same way."""
     closed, env = marker
     ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
-    proc = subprocess.Popen([sys.executable, str(SERVER_FILE), "--fd", str(theirs.fileno()), "--api", "gymnasium",
-                             "--imports", "gymnasium"], pass_fds=[theirs.fileno()], env=env, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(SERVER_FILE),
+            "--fd",
+            str(theirs.fileno()),
+            "--api",
+            "gymnasium",
+            "--imports",
+            "gymnasium",
+        ],
+        pass_fds=[theirs.fileno()],
+        env=env,
+        stderr=subprocess.PIPE,
+    )
     theirs.close()
     try:
         framed = wire.FramedSocket(ours, timeout=60)

@@ -32,7 +32,7 @@ def _rss_mib(pid: int) -> float:
 
 
 def _connect(address: str, timeout: float = 10.0) -> wire.FramedSocket:
-    host, _, port = address[len("tcp://"):].rpartition(":")
+    host, _, port = address[len("tcp://") :].rpartition(":")
     return wire.FramedSocket(socket.create_connection((host, int(port)), timeout=5), timeout=timeout)
 
 
@@ -61,8 +61,9 @@ def test_headers_claiming_huge_frames_take_no_memory_and_do_not_stop_the_server(
     """Four 8-byte headers claiming 2 GiB each once took the server to 5 GB RSS and a hello timed out. Now a claim
     over the limit is refused at once, a claim under it takes only the memory of the bytes that arrived, and a
     frame left incomplete is dropped after the frame timeout; a normal client is served all along."""
-    address, proc = start_tcp_server([sys.executable, str(SERVER_FILE), "--frame-timeout-s", "3"],
-                                     stderr=subprocess.DEVNULL)
+    address, proc = start_tcp_server(
+        [sys.executable, str(SERVER_FILE), "--frame-timeout-s", "3"], stderr=subprocess.DEVNULL
+    )
     monkeypatch.setenv("LDM_ENV_SERVER", address)
     env = make_env("classic-control", "CartPole-v1", seed=0)  # the server has imported gymnasium: RSS settles
     env.reset()
@@ -75,8 +76,10 @@ def test_headers_claiming_huge_frames_take_no_memory_and_do_not_stop_the_server(
     for framed in under_limit:
         framed.sock.sendall(wire.PREFIX.pack(16, claim) + b'{"op":"step","a"')  # then silence
     for framed in huge:
-        assert f"exceeds this receiver's limit of {wire.DEFAULT_SERVER_MAX_FRAME_MB << 20} bytes" \
+        assert (
+            f"exceeds this receiver's limit of {wire.DEFAULT_SERVER_MAX_FRAME_MB << 20} bytes"
             in _closed_after_error(framed)["message"]
+        )
     time.sleep(0.5)
     grown = _rss_mib(proc.pid) - before
     start = time.monotonic()
@@ -95,8 +98,10 @@ def test_headers_claiming_huge_frames_take_no_memory_and_do_not_stop_the_server(
 def test_idle_connections_are_closed_and_their_slots_reused(start_tcp_server):
     """At most --max-connections at once (one more is refused by name, not left hanging); an idle connection is
     closed after --idle-timeout-s, which frees its slot."""
-    address, proc = start_tcp_server([sys.executable, str(SERVER_FILE), "--max-connections", "3",
-                                      "--idle-timeout-s", "2", "--frame-timeout-s", "1"], stderr=subprocess.DEVNULL)
+    address, proc = start_tcp_server(
+        [sys.executable, str(SERVER_FILE), "--max-connections", "3", "--idle-timeout-s", "2", "--frame-timeout-s", "1"],
+        stderr=subprocess.DEVNULL,
+    )
     time.sleep(0.3)  # the readiness probe's connection has been served and released
     held = [_connect(address) for _ in range(3)]
     for framed in held:  # each is being served (a slot taken)
@@ -116,10 +121,17 @@ def test_idle_connections_are_closed_and_their_slots_reused(start_tcp_server):
 
 
 def test_a_bad_limit_is_named_at_startup():
-    for args, env, name in ((["--max-frame-mb", "0"], {}, "--max-frame-mb"),
-                            ([], {"LDM_ENV_MAX_CONNECTIONS": "many"}, "--max-connections")):
-        done = subprocess.run([sys.executable, str(SERVER_FILE), "--listen", "tcp://127.0.0.1:0", *args],
-                              env=dict(os.environ, **env), capture_output=True, text=True, timeout=60)
+    for args, env, name in (
+        (["--max-frame-mb", "0"], {}, "--max-frame-mb"),
+        ([], {"LDM_ENV_MAX_CONNECTIONS": "many"}, "--max-connections"),
+    ):
+        done = subprocess.run(
+            [sys.executable, str(SERVER_FILE), "--listen", "tcp://127.0.0.1:0", *args],
+            env=dict(os.environ, **env),
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         assert done.returncode == 2 and name in done.stderr
 
 

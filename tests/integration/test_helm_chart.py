@@ -18,15 +18,22 @@ MINIMAL = {"storage": {"uri": "s3://ldm/store"}}  # the one value without a defa
 DIGEST = "sha256:" + "ab" * 32
 CUSTOM = {
     "watchNamespace": "research",
-    "images": {"operator": {"repository": "reg.example/ldm-operator", "tag": "1"},
-               "trainer": {"repository": "reg.example/trainer", "tag": "1"},
-               "pretrain": {"repository": "reg.example/pretrain", "digest": DIGEST},
-               "envlibRegistry": "reg.example:5000/envlibs", "pullPolicy": "Always"},
+    "images": {
+        "operator": {"repository": "reg.example/ldm-operator", "tag": "1"},
+        "trainer": {"repository": "reg.example/trainer", "tag": "1"},
+        "pretrain": {"repository": "reg.example/pretrain", "digest": DIGEST},
+        "envlibRegistry": "reg.example:5000/envlibs",
+        "pullPolicy": "Always",
+    },
     "imagePullSecrets": ["regcred"],
     "serviceAccount": {"annotations": {"eks.amazonaws.com/role-arn": "arn:aws:iam::123:role/ldm"}},
     "workUnits": {"serviceAccountName": "ldm-units", "deadlineSeconds": 7200},
-    "storage": {"uri": "s3://ldm/store", "endpoint": "http://minio.ldm-system:9000", "region": "eu-west-1",
-                "secretName": "ldm-s3"},
+    "storage": {
+        "uri": "s3://ldm/store",
+        "endpoint": "http://minio.ldm-system:9000",
+        "region": "eu-west-1",
+        "secretName": "ldm-s3",
+    },
     "kueue": {"queueName": "cpu-queue"},
     "operator": {"maxRetries": 5, "verbose": True, "nodeSelector": {"pool": "system"}, "runAsUser": None},
 }
@@ -92,27 +99,30 @@ def test_rbac_is_least_privilege() -> None:
 
 def test_chart_ships_the_generated_crds() -> None:
     chart = helm.Chart.load(str(CHART))
-    shipped = sorted(yaml.safe_load(c["data"] if "data" in c else c.get("Data", ""))["metadata"]["name"]
-                     for c in chart.crds)
+    shipped = sorted(
+        yaml.safe_load(c["data"] if "data" in c else c.get("Data", ""))["metadata"]["name"] for c in chart.crds
+    )
     assert shipped == sorted(d["metadata"]["name"] for d in all_crds())
 
 
-@pytest.mark.parametrize("bad,where", [
-    ({"operator": {"maxRetries": -1}}, "/operator/maxRetries"),
-    ({"images": {"pullPolicy": "Sometimes"}}, "/images/pullPolicy"),
-    ({"storage": {"uri": "ftp://nope"}}, "/storage/uri"),
-    ({"operator": {"envServerPort": 80}}, "/operator/envServerPort"),
-    ({"unknownKey": 1}, "unknownKey"),
-    ({}, "/storage/uri"),  # required: a local default store would land on a pod's throwaway filesystem
-    ({"storage": {"uri": "./ldm-store"}}, "/storage/uri"),
-    ({"images": {"operator": {"repository": "r", "digest": "md5:00"}}}, "/images/operator/digest"),
-])
+@pytest.mark.parametrize(
+    "bad,where",
+    [
+        ({"operator": {"maxRetries": -1}}, "/operator/maxRetries"),
+        ({"images": {"pullPolicy": "Sometimes"}}, "/images/pullPolicy"),
+        ({"storage": {"uri": "ftp://nope"}}, "/storage/uri"),
+        ({"operator": {"envServerPort": 80}}, "/operator/envServerPort"),
+        ({"unknownKey": 1}, "unknownKey"),
+        ({}, "/storage/uri"),  # required: a local default store would land on a pod's throwaway filesystem
+        ({"storage": {"uri": "./ldm-store"}}, "/storage/uri"),
+        ({"images": {"operator": {"repository": "r", "digest": "md5:00"}}}, "/images/operator/digest"),
+    ],
+)
 def test_wrong_values_rejected_by_schema(bad: dict, where: str) -> None:
     chart = helm.Chart.load(str(CHART))
     with pytest.raises(helm.HelmError) as err:
         chart.validate_schema(chart.merge_values({**MINIMAL, **bad} if bad else {}))
     assert where in str(err.value)
-
 
 
 def test_deployment_env_configures_the_operator_settings() -> None:
@@ -125,7 +135,10 @@ def test_deployment_env_configures_the_operator_settings() -> None:
     assert settings.image_pull_secrets == ["regcred"] and settings.service_account_name == "ldm-units"
     assert settings.unit_deadline_s == 7200 and settings.run_as_user is None
     assert (settings.storage_uri, settings.s3_endpoint, settings.s3_secret) == (
-        "s3://ldm/store", "http://minio.ldm-system:9000", "ldm-s3")
+        "s3://ldm/store",
+        "http://minio.ldm-system:9000",
+        "ldm-s3",
+    )
     assert settings.queue_name == "cpu-queue" and settings.max_retries == 5 and settings.image_pull_policy == "Always"
     assert settings.trainer_resources == {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}
     assert settings.env_read_only_root is True and settings.env_server_port == 5555
@@ -162,8 +175,12 @@ def test_operator_gets_the_storage_credentials() -> None:
 
 
 def _operator_rules(values: dict) -> list[dict]:
-    return [r for d in render(values) if d["kind"] in ("ClusterRole", "Role")
-            and "helm.sh/hook" not in d["metadata"].get("annotations", {}) for r in d["rules"]]
+    return [
+        r
+        for d in render(values)
+        if d["kind"] in ("ClusterRole", "Role") and "helm.sh/hook" not in d["metadata"].get("annotations", {})
+        for r in d["rules"]
+    ]
 
 
 def _verbs(rules: list[dict], resource: str, group: str) -> set[str]:
@@ -192,8 +209,10 @@ def test_rbac_grants_exactly_what_the_code_uses() -> None:
 def test_cluster_scoped_names_are_unique_per_release_namespace() -> None:
     """ClusterRoles and ClusterRoleBindings are shared by the whole cluster: two releases named `ldm` in two
     namespaces must not overwrite each other's."""
-    names = [{d["metadata"]["name"] for d in render(MINIMAL, namespace=ns) if d["kind"].startswith("Cluster")}
-             for ns in ("team-a", "team-b")]
+    names = [
+        {d["metadata"]["name"] for d in render(MINIMAL, namespace=ns) if d["kind"].startswith("Cluster")}
+        for ns in ("team-a", "team-b")
+    ]
     assert names[0] and not names[0] & names[1]
 
 
@@ -236,5 +255,8 @@ def test_uninstall_hook_stops_the_operator_and_releases_finalizers() -> None:
     same_ns = render({**MINIMAL, "watchNamespace": "ldm-system"})
     objects = [(d["kind"], d["metadata"].get("namespace"), d["metadata"]["name"]) for d in same_ns]
     assert len(objects) == len(set(objects))
-    assert not [d for d in render({**MINIMAL, "uninstallHook": {"enabled": False}})
-                if "helm.sh/hook" in d["metadata"].get("annotations", {})]
+    assert not [
+        d
+        for d in render({**MINIMAL, "uninstallHook": {"enabled": False}})
+        if "helm.sh/hook" in d["metadata"].get("annotations", {})
+    ]

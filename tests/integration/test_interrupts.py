@@ -20,10 +20,21 @@ STOP_LIMIT_S = 10.0  # what "within a few seconds" must mean here, on a loaded 2
 
 
 def write_sweep(tmp_path: Path) -> Path:
-    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "long"},
-           "spec": {"library": "classic-control", "envs": ["CartPole-v1"], "candidates": ["C1", "C3"],
-                    "budget": 5_000_000, "numEnvs": 2, "seeds": [0], "parallelism": 2,
-                    "storage": {"uri": str(tmp_path / "store")}}}
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "CandidateSweep",
+        "metadata": {"name": "long"},
+        "spec": {
+            "library": "classic-control",
+            "envs": ["CartPole-v1"],
+            "candidates": ["C1", "C3"],
+            "budget": 5_000_000,
+            "numEnvs": 2,
+            "seeds": [0],
+            "parallelism": 2,
+            "storage": {"uri": str(tmp_path / "store")},
+        },
+    }
     path = tmp_path / "sweep.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
@@ -67,8 +78,13 @@ def start_sweep(tmp_path: Path) -> tuple[subprocess.Popen, set[int]]:
     """`ldmctl apply --local` of a sweep whose two trials train for minutes; returns once both trials hold their
     lease and run, with the process tree below the command (workers, env servers)."""
     spec = write_sweep(tmp_path)
-    proc = subprocess.Popen([sys.executable, "-m", "ldm_core.cli", "apply", "-f", str(spec), "--local"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ldm_core.cli", "apply", "-f", str(spec), "--local"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     store = LocalStore(tmp_path / "store")
     deadline = time.monotonic() + 240
     while len(store.list("leases/sweeps/long/trials/")) < 2:

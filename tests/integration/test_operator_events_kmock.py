@@ -26,8 +26,11 @@ from ldm_core.specs import GROUP_VERSION
 
 
 def _owned_jobs(cluster: Cluster, owner: dict[str, Any]) -> list[dict[str, Any]]:
-    return [{**j, "apiVersion": "batch/v1", "kind": "Job"} for j in cluster.list("batch/v1", "Job")
-            if any(r["uid"] == owner["metadata"]["uid"] for r in j["metadata"].get("ownerReferences", []))]
+    return [
+        {**j, "apiVersion": "batch/v1", "kind": "Job"}
+        for j in cluster.list("batch/v1", "Job")
+        if any(r["uid"] == owner["metadata"]["uid"] for r in j["metadata"].get("ownerReferences", []))
+    ]
 
 
 def _operator_requests(cluster: Cluster) -> dict[tuple[str, str], int]:
@@ -38,16 +41,27 @@ def _new(before: dict[tuple[str, str], int], after: dict[tuple[str, str], int]) 
     return {k: n - before.get(k, 0) for k, n in after.items() if n != before.get(k, 0)}
 
 
-def test_steady_state_lists_nothing_and_skips_unchanged_status(cluster: Cluster, operator: Operator,
-                                                              tmp_path: Path):
-    run = cluster.create({"apiVersion": GROUP_VERSION, "kind": "RefPolicyRun",
-                          "metadata": {"name": "steady", "namespace": NS},
-                          "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1",
-                                   "budget": 64, "storage": {"uri": str(tmp_path / "store")}}})
+def test_steady_state_lists_nothing_and_skips_unchanged_status(cluster: Cluster, operator: Operator, tmp_path: Path):
+    run = cluster.create(
+        {
+            "apiVersion": GROUP_VERSION,
+            "kind": "RefPolicyRun",
+            "metadata": {"name": "steady", "namespace": NS},
+            "spec": {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C1",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store")},
+            },
+        }
+    )
     (job,) = wait_for("the run's Job", lambda: _owned_jobs(cluster, run))
     assert job["metadata"]["labels"][LABEL_OWNER_UID] == run["metadata"]["uid"]  # what the watches select on
-    wait_for("phase Running", lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status") or {})
-             .get("phase") == "Running")
+    wait_for(
+        "phase Running",
+        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status") or {}).get("phase") == "Running",
+    )
     # event handlers put no finalizer on the resource (Kopf's timers did): deleting it never waits on us
     assert not cluster.get(GROUP_VERSION, "RefPolicyRun", "steady")["metadata"].get("finalizers")
 
@@ -62,21 +76,34 @@ def test_steady_state_lists_nothing_and_skips_unchanged_status(cluster: Cluster,
 
     # the positive control: a child's completion is what makes the operator act, with one status patch
     cluster.patch_status(job, {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
-    wait_for("the run's new status", lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status")
-                                              or {}).get("phase") == "Failed")  # succeeded without its result
+    wait_for(
+        "the run's new status",
+        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status") or {}).get("phase") == "Failed",
+    )  # succeeded without its result
     acted = _new(before, _operator_requests(cluster))
     assert acted.get(("UPDATE", "refpolicyruns")) == 1, acted
     assert not {k: n for k, n in acted.items() if k[0] in ("LIST", "FETCH")}, acted
 
 
-def test_a_child_made_before_the_owner_uid_label_is_labelled_and_adopted(cluster: Cluster, operator: Operator,
-                                                                        tmp_path: Path):
+def test_a_child_made_before_the_owner_uid_label_is_labelled_and_adopted(
+    cluster: Cluster, operator: Operator, tmp_path: Path
+):
     """Upgrade from an operator that did not label children by owner uid: the watches cannot see such a child, so
     the create's 409 makes the operator label it (one PATCH), after which it is indexed like its own."""
-    run = cluster.create({"apiVersion": GROUP_VERSION, "kind": "RefPolicyRun",
-                          "metadata": {"name": "legacy", "namespace": NS},
-                          "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1",
-                                   "budget": 64, "storage": {"uri": str(tmp_path / "store")}}})
+    run = cluster.create(
+        {
+            "apiVersion": GROUP_VERSION,
+            "kind": "RefPolicyRun",
+            "metadata": {"name": "legacy", "namespace": NS},
+            "spec": {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C1",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store")},
+            },
+        }
+    )
     (job,) = wait_for("the run's Job", lambda: _owned_jobs(cluster, run))
     operator.stop("kill")
     try:
@@ -88,19 +115,33 @@ def test_a_child_made_before_the_owner_uid_label_is_labelled_and_adopted(cluster
     finally:
         operator.start()
     wait_for("the restarted operator", operator.alive)
-    labelled = wait_for("the old child labelled", lambda: [
-        j for j in _owned_jobs(cluster, run) if j["metadata"]["labels"].get(LABEL_OWNER_UID) == run["metadata"]["uid"]])
+    labelled = wait_for(
+        "the old child labelled",
+        lambda: [
+            j
+            for j in _owned_jobs(cluster, run)
+            if j["metadata"]["labels"].get(LABEL_OWNER_UID) == run["metadata"]["uid"]
+        ],
+    )
     assert [j["metadata"]["name"] for j in _owned_jobs(cluster, run)] == [job["metadata"]["name"]]  # adopted
     cluster.patch_status(labelled[0], {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
-    wait_for("its completion seen through the watch", lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "legacy")
-                                                               .get("status") or {}).get("phase") == "Failed")
+    wait_for(
+        "its completion seen through the watch",
+        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "legacy").get("status") or {}).get("phase") == "Failed",
+    )
 
 
 @pytest.mark.slow  # two operator processes, each with a sweep of 50 trial Jobs: about a minute
 def test_bench_operator_quick_prints_both_designs():
     env = {**os.environ, "PYTHONPATH": str(ROOT / "operator")}
-    proc = subprocess.run([sys.executable, "-m", "ldm_core.cli", "bench", "operator", "--quick"], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ldm_core.cli", "bench", "operator", "--quick"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     keys = ("children", "list_per_min_steady", "requests_per_child_event", "status_p50_s", "status_p95_s", "rss_mb")

@@ -42,20 +42,37 @@ from ldm_core.specs import GROUP_VERSION  # noqa: E402
 
 def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
     uid = owner["metadata"]["uid"]
-    return [o for o in cluster.list(api_version, kind)
-            if any(r["uid"] == uid for r in o["metadata"].get("ownerReferences", []))]
+    return [
+        o
+        for o in cluster.list(api_version, kind)
+        if any(r["uid"] == uid for r in o["metadata"].get("ownerReferences", []))
+    ]
 
 
 def finish(cluster: Cluster, child: dict[str, Any], ok: bool, minutes_ago: int = 0, message: str = "") -> None:
     """Play the Job controller: mark a Job (or PyTorchJob) finished."""
     when = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=minutes_ago)).isoformat(timespec="seconds")
     if child["kind"] == "Job":
-        cond = {"type": "Complete" if ok else "Failed", "status": "True", "lastTransitionTime": when,
-                "reason": "Completed" if ok else "BackoffLimitExceeded", "message": message}
+        cond = {
+            "type": "Complete" if ok else "Failed",
+            "status": "True",
+            "lastTransitionTime": when,
+            "reason": "Completed" if ok else "BackoffLimitExceeded",
+            "message": message,
+        }
         status = {"conditions": [cond], "succeeded" if ok else "failed": 1}
     else:
-        status = {"conditions": [{"type": "Succeeded" if ok else "Failed", "status": "True",
-                                  "lastTransitionTime": when, "reason": "PyTorchJobSucceeded", "message": message}]}
+        status = {
+            "conditions": [
+                {
+                    "type": "Succeeded" if ok else "Failed",
+                    "status": "True",
+                    "lastTransitionTime": when,
+                    "reason": "PyTorchJobSucceeded",
+                    "message": message,
+                }
+            ]
+        }
     cluster.patch_status(child, status)
 
 
@@ -69,12 +86,22 @@ def run_job(cluster: Cluster, job: dict[str, Any]) -> subprocess.CompletedProces
         container = job["spec"]["template"]["spec"]["containers"][0]
     # `ldmctl …` as `python -m ldm_core.cli …` of this interpreter; a PyTorchJob's master alone, without torchrun
     command = container["command"]
-    ldmctl_args = command[command.index("ldmctl") + 1:]
+    ldmctl_args = command[command.index("ldmctl") + 1 :]
     env = {k: v for k, v in os.environ.items() if k not in ("LDM_ENV_SERVER", "WORLD_SIZE", "RANK")}
-    proc = subprocess.run([sys.executable, "-m", "ldm_core.cli", *ldmctl_args, *container["args"]], cwd=ROOT,
-                          timeout=600, capture_output=True, text=True, env=env)
-    finish(cluster, job, ok=proc.returncode == 0, message=proc.stderr.strip().splitlines()[-1] if
-           proc.returncode and proc.stderr.strip() else "")
+    proc = subprocess.run(
+        [sys.executable, "-m", "ldm_core.cli", *ldmctl_args, *container["args"]],
+        cwd=ROOT,
+        timeout=600,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    finish(
+        cluster,
+        job,
+        ok=proc.returncode == 0,
+        message=proc.stderr.strip().splitlines()[-1] if proc.returncode and proc.stderr.strip() else "",
+    )
     return proc
 
 
@@ -128,12 +155,27 @@ def test_pretrainjob_creates_pytorchjob_and_mirrors_status(cluster: Cluster, ope
     from ldm_core.storage import open_store
 
     out = tmp_path / "model"
-    pj = cluster.create(resource("PretrainJob", "pt-2x8", {
-        "dataset": "s3://bucket/datasets/d/manifest.json", "output": str(out), "preset": "tiny", "steps": 50,
-        "nodes": 2, "gpusPerNode": 8,
-        "scheduling": {"queueName": "gpu-queue", "priorityClassName": "high",
-                       "tolerations": [{"key": "nvidia.com/gpu", "operator": "Exists", "effect": "NoSchedule"}],
-                       "nodeSelector": {"gpu": "h100"}, "imagePullSecrets": ["regcred"]}}))
+    pj = cluster.create(
+        resource(
+            "PretrainJob",
+            "pt-2x8",
+            {
+                "dataset": "s3://bucket/datasets/d/manifest.json",
+                "output": str(out),
+                "preset": "tiny",
+                "steps": 50,
+                "nodes": 2,
+                "gpusPerNode": 8,
+                "scheduling": {
+                    "queueName": "gpu-queue",
+                    "priorityClassName": "high",
+                    "tolerations": [{"key": "nvidia.com/gpu", "operator": "Exists", "effect": "NoSchedule"}],
+                    "nodeSelector": {"gpu": "h100"},
+                    "imagePullSecrets": ["regcred"],
+                },
+            },
+        )
+    )
     job = wait_for("the PyTorchJob", lambda: children(cluster, "kubeflow.org/v1", "PyTorchJob", pj))[0]
     assert_valid(job)
     spec = job["spec"]
@@ -147,8 +189,10 @@ def test_pretrainjob_creates_pytorchjob_and_mirrors_status(cluster: Cluster, ope
         assert container["command"][0] == "torchrun"
         assert container["resources"]["requests"]["nvidia.com/gpu"] == "8"
         assert container["resources"]["limits"]["nvidia.com/gpu"] == "8"
-        assert json.loads(container["args"][container["args"].index("--resource") + 1])["spec"]["dataset"] == \
-            "s3://bucket/datasets/d/manifest.json"
+        assert (
+            json.loads(container["args"][container["args"].index("--resource") + 1])["spec"]["dataset"]
+            == "s3://bucket/datasets/d/manifest.json"
+        )
         assert pod["priorityClassName"] == "high" and pod["nodeSelector"] == {"gpu": "h100"}
         assert pod["imagePullSecrets"] == [{"name": "regcred"}] and pod["tolerations"][0]["key"] == "nvidia.com/gpu"
     wait_for("phase Running", lambda: phase_of(cluster, pj, "Running"))
@@ -169,9 +213,19 @@ def test_pretrainjob_creates_pytorchjob_and_mirrors_status(cluster: Cluster, ope
 
 
 def test_failing_job_is_retried_then_reported(cluster: Cluster, operator: Operator, tmp_path: Path):
-    run = cluster.create(resource("RefPolicyRun", "cartpole-c1", {
-        "library": "classic-control", "envId": "CartPole-v1", "candidate": "C1", "budget": 64,
-        "storage": {"uri": str(tmp_path / "store"), "secretName": "s3-creds"}}))
+    run = cluster.create(
+        resource(
+            "RefPolicyRun",
+            "cartpole-c1",
+            {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C1",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store"), "secretName": "s3-creds"},
+            },
+        )
+    )
     first = wait_for("attempt 1", lambda: children(cluster, "batch/v1", "Job", run))[0]
     assert_valid(first)
     pod = first["spec"]["template"]["spec"]
@@ -199,8 +253,13 @@ def test_failing_job_is_retried_then_reported(cluster: Cluster, operator: Operat
 
 
 def test_envlibrary_probe_job_runs_in_the_library_image(cluster: Cluster, operator: Operator, tmp_path: Path):
-    lib = cluster.create(resource("EnvLibrary", "my-lib", {
-        "envIds": ["CartPole-v1"], "image": "registry.example/envlib-my:1.0", "storage": {"uri": str(tmp_path)}}))
+    lib = cluster.create(
+        resource(
+            "EnvLibrary",
+            "my-lib",
+            {"envIds": ["CartPole-v1"], "image": "registry.example/envlib-my:1.0", "storage": {"uri": str(tmp_path)}},
+        )
+    )
     job = wait_for("the probe Job", lambda: children(cluster, "batch/v1", "Job", lib))[0]
     assert_valid(job)
     pod = job["spec"]["template"]["spec"]
@@ -218,10 +277,25 @@ def _unit_arg(job: dict[str, Any]) -> dict[str, Any]:
 def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: Operator, tmp_path: Path):
     """Probe → one Job per trial → (operator restart: no duplicates) → real trials → ranking → RefPolicyRuns."""
     store = str(tmp_path / "store")
-    sweep = cluster.create(resource("CandidateSweep", "cc-tiny", {
-        "library": "classic-control", "envs": ["CartPole-v1"], "candidates": ["C1", "C8"], "budget": 256,
-        "numEnvs": 1, "seeds": [0], "topN": 1, "refEnvs": ["CartPole-v1"], "maxRefEnvs": 1,
-        "storage": {"uri": store}, "scheduling": {"queueName": "cpu-queue"}}))
+    sweep = cluster.create(
+        resource(
+            "CandidateSweep",
+            "cc-tiny",
+            {
+                "library": "classic-control",
+                "envs": ["CartPole-v1"],
+                "candidates": ["C1", "C8"],
+                "budget": 256,
+                "numEnvs": 1,
+                "seeds": [0],
+                "topN": 1,
+                "refEnvs": ["CartPole-v1"],
+                "maxRefEnvs": 1,
+                "storage": {"uri": store},
+                "scheduling": {"queueName": "cpu-queue"},
+            },
+        )
+    )
 
     # 1. no catalog yet: the sweep's probe Job (only the sweep's envs); run it with its own arguments.
     probe = wait_for("the probe Job", lambda: children(cluster, "batch/v1", "Job", sweep))[0]
@@ -230,9 +304,14 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
     assert run_job(cluster, probe).returncode == 0
 
     # 2. one Job per trial, trainer + env-server sidecar, Kueue label passed through.
-    trials = wait_for("two trial Jobs", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)
-                                                 if _unit_arg(j)["kind"] == "trial"]
-                      if len(children(cluster, "batch/v1", "Job", sweep)) == 3 else None)
+    trials = wait_for(
+        "two trial Jobs",
+        lambda: (
+            [j for j in children(cluster, "batch/v1", "Job", sweep) if _unit_arg(j)["kind"] == "trial"]
+            if len(children(cluster, "batch/v1", "Job", sweep)) == 3
+            else None
+        ),
+    )
     assert sorted(_unit_arg(j)["args"]["candidate"] for j in trials) == ["C1", "C8"]
     for job in trials:
         assert_valid(job)
@@ -257,8 +336,10 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
 
     # 5. the rank Job (scipy's Welch tests run there, not in the operator: no env-server sidecar), then the
     #    RefPolicyRuns owned by the sweep.
-    rank = wait_for("the rank Job", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)
-                                             if _unit_arg(j)["kind"] == "rank"])[0]
+    rank = wait_for(
+        "the rank Job",
+        lambda: [j for j in children(cluster, "batch/v1", "Job", sweep) if _unit_arg(j)["kind"] == "rank"],
+    )[0]
     assert_valid(rank)
     assert rank["spec"]["template"]["spec"]["containers"][0]["command"] == ["ldmctl", "internal", "unit", "rank"]
     assert "initContainers" not in rank["spec"]["template"]["spec"]
@@ -278,13 +359,17 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
 
     # 6. the RefPolicyRun's own Job runs → the run succeeds; then the sweep's curation Job → the sweep succeeds.
     ref_job = wait_for("the reference-run Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
-    assert ref_job["spec"]["template"]["spec"]["containers"][0]["command"] == ["ldmctl", "internal", "unit",
-                                                                              "refrun"]
+    assert ref_job["spec"]["template"]["spec"]["containers"][0]["command"] == ["ldmctl", "internal", "unit", "refrun"]
     assert run_job(cluster, ref_job).returncode == 0
     wait_for("RefPolicyRun Succeeded", lambda: phase_of(cluster, run, "Succeeded"))
-    curate = wait_for("the curation Job", lambda: [j for j in children(cluster, "batch/v1", "Job", sweep)
-                                                   if "--unit" in j["spec"]["template"]["spec"]["containers"][0]["args"]
-                                                   and _unit_arg(j)["kind"] == "curate"])[0]
+    curate = wait_for(
+        "the curation Job",
+        lambda: [
+            j
+            for j in children(cluster, "batch/v1", "Job", sweep)
+            if "--unit" in j["spec"]["template"]["spec"]["containers"][0]["args"] and _unit_arg(j)["kind"] == "curate"
+        ],
+    )[0]
     assert_valid(curate)
     assert "initContainers" not in curate["spec"]["template"]["spec"]  # no env server: curation reads storage only
     assert run_job(cluster, curate).returncode == 0
@@ -302,8 +387,12 @@ def test_ldmctl_pretrain_get_delete_against_the_api(cluster: Cluster, operator: 
     # the design card's command; the dataset: the newest curated one of the configured store ($LDM_STORE)
     (tmp_path / "datasets" / "d").mkdir(parents=True)
     (tmp_path / "datasets" / "d" / "manifest.json").write_text(json.dumps({"name": "d", "created": "2026"}))
-    subprocess.run([*cli, "pretrain", "--name", "cli-pt", "--nodes", "2", "--gpus", "8", "--preset", "tiny"],
-                   env={**env, "LDM_STORE": str(tmp_path)}, check=True, capture_output=True)
+    subprocess.run(
+        [*cli, "pretrain", "--name", "cli-pt", "--nodes", "2", "--gpus", "8", "--preset", "tiny"],
+        env={**env, "LDM_STORE": str(tmp_path)},
+        check=True,
+        capture_output=True,
+    )
     pj = cluster.get(GROUP_VERSION, "PretrainJob", "cli-pt")
     job = wait_for("the PyTorchJob", lambda: children(cluster, "kubeflow.org/v1", "PyTorchJob", pj))[0]
     assert job["spec"]["nprocPerNode"] == "8" and job["spec"]["pytorchReplicaSpecs"]["Worker"]["replicas"] == 1
@@ -312,8 +401,10 @@ def test_ldmctl_pretrain_get_delete_against_the_api(cluster: Cluster, operator: 
     assert "cli-pt" in table and "Running" in table
     subprocess.run([*cli, "delete", "ptjob", "cli-pt"], env=env, check=True, capture_output=True)
     # Deletion is asynchronous: gone once the operator has released its finalizer.
-    wait_for("cli-pt deleted", lambda: all(o["metadata"]["name"] != "cli-pt"
-                                           for o in cluster.list(GROUP_VERSION, "PretrainJob")))
+    wait_for(
+        "cli-pt deleted",
+        lambda: all(o["metadata"]["name"] != "cli-pt" for o in cluster.list(GROUP_VERSION, "PretrainJob")),
+    )
 
 
 # --- one spec, one planner, two executors ----------------------------------------------------------------
@@ -340,21 +431,47 @@ def pipeline_docs(store: str) -> list[dict[str, Any]]:
     storage = {"uri": store}
 
     def sweep(name: str, library: str, candidates: list[str]) -> dict[str, Any]:
-        return {"apiVersion": GROUP_VERSION, "kind": "CandidateSweep", "metadata": {"name": name},
-                "spec": {"library": library, "envs": ["CartPole-v1"], "refEnvs": ["CartPole-v1"],
-                         "candidates": candidates, "budget": 300, "refBudget": 3000, "numEnvs": 1, "seeds": [0],
-                         "topN": 1, "parallelism": 1, "curation": {"finalPolicyCheck": False},
-                         "storage": storage}}
+        return {
+            "apiVersion": GROUP_VERSION,
+            "kind": "CandidateSweep",
+            "metadata": {"name": name},
+            "spec": {
+                "library": library,
+                "envs": ["CartPole-v1"],
+                "refEnvs": ["CartPole-v1"],
+                "candidates": candidates,
+                "budget": 300,
+                "refBudget": 3000,
+                "numEnvs": 1,
+                "seeds": [0],
+                "topN": 1,
+                "parallelism": 1,
+                "curation": {"finalPolicyCheck": False},
+                "storage": storage,
+            },
+        }
 
     return [
         yaml.safe_load(USER_LIBRARY.replace("STORE", store)),
         sweep("cc", "classic-control", ["C1", "C2"]),
         sweep("legacy", "my-gym26", ["C1"]),
-        {"apiVersion": GROUP_VERSION, "kind": "PretrainJob", "metadata": {"name": "parity"},
-         "spec": {"dataset": f"{store}/datasets/parity/manifest.json", "output": f"{store}/models/parity",
-                  "sweeps": ["cc", "legacy"], "preset": "tiny", "context": 16, "steps": 4, "batchSize": 4,
-                  "checkpointEvery": 2, "storage": storage,
-                  "evaluation": {"rollouts": 1, "episodes": 1, "maxStepsPerEpisode": 20}}},
+        {
+            "apiVersion": GROUP_VERSION,
+            "kind": "PretrainJob",
+            "metadata": {"name": "parity"},
+            "spec": {
+                "dataset": f"{store}/datasets/parity/manifest.json",
+                "output": f"{store}/models/parity",
+                "sweeps": ["cc", "legacy"],
+                "preset": "tiny",
+                "context": 16,
+                "steps": 4,
+                "batchSize": 4,
+                "checkpointEvery": 2,
+                "storage": storage,
+                "evaluation": {"rollouts": 1, "episodes": 1, "maxStepsPerEpisode": 20},
+            },
+        },
     ]
 
 
@@ -414,8 +531,9 @@ def test_parity_local_executor_and_operator(cluster: Cluster, operator: Operator
     summary = run_resources([parse_document(d) for d in pipeline_docs(str(local_store))])
     assert all(s["phase"] == "Succeeded" for s in summary.values()), summary
 
-    created = [cluster.create({**d, "metadata": {**d["metadata"], "namespace": NS}})
-               for d in pipeline_docs(str(cluster_store))]
+    created = [
+        cluster.create({**d, "metadata": {**d["metadata"], "namespace": NS}}) for d in pipeline_docs(str(cluster_store))
+    ]
     pj = created[-1]
     ran = drive(cluster, lambda: phase_of(cluster, pj, "Succeeded") or phase_of(cluster, pj, "Failed"), 2000)
     done = phase_of(cluster, pj, "Succeeded")
@@ -425,18 +543,23 @@ def test_parity_local_executor_and_operator(cluster: Cluster, operator: Operator
         assert phase_of(cluster, obj, "Succeeded"), obj["metadata"]["name"]
 
     # the user library's spec travelled in every unit of its sweep (no lookup by name in a pod)
-    legacy_jobs = [j for j in cluster.list("batch/v1", "Job")
-                   if j["metadata"]["labels"].get("ldm.dev/owner") == "legacy"
-                   and "library" in _unit_arg(j)["args"]]
-    assert legacy_jobs and all(_unit_arg(j)["args"]["library"]["spec"]["packages"][0] == "gym==0.26.2"
-                               for j in legacy_jobs)
+    legacy_jobs = [
+        j
+        for j in cluster.list("batch/v1", "Job")
+        if j["metadata"]["labels"].get("ldm.dev/owner") == "legacy" and "library" in _unit_arg(j)["args"]
+    ]
+    assert legacy_jobs and all(
+        _unit_arg(j)["args"]["library"]["spec"]["packages"][0] == "gym==0.26.2" for j in legacy_jobs
+    )
 
     local, remote = pipeline_record(local_store), pipeline_record(cluster_store)
     assert local["keys"] == remote["keys"]
     assert any(k.startswith("runs/") and k.endswith("manifest.json") for k in local["keys"])
     assert "datasets/parity/manifest.json" in local["keys"] and "sweeps/legacy/refruns.json" in local["keys"]
-    assert local["model_keys"] == remote["model_keys"] and "models/parity/eval/parity/evaluation.json" in \
-        local["model_keys"]
+    assert (
+        local["model_keys"] == remote["model_keys"]
+        and "models/parity/eval/parity/evaluation.json" in local["model_keys"]
+    )
     for key in local:
         assert local[key] == remote[key], key
     assert done["status"]["evaluation"].endswith("eval/parity/evaluation.json")
@@ -445,22 +568,53 @@ def test_parity_local_executor_and_operator(cluster: Cluster, operator: Operator
 def test_missing_image_shows_as_the_status_reason(cluster: Cluster, operator: Operator, tmp_path: Path):
     """A probe Job whose sidecar image does not exist: the kubelet reports ImagePullBackOff on the pod only (the Job
     stays active); the EnvLibrary's Running condition says so instead of a bare 'N running'."""
-    lib = cluster.create(resource("EnvLibrary", "no-such-image", {
-        "envIds": ["CartPole-v1"], "image": "registry.example/missing:1", "storage": {"uri": str(tmp_path)}}))
+    lib = cluster.create(
+        resource(
+            "EnvLibrary",
+            "no-such-image",
+            {"envIds": ["CartPole-v1"], "image": "registry.example/missing:1", "storage": {"uri": str(tmp_path)}},
+        )
+    )
     job = wait_for("the probe Job", lambda: children(cluster, "batch/v1", "Job", lib))[0]
     labels = job["spec"]["template"]["metadata"]["labels"]
-    cluster.request("POST", f"/api/v1/namespaces/{NS}/pods", {
-        "apiVersion": "v1", "kind": "Pod", "metadata": {"name": f"{job['metadata']['name']}-x1y2z", "labels": labels},
-        "spec": {"containers": [{"name": "trainer", "image": "t"}]},
-        "status": {"phase": "Pending", "initContainerStatuses": [{
-            "name": "env-server", "image": "registry.example/missing:1", "imageID": "", "ready": False,
-            "restartCount": 0, "started": False, "state": {"waiting": {
-                "reason": "ImagePullBackOff", "message": 'Back-off pulling image "registry.example/missing:1"'}}}]}})
+    cluster.request(
+        "POST",
+        f"/api/v1/namespaces/{NS}/pods",
+        {
+            "apiVersion": "v1",
+            "kind": "Pod",
+            "metadata": {"name": f"{job['metadata']['name']}-x1y2z", "labels": labels},
+            "spec": {"containers": [{"name": "trainer", "image": "t"}]},
+            "status": {
+                "phase": "Pending",
+                "initContainerStatuses": [
+                    {
+                        "name": "env-server",
+                        "image": "registry.example/missing:1",
+                        "imageID": "",
+                        "ready": False,
+                        "restartCount": 0,
+                        "started": False,
+                        "state": {
+                            "waiting": {
+                                "reason": "ImagePullBackOff",
+                                "message": 'Back-off pulling image "registry.example/missing:1"',
+                            }
+                        },
+                    }
+                ],
+            },
+        },
+    )
     cluster.patch_status(job, {"active": 1, "ready": 0})
     # Unready for longer than the operator's grace period (LDM_STUCK_AFTER_S, 60 s): its pods are looked at.
     created = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=10)).isoformat(timespec="seconds")
-    cluster.request("PATCH", f"/apis/batch/v1/namespaces/{NS}/jobs/{job['metadata']['name']}",
-                    {"metadata": {"creationTimestamp": created}}, "application/merge-patch+json")
+    cluster.request(
+        "PATCH",
+        f"/apis/batch/v1/namespaces/{NS}/jobs/{job['metadata']['name']}",
+        {"metadata": {"creationTimestamp": created}},
+        "application/merge-patch+json",
+    )
 
     def stuck() -> dict[str, Any] | None:
         current = cluster.get(GROUP_VERSION, "EnvLibrary", "no-such-image")
@@ -478,39 +632,74 @@ def test_uninstall_hook_releases_the_finalizers(cluster: Cluster, operator: Oper
     the Kopf finalizer removed from every LDM resource, other finalizers kept."""
     operator.stop("kill")  # the real operator would add its finalizer back; the hook first stops it
     try:
-        cluster.request("POST", f"/apis/apps/v1/namespaces/{NS}/deployments", {
-            "apiVersion": "apps/v1", "kind": "Deployment", "metadata": {"name": "ldm-operator"},
-            "spec": {"replicas": 1, "selector": {"matchLabels": {"app.kubernetes.io/name": "ldm-operator"}},
-                     "template": {"metadata": {"labels": {"app.kubernetes.io/name": "ldm-operator"}},
-                                  "spec": {"containers": [{"name": "operator", "image": "o"}]}}}})
-        held = resource("RefPolicyRun", "held-run", {"library": "classic-control", "envId": "CartPole-v1",
-                                                      "candidate": "C1"})
+        cluster.request(
+            "POST",
+            f"/apis/apps/v1/namespaces/{NS}/deployments",
+            {
+                "apiVersion": "apps/v1",
+                "kind": "Deployment",
+                "metadata": {"name": "ldm-operator"},
+                "spec": {
+                    "replicas": 1,
+                    "selector": {"matchLabels": {"app.kubernetes.io/name": "ldm-operator"}},
+                    "template": {
+                        "metadata": {"labels": {"app.kubernetes.io/name": "ldm-operator"}},
+                        "spec": {"containers": [{"name": "operator", "image": "o"}]},
+                    },
+                },
+            },
+        )
+        held = resource(
+            "RefPolicyRun", "held-run", {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1"}
+        )
         held["metadata"]["finalizers"] = ["ldm.dev/operator", "example.com/keep"]
         cluster.create(held)
-        env = {**os.environ, "KUBECONFIG": str(operator.kubeconfig), "PYTHONPATH": str(ROOT / "operator"),
-               "LDM_RELEASE_NAMESPACE": NS, "LDM_OPERATOR_DEPLOYMENT": "ldm-operator", "LDM_NAMESPACE": NS,
-               "LDM_API_TIMEOUT_S": "5"}
-        proc = subprocess.run([sys.executable, "-m", "ldm_operator.release"], env=env, cwd=ROOT,
-                              capture_output=True, text=True, timeout=120)
+        env = {
+            **os.environ,
+            "KUBECONFIG": str(operator.kubeconfig),
+            "PYTHONPATH": str(ROOT / "operator"),
+            "LDM_RELEASE_NAMESPACE": NS,
+            "LDM_OPERATOR_DEPLOYMENT": "ldm-operator",
+            "LDM_NAMESPACE": NS,
+            "LDM_API_TIMEOUT_S": "5",
+        }
+        proc = subprocess.run(
+            [sys.executable, "-m", "ldm_operator.release"],
+            env=env,
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert proc.returncode == 0, proc.stderr[-3000:]
         assert "released RefPolicyRun/ml/held-run" in proc.stdout
         deployment = cluster.request("GET", f"/apis/apps/v1/namespaces/{NS}/deployments/ldm-operator")
         assert deployment["spec"]["replicas"] == 0
         for obj in cluster.list(GROUP_VERSION, "RefPolicyRun") + cluster.list(GROUP_VERSION, "EnvLibrary"):
             assert "ldm.dev/operator" not in (obj["metadata"].get("finalizers") or []), obj["metadata"]["name"]
-        assert cluster.get(GROUP_VERSION, "RefPolicyRun", "held-run")["metadata"]["finalizers"] == \
-            ["example.com/keep"]
+        assert cluster.get(GROUP_VERSION, "RefPolicyRun", "held-run")["metadata"]["finalizers"] == ["example.com/keep"]
     finally:
         operator.start()
 
 
-def test_deterministic_unit_failure_is_failed_with_the_reason_and_not_retried(cluster: Cluster, operator: Operator,
-                                                                           tmp_path: Path):
+def test_deterministic_unit_failure_is_failed_with_the_reason_and_not_retried(
+    cluster: Cluster, operator: Operator, tmp_path: Path
+):
     """SAC (C12) on CartPole's discrete actions: the unit's own error, recorded as deterministic (exit status 2),
     ends the RefPolicyRun in Failed with that reason; no second attempt is created."""
-    run = cluster.create(resource("RefPolicyRun", "cartpole-sac", {
-        "library": "classic-control", "envId": "CartPole-v1", "candidate": "C12", "budget": 64,
-        "storage": {"uri": str(tmp_path / "store")}}))
+    run = cluster.create(
+        resource(
+            "RefPolicyRun",
+            "cartpole-sac",
+            {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C12",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store")},
+            },
+        )
+    )
     job = wait_for("the Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
     proc = run_job(cluster, job)
     assert proc.returncode == 2, proc.stderr
@@ -522,23 +711,33 @@ def test_deterministic_unit_failure_is_failed_with_the_reason_and_not_retried(cl
 
 
 def test_unknown_library_is_an_invalid_spec(cluster: Cluster, operator: Operator, tmp_path: Path):
-    sweep = cluster.create(resource("CandidateSweep", "no-lib", {"library": "no-such-lib",
-                                                                 "storage": {"uri": str(tmp_path)}}))
+    sweep = cluster.create(
+        resource("CandidateSweep", "no-lib", {"library": "no-such-lib", "storage": {"uri": str(tmp_path)}})
+    )
     failed = wait_for("phase Failed", lambda: phase_of(cluster, sweep, "Failed"))
     cond = {c["type"]: c for c in failed["status"]["conditions"]}["Failed"]
     assert cond["reason"] == "InvalidSpec" and "no-such-lib" in cond["message"]
     assert not children(cluster, "batch/v1", "Job", sweep)
 
 
-def test_api_server_rejection_is_failed_rejected_and_not_retried(cluster: Cluster, operator: Operator,
-                                                                 tmp_path: Path):
+def test_api_server_rejection_is_failed_rejected_and_not_retried(cluster: Cluster, operator: Operator, tmp_path: Path):
     """A ResourceQuota refusing the unit's Job (403 on create, deterministic): the RefPolicyRun ends Failed with
     reason Rejected and the server's message; the operator does not create it again."""
     quota = 'jobs.batch "x" is forbidden: exceeded quota: team-quota, requested: count/jobs.batch=1'
     cluster.emulator.reject[("jobs", "quota-run")] = (403, quota)
-    run = cluster.create(resource("RefPolicyRun", "quota-run", {
-        "library": "classic-control", "envId": "CartPole-v1", "candidate": "C1", "budget": 64,
-        "storage": {"uri": str(tmp_path / "store")}}))
+    run = cluster.create(
+        resource(
+            "RefPolicyRun",
+            "quota-run",
+            {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C1",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store")},
+            },
+        )
+    )
     failed = wait_for("phase Failed", lambda: phase_of(cluster, run, "Failed"))
     cond = {c["type"]: c for c in failed["status"]["conditions"]}["Failed"]
     assert cond["reason"] == "Rejected" and "exceeded quota: team-quota" in cond["message"]

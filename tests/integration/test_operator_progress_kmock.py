@@ -45,20 +45,45 @@ def progress_jobs(cluster: Cluster, owner: dict[str, Any]) -> dict[str, dict[str
 
 def record(step: int, episode_return: float) -> dict[str, Any]:
     """What an evaluation Job writes for a snapshot: one env, reference 100, poor 0."""
-    env = EnvResult(library="classic-control", env_id="CartPole-v1", episode_returns=[[episode_return]],
-                    episode_lengths=[[int(episode_return)]], poor=0.0, reference=100.0)
-    return EvaluationResult(name=layout.progress_evaluation_name(step), model=f"step-{step}", dataset="d", rollouts=1,
-                            episodes=1, seed=1000, envs=[env],
-                            created=dt.datetime.now(dt.UTC).isoformat()).model_dump(mode="json")
+    env = EnvResult(
+        library="classic-control",
+        env_id="CartPole-v1",
+        episode_returns=[[episode_return]],
+        episode_lengths=[[int(episode_return)]],
+        poor=0.0,
+        reference=100.0,
+    )
+    return EvaluationResult(
+        name=layout.progress_evaluation_name(step),
+        model=f"step-{step}",
+        dataset="d",
+        rollouts=1,
+        episodes=1,
+        seed=1000,
+        envs=[env],
+        created=dt.datetime.now(dt.UTC).isoformat(),
+    ).model_dump(mode="json")
 
 
-def test_snapshots_become_evaluation_jobs_then_the_progress_report(cluster: Cluster, operator: Operator,
-                                                                   tmp_path: Path) -> None:
+def test_snapshots_become_evaluation_jobs_then_the_progress_report(
+    cluster: Cluster, operator: Operator, tmp_path: Path
+) -> None:
     data, out = LocalStore(tmp_path / "data"), LocalStore(tmp_path / "model")
     data.put_json(layout.dataset_key("d"), {"runs": [{"library": "classic-control", "included": True}]})
-    pj = cluster.create(resource("PretrainJob", "pt-progress", {
-        "dataset": str(tmp_path / "data" / layout.dataset_key("d")), "output": str(tmp_path / "model"),
-        "preset": "tiny", "steps": 4, "evaluateEvery": 2, "evaluateParallelism": 1}))
+    pj = cluster.create(
+        resource(
+            "PretrainJob",
+            "pt-progress",
+            {
+                "dataset": str(tmp_path / "data" / layout.dataset_key("d")),
+                "output": str(tmp_path / "model"),
+                "preset": "tiny",
+                "steps": 4,
+                "evaluateEvery": 2,
+                "evaluateParallelism": 1,
+            },
+        )
+    )
     ptjob = wait_for("the PyTorchJob", lambda: children(cluster, "kubeflow.org/v1", "PyTorchJob", pj))[0]
     master = ptjob["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]["containers"][0]
     assert {e["name"]: e.get("value") for e in master["env"]}[SNAPSHOTS_ONLY_ENV] == "1"
@@ -83,16 +108,21 @@ def test_snapshots_become_evaluation_jobs_then_the_progress_report(cluster: Clus
     finish(cluster, job, ok=True)
     jobs = wait_for("the second evaluation Job", lambda: (j := progress_jobs(cluster, pj)) and len(j) == 2 and j)
     assert sorted(jobs) == ["progress-00000002", "progress-00000004"]
-    wait_for("the snapshot count in status", lambda: (b := phase_of(cluster, pj, "Running")) and
-             b["status"].get("snapshots") == {"saved": 2, "evaluated": 1})
+    wait_for(
+        "the snapshot count in status",
+        lambda: (
+            (b := phase_of(cluster, pj, "Running")) and b["status"].get("snapshots") == {"saved": 2, "evaluated": 1}
+        ),
+    )
     out.put_json(layout.progress_evaluation_key(4), record(4, 90.0))
     finish(cluster, jobs["progress-00000004"], ok=True)
     time.sleep(1.0)  # training is not done: no report yet
     assert PROGRESS_REPORT_ID not in progress_jobs(cluster, pj)
 
     # training ends: the metrics and the final model, the PyTorchJob completes → the report Job, run for real
-    out.put_bytes(layout.METRICS, b"".join(json.dumps({"step": s, "transitions": 64}).encode() + b"\n"
-                                           for s in range(1, 5)))
+    out.put_bytes(
+        layout.METRICS, b"".join(json.dumps({"step": s, "transitions": 64}).encode() + b"\n" for s in range(1, 5))
+    )
     out.put_json(layout.MODEL_CONFIG, {"format": "ldm"})
     finish(cluster, ptjob, ok=True)
     report = wait_for("the progress report Job", lambda: progress_jobs(cluster, pj).get(PROGRESS_REPORT_ID))

@@ -30,15 +30,16 @@ def affinity_unit(path: str, key: str) -> None:
 
 def test_failures_are_reported_and_the_rest_goes_on(tmp_path):
     storage = {"uri": str(tmp_path)}
-    jobs = [Job("ok-1", ok_unit, (str(tmp_path), "a")),
-            Job("raises", raising_unit, (str(tmp_path), "b"), (storage, "failed/raises.json")),
-            Job("dies", dying_unit, (str(tmp_path), "c"), (storage, "failed/dies.json")),
-            Job("ok-2", ok_unit, (str(tmp_path), "d"))]
+    jobs = [
+        Job("ok-1", ok_unit, (str(tmp_path), "a")),
+        Job("raises", raising_unit, (str(tmp_path), "b"), (storage, "failed/raises.json")),
+        Job("dies", dying_unit, (str(tmp_path), "c"), (storage, "failed/dies.json")),
+        Job("ok-2", ok_unit, (str(tmp_path), "d")),
+    ]
     failed = run_jobs(jobs, parallelism=2, title="test")
     store = LocalStore(tmp_path)
     assert store.get_bytes("a") == b"done" and store.get_bytes("d") == b"done"
-    assert failed == {"raises": "RuntimeError: env exploded at step 3",
-                      "dies": "worker process died (exit code 7)"}
+    assert failed == {"raises": "RuntimeError: env exploded at step 3", "dies": "worker process died (exit code 7)"}
     assert "env exploded" in store.get_json("failed/raises.json")["traceback"]
     assert store.get_json("failed/dies.json")["error"] == "worker process died (exit code 7)"
 
@@ -47,13 +48,16 @@ needs_affinity = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason
 
 
 @needs_affinity
-@pytest.mark.parametrize("cpus,width,expected", [
-    ([0, 1], 2, [{0}, {1}]),
-    ([0, 1, 2, 3, 4, 5, 6, 7], 2, [{0, 1, 2, 3}, {4, 5, 6, 7}]),
-    ([0, 1, 2, 3, 4], 2, [{0, 1}, {2, 3}]),
-    ([0, 1], 3, [{0}, {1}, {0}]),
-    ([0, 1], 1, None),
-])
+@pytest.mark.parametrize(
+    "cpus,width,expected",
+    [
+        ([0, 1], 2, [{0}, {1}]),
+        ([0, 1, 2, 3, 4, 5, 6, 7], 2, [{0, 1, 2, 3}, {4, 5, 6, 7}]),
+        ([0, 1, 2, 3, 4], 2, [{0, 1}, {2, 3}]),
+        ([0, 1], 3, [{0}, {1}, {0}]),
+        ([0, 1], 1, None),
+    ],
+)
 def test_cpu_shares_split_the_cpus_evenly(monkeypatch, cpus, width, expected):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(cpus))
     assert cpu_shares(width) == expected

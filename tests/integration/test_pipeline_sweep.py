@@ -19,11 +19,22 @@ from ldm_core.storage import LocalStore
 
 def sweep_doc(store_dir):
     return {
-        "apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "tiny"},
-        "spec": {"library": "classic-control", "envs": ["CartPole-v1", "Pendulum-v1"],
-                 "candidates": ["C1", "C3", "C7"], "budget": 1500, "numEnvs": 2, "seeds": [0], "topN": 2,
-                 "refBudget": 1200, "refEnvs": ["CartPole-v1", "Pendulum-v1"], "parallelism": 2,
-                 "storage": {"uri": str(store_dir)}},
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "CandidateSweep",
+        "metadata": {"name": "tiny"},
+        "spec": {
+            "library": "classic-control",
+            "envs": ["CartPole-v1", "Pendulum-v1"],
+            "candidates": ["C1", "C3", "C7"],
+            "budget": 1500,
+            "numEnvs": 2,
+            "seeds": [0],
+            "topN": 2,
+            "refBudget": 1200,
+            "refEnvs": ["CartPole-v1", "Pendulum-v1"],
+            "parallelism": 2,
+            "storage": {"uri": str(store_dir)},
+        },
     }
 
 
@@ -35,10 +46,16 @@ def test_tiny_sweep_end_to_end(tmp_path):
     # trials: C7 (DQN) only on the discrete env, C1 and C3 on both
     result = store.get_json(plan.result_key("tiny"))
     pairs = {(t["env_id"], t["candidate"]) for t in result["trials"]}
-    assert pairs == {("CartPole-v1", "C1"), ("CartPole-v1", "C3"), ("CartPole-v1", "C7"),
-                     ("Pendulum-v1", "C1"), ("Pendulum-v1", "C3")}
+    assert pairs == {
+        ("CartPole-v1", "C1"),
+        ("CartPole-v1", "C3"),
+        ("CartPole-v1", "C7"),
+        ("Pendulum-v1", "C1"),
+        ("Pendulum-v1", "C3"),
+    }
     assert {"env": "Pendulum-v1", "candidate": "C7"} in [
-        {k: p[k] for k in ("env", "candidate")} for p in result["incompatible"]]
+        {k: p[k] for k in ("env", "candidate")} for p in result["incompatible"]
+    ]
     assert summary["trials_failed"] == {} and result["failed"] == []
 
     # the stored ranking is the ranking of the stored last-10% samples
@@ -76,8 +93,11 @@ def test_tiny_sweep_end_to_end(tmp_path):
     assert all(r.included == (r.reason == "") for r in ds.runs)
 
     # re-running skips every trial and run already in storage (objects untouched)
-    before = {k: (tmp_path / "store" / k).stat().st_mtime_ns for k in store.list("") if "/datasets/" not in k
-              and not k.startswith("datasets/") and not k.endswith(("result.json", "refruns.json"))}
+    before = {
+        k: (tmp_path / "store" / k).stat().st_mtime_ns
+        for k in store.list("")
+        if "/datasets/" not in k and not k.startswith("datasets/") and not k.endswith(("result.json", "refruns.json"))
+    }
     again = run_sweep(sweep)
     after = {k: (tmp_path / "store" / k).stat().st_mtime_ns for k in before}
     assert before == after and again["selection"] == summary["selection"]

@@ -62,27 +62,48 @@ def test_apply_local_runs_a_user_library_end_to_end(tmp_path: Path, monkeypatch:
     (run_id,) = store.get_json(layout.sweep_runs_key("mine"))
     manifest = store.get_json(layout.manifest_key(run_id))
     assert manifest["library"] == "my-gym26" and manifest["transitions"] >= 300
-    assert store.get_json(layout.trial_key("mine", store.get_json(layout.sweep_result_key("mine"))["trials"][0]
-                                           ["id"]))["library"] == "my-gym26"
+    assert (
+        store.get_json(layout.trial_key("mine", store.get_json(layout.sweep_result_key("mine"))["trials"][0]["id"]))[
+            "library"
+        ]
+        == "my-gym26"
+    )
     dataset = store.get_json(layout.dataset_key("mine"))
     assert [r["run_id"] for r in dataset["runs"]] == [run_id]
 
 
 def test_deterministic_errors_fail_with_their_reason_without_retry(tmp_path: Path, capfd: pytest.CaptureFixture):
     storage = {"uri": str(tmp_path)}
-    sac_on_cartpole = parse_document({
-        "apiVersion": "ldm.dev/v1alpha1", "kind": "RefPolicyRun", "metadata": {"name": "sac"},
-        "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C12", "budget": 64,
-                 "storage": storage}})
-    unknown = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep",
-                              "metadata": {"name": "nolib"}, "spec": {"library": "no-such-lib", "storage": storage}})
+    sac_on_cartpole = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "RefPolicyRun",
+            "metadata": {"name": "sac"},
+            "spec": {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C12",
+                "budget": 64,
+                "storage": storage,
+            },
+        }
+    )
+    unknown = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "CandidateSweep",
+            "metadata": {"name": "nolib"},
+            "spec": {"library": "no-such-lib", "storage": storage},
+        }
+    )
     summary = run_resources([sac_on_cartpole, unknown])
     run = summary["RefPolicyRun/sac"]
     assert run["phase"] == "Failed" and run["reason"] == "RunFailed"
     assert "IncompatibleCandidate" in run["message"] and "SAC needs Box actions" in run["message"]
     assert "retrying" not in capfd.readouterr().err  # a deterministic failure is not retried
-    record = next(LocalStore(tmp_path).get_json(k) for k in LocalStore(tmp_path).list("runs/")
-                  if k.endswith("failed.json"))
+    record = next(
+        LocalStore(tmp_path).get_json(k) for k in LocalStore(tmp_path).list("runs/") if k.endswith("failed.json")
+    )
     assert record["deterministic"] is True
     sweep = summary["CandidateSweep/nolib"]
     assert sweep["phase"] == "Failed" and sweep["reason"] == "InvalidSpec" and "no-such-lib" in sweep["message"]

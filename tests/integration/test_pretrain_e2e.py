@@ -27,9 +27,22 @@ from ldm_core.train.trainer import train
 def test_apply_local_on_real_env_shards_drives_loss_down(tmp_path: Path) -> None:
     dataset = write_rollout_dataset(open_store(str(tmp_path / "data")), streams=2, steps=400)
     out = tmp_path / "model-out"
-    job = {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "e2e"},
-           "spec": {"dataset": dataset, "output": str(out), "preset": "tiny", "context": 32, "steps": 80,
-                    "batchSize": 8, "checkpointEvery": 40, "lr": 3e-3, "sampling": "transitions"}}
+    job = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": "e2e"},
+        "spec": {
+            "dataset": dataset,
+            "output": str(out),
+            "preset": "tiny",
+            "context": 32,
+            "steps": 80,
+            "batchSize": 8,
+            "checkpointEvery": 40,
+            "lr": 3e-3,
+            "sampling": "transitions",
+        },
+    }
     path = tmp_path / "pretrain.yaml"
     path.write_text(yaml.safe_dump(job))
     result = CliRunner().invoke(app, ["apply", "-f", str(path), "--local"])
@@ -52,11 +65,16 @@ def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     import boto3
 
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-p", str(port)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "moto.server", "-p", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     endpoint = f"http://127.0.0.1:{port}"
-    for k, v in {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
-                 "AWS_DEFAULT_REGION": "us-east-1", "AWS_ENDPOINT_URL": endpoint}.items():
+    for k, v in {
+        "AWS_ACCESS_KEY_ID": "testing",
+        "AWS_SECRET_ACCESS_KEY": "testing",
+        "AWS_DEFAULT_REGION": "us-east-1",
+        "AWS_ENDPOINT_URL": endpoint,
+    }.items():
         monkeypatch.setenv(k, v)
     try:
         deadline = time.monotonic() + 30
@@ -75,11 +93,21 @@ def s3(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
 
 
 def test_s3_dataset_and_output_with_loader_workers(s3: str, tmp_path: Path) -> None:
-    dataset = write_rollout_dataset(open_store("s3://ldm/store", endpoint=s3), envs=("CartPole-v1",), streams=2,
-                                    steps=100)
+    dataset = write_rollout_dataset(
+        open_store("s3://ldm/store", endpoint=s3), envs=("CartPole-v1",), streams=2, steps=100
+    )
     assert dataset.startswith("s3://ldm/store/datasets/")
-    spec = PretrainJobSpec(dataset=dataset, output="s3://ldm/models/m1", preset="tiny", context=16, steps=4,
-                           batchSize=4, checkpointEvery=2, loaderWorkers=2, storage={"endpoint": s3})
+    spec = PretrainJobSpec(
+        dataset=dataset,
+        output="s3://ldm/models/m1",
+        preset="tiny",
+        context=16,
+        steps=4,
+        batchSize=4,
+        checkpointEvery=2,
+        loaderWorkers=2,
+        storage={"endpoint": s3},
+    )
     summary = train(spec, progress=False, tensorboard_dir=tmp_path / "tb")
     assert summary["step"] == 4 and summary["model"] == "s3://ldm/models/m1/model"
     out = open_store("s3://ldm/models/m1", endpoint=s3)
@@ -98,7 +126,8 @@ def test_bad_shard_fails_fast_naming_it_with_loader_workers(tmp_path: Path, dama
         store.put_bytes(victim, b"PAR1 not really parquet")
     else:
         store.delete(victim)
-    spec = PretrainJobSpec(dataset=dataset, output=str(tmp_path / "out"), preset="tiny", context=16, steps=2,
-                           batchSize=4, loaderWorkers=2)
+    spec = PretrainJobSpec(
+        dataset=dataset, output=str(tmp_path / "out"), preset="tiny", context=16, steps=2, batchSize=4, loaderWorkers=2
+    )
     with pytest.raises(DatasetError, match=f"{victim}.*{damage}"):
         train(spec, progress=False)

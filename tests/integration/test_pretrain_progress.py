@@ -21,14 +21,26 @@ from ldm_core.train.trainer import train
 
 @pytest.mark.slow
 def test_checkpoints_are_evaluated_during_training_and_drawn(tmp_path: Path) -> None:
-    dataset = write_rollout_dataset(open_store(str(tmp_path / "data")), envs=("CartPole-v1", "Pendulum-v1"),
-                                    streams=1, steps=200)
+    dataset = write_rollout_dataset(
+        open_store(str(tmp_path / "data")), envs=("CartPole-v1", "Pendulum-v1"), streams=1, steps=200
+    )
     evaluation = {"rollouts": 1, "episodes": 1, "maxStepsPerEpisode": 20}
     outs = []
     for preset_lr, name in ((1e-3, "a"), (3e-3, "b")):
         out = tmp_path / name
-        spec = PretrainJobSpec(dataset=dataset, output=str(out), preset="tiny", context=16, steps=4, batchSize=4,
-                               checkpointEvery=2, evaluateEvery=2, lr=preset_lr, seed=1, evaluation=evaluation)
+        spec = PretrainJobSpec(
+            dataset=dataset,
+            output=str(out),
+            preset="tiny",
+            context=16,
+            steps=4,
+            batchSize=4,
+            checkpointEvery=2,
+            evaluateEvery=2,
+            lr=preset_lr,
+            seed=1,
+            evaluation=evaluation,
+        )
         summary = train(spec, progress=False)
         assert set(summary["progress"]) == {"png", "csv", "json"}
         outs.append(out)
@@ -41,8 +53,21 @@ def test_checkpoints_are_evaluated_during_training_and_drawn(tmp_path: Path) -> 
     assert rows[1]["transitions"] == sum(m["transitions"] for m in metrics) == 4 * 4 * 16
     assert all(r["envs"] == 2 and 0 <= r["at_least_100pct"] <= r["at_least_80pct"] <= 2 for r in rows)
     assert store.get_bytes(progress_report_key("png"))[:4] == b"\x89PNG"
-    result = CliRunner().invoke(app, ["report", "--progress", "--compare", str(outs[0]), str(outs[1]),
-                                      "--out", str(tmp_path / "cmp"), "--label", "lr", "--json"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "report",
+            "--progress",
+            "--compare",
+            str(outs[0]),
+            str(outs[1]),
+            "--out",
+            str(tmp_path / "cmp"),
+            "--label",
+            "lr",
+            "--json",
+        ],
+    )
     assert result.exit_code == 0, result.output
     got = json.loads(result.output.strip().splitlines()[-1])
     assert set(got["points"]) == {str(outs[0]), str(outs[1])}

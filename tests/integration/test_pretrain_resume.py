@@ -23,19 +23,37 @@ STEPS, EVERY = 40, 5
 
 
 def _resource(dataset: str, output: Path) -> str:
-    return json.dumps({
-        "apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "resume"},
-        "spec": {"dataset": dataset, "output": str(output), "preset": "tiny", "context": 16, "steps": STEPS,
-                 "batchSize": 4, "checkpointEvery": EVERY, "lr": 1e-3, "seed": 3},
-    })
+    return json.dumps(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "PretrainJob",
+            "metadata": {"name": "resume"},
+            "spec": {
+                "dataset": dataset,
+                "output": str(output),
+                "preset": "tiny",
+                "context": 16,
+                "steps": STEPS,
+                "batchSize": 4,
+                "checkpointEvery": EVERY,
+                "lr": 1e-3,
+                "seed": 3,
+            },
+        }
+    )
 
 
 def _worker(resource: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # what a PyTorchJob replica runs (`ldmctl internal pretrain`), as `python -m ldm_core.cli` of this interpreter
-    return subprocess.Popen([sys.executable, "-m", "ldm_core.cli", "internal", "pretrain", "--resource", resource,
-                             "--no-progress"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "ldm_core.cli", "internal", "pretrain", "--resource", resource, "--no-progress"],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _finish(proc: subprocess.Popen) -> dict:

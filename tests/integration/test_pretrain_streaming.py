@@ -33,8 +33,14 @@ def _same(a, b) -> bool:
 def test_streaming_from_s3_through_the_node_cache_matches_local_disk(s3: str, tmp_path: Path) -> None:
     remote = write_rollout_dataset(open_store(f"s3://{BUCKET}/d", endpoint=s3), streams=2, steps=400)
     local = write_rollout_dataset(open_store(str(tmp_path / "local")), streams=2, steps=400)
-    common = dict(output=str(tmp_path / "out"), batchSize=4, seed=5, loaderBufferMB=TINY_BUFFER_MB,
-                  cacheDir=str(tmp_path / "cache"), cacheGB=0.00004)  # ~43 KB: under the ~110 KB of shards
+    common = dict(
+        output=str(tmp_path / "out"),
+        batchSize=4,
+        seed=5,
+        loaderBufferMB=TINY_BUFFER_MB,
+        cacheDir=str(tmp_path / "cache"),
+        cacheGB=0.00004,
+    )  # ~43 KB: under the ~110 KB of shards
     from_s3 = open_training_data(PretrainJobSpec(dataset=remote, storage={"endpoint": s3}, **common), 32)
     from_disk = open_training_data(PretrainJobSpec(dataset=local, **common), 32)
     assert isinstance(from_s3, StreamingData) and isinstance(from_disk, StreamingData)
@@ -51,8 +57,18 @@ def test_streaming_from_s3_through_the_node_cache_matches_local_disk(s3: str, tm
 
 
 def _spec(dataset: str, out: Path, **kw) -> PretrainJobSpec:
-    base = dict(dataset=dataset, output=str(out), preset="tiny", context=16, steps=8, batchSize=4,
-                checkpointEvery=4, lr=1e-3, seed=3, loaderBufferMB=TINY_BUFFER_MB)
+    base = dict(
+        dataset=dataset,
+        output=str(out),
+        preset="tiny",
+        context=16,
+        steps=8,
+        batchSize=4,
+        checkpointEvery=4,
+        lr=1e-3,
+        seed=3,
+        loaderBufferMB=TINY_BUFFER_MB,
+    )
     return PretrainJobSpec(**{**base, **kw})
 
 

@@ -24,18 +24,32 @@ def _units(step: machine.Step) -> list[units.Unit]:
 
 
 @pytest.mark.slow  # ~30 s on the shared 2-core machine: a training, two evaluations on CartPole, the report
-def test_snapshots_only_trainer_then_progress_units_evaluate_and_report(tmp_path: Path,
-                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+def test_snapshots_only_trainer_then_progress_units_evaluate_and_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     data = open_store(str(tmp_path / "data"))
     dataset = write_rollout_dataset(data, envs=("CartPole-v1",), streams=1, steps=100)
     key = dataset.rsplit("/data/", 1)[1]
     manifest = data.get_json(key)  # the sample's runs name the bare API; a pipeline's name their EnvLibrary
     data.put_json(key, {**manifest, "runs": [{**r, "library": "classic-control"} for r in manifest["runs"]]})
-    job = PretrainJob.model_validate({
-        "metadata": {"name": "snap"},
-        "spec": {"dataset": dataset, "output": str(tmp_path / "out"), "preset": "tiny", "context": 16, "steps": 4,
-                 "batchSize": 4, "checkpointEvery": 2, "evaluateEvery": 2, "lr": 1e-3, "seed": 1,
-                 "evaluation": {"rollouts": 1, "episodes": 1, "maxStepsPerEpisode": 20}}})
+    job = PretrainJob.model_validate(
+        {
+            "metadata": {"name": "snap"},
+            "spec": {
+                "dataset": dataset,
+                "output": str(tmp_path / "out"),
+                "preset": "tiny",
+                "context": 16,
+                "steps": 4,
+                "batchSize": 4,
+                "checkpointEvery": 2,
+                "evaluateEvery": 2,
+                "lr": 1e-3,
+                "seed": 1,
+                "evaluation": {"rollouts": 1, "episodes": 1, "maxStepsPerEpisode": 20},
+            },
+        }
+    )
     monkeypatch.setenv(SNAPSHOTS_ONLY_ENV, "1")
     summary = run_pretrain_job(job, progress=False)
     monkeypatch.delenv(SNAPSHOTS_ONLY_ENV)

@@ -12,11 +12,15 @@ from ldm_core.storage import LocalStore
 
 def test_no_finished_episode_says_which_env_and_the_fix(tmp_path):
     # Pendulum only ends by its TimeLimit; a limit far beyond the budget is a library without one
-    lib = EnvLibrary.model_validate({"metadata": {"name": "no-limit"},
-                                     "spec": {"envIds": ["Pendulum-v1"], "maxEpisodeSteps": 1_000_000,
-                                              "isolation": "inprocess"}})
-    spec = RefPolicyRunSpec(library="no-limit", envId="Pendulum-v1", candidate="C1", budget=300, numEnvs=1,
-                            storage={"uri": str(tmp_path)})
+    lib = EnvLibrary.model_validate(
+        {
+            "metadata": {"name": "no-limit"},
+            "spec": {"envIds": ["Pendulum-v1"], "maxEpisodeSteps": 1_000_000, "isolation": "inprocess"},
+        }
+    )
+    spec = RefPolicyRunSpec(
+        library="no-limit", envId="Pendulum-v1", candidate="C1", budget=300, numEnvs=1, storage={"uri": str(tmp_path)}
+    )
     unit = refrun_unit(spec, lib)
     with pytest.raises(RunFailed) as info:
         run_unit(unit)

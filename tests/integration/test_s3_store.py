@@ -103,10 +103,15 @@ def test_shards_on_s3_and_corruption_detected(moto):
     _, endpoint = moto
     store = open_store(f"s3://{BUCKET}/t6", endpoint=endpoint)
     n = 500
-    arrays = StreamArrays(obs=np.arange(n * 3, dtype=np.float32).reshape(n, 3), action=np.zeros((n, 1), np.float32),
-                          ref_action=np.ones((n, 1), np.float32), reward=np.ones(n, np.float32),
-                          terminated=np.arange(n) % 50 == 49, truncated=np.zeros(n, bool),
-                          episode=(np.arange(n) // 50).astype(np.int32))
+    arrays = StreamArrays(
+        obs=np.arange(n * 3, dtype=np.float32).reshape(n, 3),
+        action=np.zeros((n, 1), np.float32),
+        ref_action=np.ones((n, 1), np.float32),
+        reward=np.ones(n, np.float32),
+        terminated=np.arange(n) % 50 == 49,
+        truncated=np.zeros(n, bool),
+        episode=(np.arange(n) // 50).astype(np.int32),
+    )
     info = write_stream(store, "run1", 0, arrays, 3, 1, rows_per_shard=200)
     assert [s.rows for s in info.shards] == [200, 200, 100] and info.episodes == 10
     back = to_arrays(read_stream(store, info, shard_schema(3, 1, False)))
@@ -136,10 +141,21 @@ def test_refpolicy_run_to_s3_through_outages(moto):
     proxy = TcpProxy(target, fail=2)
 
     def resource(prefix, ep):
-        return parse_document({
-            "apiVersion": "ldm.dev/v1alpha1", "kind": "RefPolicyRun", "metadata": {"name": "cp"},
-            "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1", "budget": 400,
-                     "numEnvs": 2, "storage": {"uri": f"s3://{BUCKET}/{prefix}", "endpoint": ep}}})
+        return parse_document(
+            {
+                "apiVersion": "ldm.dev/v1alpha1",
+                "kind": "RefPolicyRun",
+                "metadata": {"name": "cp"},
+                "spec": {
+                    "library": "classic-control",
+                    "envId": "CartPole-v1",
+                    "candidate": "C1",
+                    "budget": 400,
+                    "numEnvs": 2,
+                    "storage": {"uri": f"s3://{BUCKET}/{prefix}", "endpoint": ep},
+                },
+            }
+        )
 
     import os
 
@@ -223,7 +239,8 @@ def test_concurrent_claims_on_s3_run_each_unit_once(moto):
 
     def runner(who: int) -> None:
         store = S3Store(BUCKET, "t12", endpoint=endpoint)  # its own client, as another run would have
-        for key in units[::1 if who == 0 else -1]:
+        for key in units[:: 1 if who == 0 else -1]:
+
             def unit(key: str = key) -> None:
                 ran.append((who, key))
                 time.sleep(0.05)

@@ -26,13 +26,44 @@ def ids(obs, act):
 def test_pool_is_the_paper_table():
     assert list(CANDIDATES) == [f"C{i}" for i in range(1, 20)]
     algos = [c.algorithm for c in CANDIDATES.values()]
-    assert algos == ["A2C", "A2C", "ARS", "DDPG", "DDPG", "DDPG", "DQN", "PPO", "PPO", "PPO", "QR-DQN", "SAC",
-                     "SAC", "TD3", "TD3", "TQC", "TRPO", "TRPO", "TRPO"]
-    assert get_candidate("C6").kwargs == {"learning_starts": 2000, "batch_size": 64, "train_freq": 50,
-                                          "gradient_steps": -1, "learning_rate": 1e-4, "tau": 0.01}
-    assert get_candidate("C19").kwargs == {"n_steps": 1024, "target_kl": 0.001, "cg_max_steps": 10,
-                                           "gae_lambda": 1.0, "cg_damping": 0.01, "learning_rate": 3e-4,
-                                           "n_critic_updates": 3}
+    assert algos == [
+        "A2C",
+        "A2C",
+        "ARS",
+        "DDPG",
+        "DDPG",
+        "DDPG",
+        "DQN",
+        "PPO",
+        "PPO",
+        "PPO",
+        "QR-DQN",
+        "SAC",
+        "SAC",
+        "TD3",
+        "TD3",
+        "TQC",
+        "TRPO",
+        "TRPO",
+        "TRPO",
+    ]
+    assert get_candidate("C6").kwargs == {
+        "learning_starts": 2000,
+        "batch_size": 64,
+        "train_freq": 50,
+        "gradient_steps": -1,
+        "learning_rate": 1e-4,
+        "tau": 0.01,
+    }
+    assert get_candidate("C19").kwargs == {
+        "n_steps": 1024,
+        "target_kl": 0.001,
+        "cg_max_steps": 10,
+        "gae_lambda": 1.0,
+        "cg_damping": 0.01,
+        "learning_rate": 3e-4,
+        "n_critic_updates": 3,
+    }
     assert get_candidate("C9").kwargs["n_steps"] == 4000 and get_candidate("C13").kwargs["learning_rate"] == 1e-3
     for cid in ("C1", "C3", "C4", "C7", "C8", "C11", "C12", "C14", "C16", "C17"):
         assert get_candidate(cid).kwargs == {}
@@ -47,19 +78,22 @@ def test_kwargs_are_accepted_by_the_algorithm(cid):
     assert set(c.kwargs) <= set(params), f"{cid}: {set(c.kwargs) - set(params)}"
 
 
-@pytest.mark.parametrize("obs,act,expected", [
-    (VEC, DISC, ON_POLICY | {"C3", "C7", "C11"}),
-    (VEC, BOX_ACT, ON_POLICY | OFF_POLICY_BOX | {"C3"}),
-    (VEC, MDISC, ON_POLICY),
-    (VEC, MBIN, ON_POLICY),
-    (IMG, DISC, ON_POLICY | {"C7", "C11"}),
-    (IMG, BOX_ACT, ON_POLICY | OFF_POLICY_BOX),
-    (DICT, DISC, ON_POLICY | {"C7", "C11"}),
-    (spaces.Discrete(5), DISC, ON_POLICY | {"C3", "C7", "C11"}),
-    (spaces.Tuple((VEC, VEC)), DISC, set()),
-    (spaces.Box(-1, 1, (200,)), DISC, set()),  # too many dims for the model's layout
-    (VEC, spaces.Box(-np.inf, np.inf, (2,)), set()),  # unbounded continuous actions
-])
+@pytest.mark.parametrize(
+    "obs,act,expected",
+    [
+        (VEC, DISC, ON_POLICY | {"C3", "C7", "C11"}),
+        (VEC, BOX_ACT, ON_POLICY | OFF_POLICY_BOX | {"C3"}),
+        (VEC, MDISC, ON_POLICY),
+        (VEC, MBIN, ON_POLICY),
+        (IMG, DISC, ON_POLICY | {"C7", "C11"}),
+        (IMG, BOX_ACT, ON_POLICY | OFF_POLICY_BOX),
+        (DICT, DISC, ON_POLICY | {"C7", "C11"}),
+        (spaces.Discrete(5), DISC, ON_POLICY | {"C3", "C7", "C11"}),
+        (spaces.Tuple((VEC, VEC)), DISC, set()),
+        (spaces.Box(-1, 1, (200,)), DISC, set()),  # too many dims for the model's layout
+        (VEC, spaces.Box(-np.inf, np.inf, (2,)), set()),  # unbounded continuous actions
+    ],
+)
 def test_compatibility_table(obs, act, expected):
     assert ids(obs, act) == expected
 
@@ -73,7 +107,15 @@ def test_incompatibility_reasons_name_the_problem():
         get_candidate("C20")
 
 
-@pytest.mark.parametrize("obs,policy", [(VEC, "MlpPolicy"), (IMG, "CnnPolicy"), (SMALL_IMG, "MlpPolicy"),
-                                        (DICT, "MultiInputPolicy"), (spaces.Discrete(4), "MlpPolicy")])
+@pytest.mark.parametrize(
+    "obs,policy",
+    [
+        (VEC, "MlpPolicy"),
+        (IMG, "CnnPolicy"),
+        (SMALL_IMG, "MlpPolicy"),
+        (DICT, "MultiInputPolicy"),
+        (spaces.Discrete(4), "MlpPolicy"),
+    ],
+)
 def test_policy_class(obs, policy):
     assert policy_class(obs) == policy

@@ -24,10 +24,17 @@ def test_candidates_list_json():
 
 def test_sweep_show_and_missing(tmp_path):
     store = LocalStore(tmp_path)
-    result = {"trials": [{"id": "t1", "env_id": "E", "candidate": "C1", "seed": 0, "episodes": 9, "score": 1.5}],
-              "failed": [{"id": "t2", "error": "RuntimeError: boom"}], "topN": 1, "selection": ["C1"],
-              "ranking": {"order": ["C1", "C8"], "points": {"C1": 1, "C8": 0},
-                          "pairwise": {"C1": {"C8": 1}, "C8": {"C1": 0}}}}
+    result = {
+        "trials": [{"id": "t1", "env_id": "E", "candidate": "C1", "seed": 0, "episodes": 9, "score": 1.5}],
+        "failed": [{"id": "t2", "error": "RuntimeError: boom"}],
+        "topN": 1,
+        "selection": ["C1"],
+        "ranking": {
+            "order": ["C1", "C8"],
+            "points": {"C1": 1, "C8": 0},
+            "pairwise": {"C1": {"C8": 1}, "C8": {"C1": 0}},
+        },
+    }
     store.put_json(result_key("sw"), result)
     res = runner.invoke(app, ["sweep", "show", "sw", "--store", str(tmp_path)])
     assert res.exit_code == 0 and "selection (top 1): C1" in res.stdout and "boom" in res.stdout
@@ -40,11 +47,24 @@ def test_sweep_show_and_missing(tmp_path):
 def test_dataset_build_and_show(tmp_path):
     store = LocalStore(tmp_path)
     for rid, last, p in (("good", -10.0, 0.001), ("flat", -50.0, 0.4)):
-        m = RunManifest(run_id=rid, library="lib", env_id="Pend", candidate="C12", seed=0, budget=1, num_envs=1,
-                        observation_space={}, action_space={}, obs_layout={"sizes": [0]},
-                        action_layout={"sizes": [0]}, transitions=1234, streams=[],
-                        stats=RunStats(episodes=10, first10_mean=-60.0, last10_mean=last, improvement_p=p),
-                        episode_returns_key="x", created="now")
+        m = RunManifest(
+            run_id=rid,
+            library="lib",
+            env_id="Pend",
+            candidate="C12",
+            seed=0,
+            budget=1,
+            num_envs=1,
+            observation_space={},
+            action_space={},
+            obs_layout={"sizes": [0]},
+            action_layout={"sizes": [0]},
+            transitions=1234,
+            streams=[],
+            stats=RunStats(episodes=10, first10_mean=-60.0, last10_mean=last, improvement_p=p),
+            episode_returns_key="x",
+            created="now",
+        )
         store.put_json(manifest_key(rid), m.model_dump())
     store.put_json(sweep_runs_key("sw"), ["good", "flat"])
     res = runner.invoke(app, ["dataset", "build", "ds", "--sweep", "sw", "--store", str(tmp_path)], terminal_width=200)
@@ -62,23 +82,49 @@ def test_dataset_show_reports_the_final_policy_check_apart_and_sweep_show_the_ve
 
     store = LocalStore(tmp_path)
     for rid, final in (("good", 480.0), ("degenerate", 9.4)):
-        m = RunManifest(run_id=rid, library="lib", env_id="E", candidate="C8", seed=0, budget=100, num_envs=1,
-                        observation_space={}, action_space={}, obs_layout={}, action_layout={}, transitions=10,
-                        streams=[], stats=RunStats(episodes=20, first10_mean=20.0, last10_mean=400.0,
-                                                   improvement_p=1e-6),
-                        episode_returns_key="x", created="now", versions={"stable-baselines3": "2.9.2"},
-                        final_policy=FinalPolicyEval(rollouts=1, episodes=1, seed=0, returns=[[final]], mean=final))
+        m = RunManifest(
+            run_id=rid,
+            library="lib",
+            env_id="E",
+            candidate="C8",
+            seed=0,
+            budget=100,
+            num_envs=1,
+            observation_space={},
+            action_space={},
+            obs_layout={},
+            action_layout={},
+            transitions=10,
+            streams=[],
+            stats=RunStats(episodes=20, first10_mean=20.0, last10_mean=400.0, improvement_p=1e-6),
+            episode_returns_key="x",
+            created="now",
+            versions={"stable-baselines3": "2.9.2"},
+            final_policy=FinalPolicyEval(rollouts=1, episodes=1, seed=0, returns=[[final]], mean=final),
+        )
         store.put_json(manifest_key(rid), m.model_dump())
     store.put_json(sweep_runs_key("sw"), ["good", "degenerate"])
-    store.put_json(result_key("sw"), {"trials": [], "failed": [], "topN": 1, "selection": ["C8"],
-                                      "ranking": {"order": ["C8"], "points": {"C8": 0}, "pairwise": {"C8": {}}}})
-    res = runner.invoke(app, ["dataset", "build", "d", "--sweep", "sw", "--store", str(tmp_path)],
-                        env={"COLUMNS": "200"})
+    store.put_json(
+        result_key("sw"),
+        {
+            "trials": [],
+            "failed": [],
+            "topN": 1,
+            "selection": ["C8"],
+            "ranking": {"order": ["C8"], "points": {"C8": 0}, "pairwise": {"C8": {}}},
+        },
+    )
+    res = runner.invoke(
+        app, ["dataset", "build", "d", "--sweep", "sw", "--store", str(tmp_path)], env={"COLUMNS": "200"}
+    )
     assert res.exit_code == 0, res.output
     assert "final-policy check" in res.output and "9.4" in res.output and "400" in res.output
     assert "final policy below its training" in res.output
-    res = runner.invoke(app, ["dataset", "build", "p", "--sweep", "sw", "--store", str(tmp_path),
-                              "--paper-rules-only"], env={"COLUMNS": "200"})
+    res = runner.invoke(
+        app,
+        ["dataset", "build", "p", "--sweep", "sw", "--store", str(tmp_path), "--paper-rules-only"],
+        env={"COLUMNS": "200"},
+    )
     assert res.exit_code == 0 and "final-policy check: off" in res.output and "below its training" not in res.output
     res = runner.invoke(app, ["sweep", "show", "sw", "--store", str(tmp_path)], env={"COLUMNS": "200"})
     assert res.exit_code == 0 and "stable-baselines3 2.9.2" in res.output

@@ -9,11 +9,24 @@ from ldm_core.storage import LocalStore
 
 
 def manifest(run_id, env, first, last, p, library="lib", transitions=100):
-    return RunManifest(run_id=run_id, library=library, env_id=env, candidate="C8", seed=0, budget=100, num_envs=1,
-                       observation_space={}, action_space={}, obs_layout={"sizes": [0]},
-                       action_layout={"sizes": [2]}, transitions=transitions, streams=[],
-                       stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
-                       episode_returns_key="x", created="now")
+    return RunManifest(
+        run_id=run_id,
+        library=library,
+        env_id=env,
+        candidate="C8",
+        seed=0,
+        budget=100,
+        num_envs=1,
+        observation_space={},
+        action_space={},
+        obs_layout={"sizes": [0]},
+        action_layout={"sizes": [2]},
+        transitions=transitions,
+        streams=[],
+        stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
+        episode_returns_key="x",
+        created="now",
+    )
 
 
 def verdicts(runs, **kw):
@@ -31,16 +44,22 @@ def test_threshold_positive_and_negative_returns():
 
 
 def test_negative_returns_keep_near_best_and_drop_far():
-    runs = [manifest("best", "pend", -1400, -200, 1e-6), manifest("near", "pend", -1400, -250, 1e-6),
-            manifest("far", "pend", -1400, -300, 1e-6)]
+    runs = [
+        manifest("best", "pend", -1400, -200, 1e-6),
+        manifest("near", "pend", -1400, -250, 1e-6),
+        manifest("far", "pend", -1400, -300, 1e-6),
+    ]
     v = verdicts(runs)
     assert v["best"] == (True, "") and v["near"] == (True, "")
     assert not v["far"][0] and "below 95% of the best" in v["far"][1]
 
 
 def test_no_improvement_dropped_even_if_best():
-    runs = [manifest("flat", "cart", 500, 500, 0.5), manifest("learned", "cart", 20, 490, 1e-4),
-            manifest("untested", "cart", 20, 495, None)]
+    runs = [
+        manifest("flat", "cart", 500, 500, 0.5),
+        manifest("learned", "cart", 20, 490, 1e-4),
+        manifest("untested", "cart", 20, 495, None),
+    ]
     v = verdicts(runs)
     assert not v["flat"][0] and "no significant improvement" in v["flat"][1] and "below" not in v["flat"][1]
     assert v["learned"] == (True, "")
@@ -50,8 +69,12 @@ def test_no_improvement_dropped_even_if_best():
 
 
 def test_rules_are_per_env_and_library():
-    runs = [manifest("a", "e1", 0, 100, 0.01), manifest("b", "e2", 0, 10, 0.01),
-            manifest("c", "e1", 0, 100, 0.01, library="other"), manifest("d", "e1", 0, 90, 0.01)]
+    runs = [
+        manifest("a", "e1", 0, 100, 0.01),
+        manifest("b", "e2", 0, 10, 0.01),
+        manifest("c", "e1", 0, 100, 0.01, library="other"),
+        manifest("d", "e1", 0, 90, 0.01),
+    ]
     v = verdicts(runs)
     assert v["a"][0] and v["b"][0] and v["c"][0]  # b is alone on its env; c is another library's e1
     assert not v["d"][0]  # 90 < 100 - 0.05 * 100

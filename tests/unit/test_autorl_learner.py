@@ -44,7 +44,10 @@ def _pong(n: int = 2):
 
 def test_atari_catalog_declares_sb3_preprocessing() -> None:
     assert [(w.name, w.kwargs) for w in ATARI] == [
-        ("warp-frame", {"size": 84, "grey": True}), ("frame-stack", {"n": 4}), ("clip-reward", {})]
+        ("warp-frame", {"size": 84, "grey": True}),
+        ("frame-stack", {"n": 4}),
+        ("clip-reward", {}),
+    ]
 
 
 def test_learner_sees_the_wrapped_view_while_the_recorder_keeps_raw_frames_and_true_rewards() -> None:
@@ -77,8 +80,9 @@ def test_learner_sees_the_wrapped_view_while_the_recorder_keeps_raw_frames_and_t
 
 
 def test_clipped_rewards_reach_the_learner_only() -> None:
-    scaled = make_vec_env("CartPole-v1", n_envs=2, seed=0,
-                          wrapper_class=lambda e: gym.wrappers.TransformReward(e, lambda r: 5.0 * r))
+    scaled = make_vec_env(
+        "CartPole-v1", n_envs=2, seed=0, wrapper_class=lambda e: gym.wrappers.TransformReward(e, lambda r: 5.0 * r)
+    )
     recorder = TransitionRecorder(scaled)
     learner = LearnerVecEnv(recorder, ["clip-reward"])
     learner.reset()

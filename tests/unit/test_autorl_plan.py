@@ -15,10 +15,17 @@ CONT = (spaces.Box(-1, 1, (3,), np.float32), spaces.Box(-2, 2, (1,), np.float32)
 
 
 def sweep(**spec):
-    base = {"library": "lib", "candidates": ["C1", "C7", "C12"], "budget": 100, "numEnvs": 2, "seeds": [0, 1],
-            "topN": 2}
-    return parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "sw"},
-                           "spec": base | spec})
+    base = {
+        "library": "lib",
+        "candidates": ["C1", "C7", "C12"],
+        "budget": 100,
+        "numEnvs": 2,
+        "seeds": [0, 1],
+        "topN": 2,
+    }
+    return parse_document(
+        {"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "sw"}, "spec": base | spec}
+    )
 
 
 def test_pick_envs_reproducible_and_validated():
@@ -63,9 +70,20 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
             store.put_json(u.failure_key, {"error": "RuntimeError: boom"})
             continue
         last = good[u.candidate]
-        store.put_json(u.key, {"id": u.id, "env_id": u.env_id, "candidate": u.candidate, "seed": u.seed,
-                               "score": float(np.mean(last)), "transitions": 100, "wall_s": 1.0,
-                               "returns": last, "last10": last})
+        store.put_json(
+            u.key,
+            {
+                "id": u.id,
+                "env_id": u.env_id,
+                "candidate": u.candidate,
+                "seed": u.seed,
+                "score": float(np.mean(last)),
+                "transitions": 100,
+                "wall_s": 1.0,
+                "returns": last,
+                "last10": last,
+            },
+        )
     assert [u.candidate for u in plan.pending(units, store)] == ["C1"]
     result = sweep_result(sw, units, store)  # what the rank unit writes
     assert not result["complete"] and result["failed"] == [{"error": "RuntimeError: boom"}]
@@ -75,8 +93,12 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
 
     runs = plan.plan_ref_runs(sw, result, {"disc": DISC, "cont": CONT})
     # C12 (SAC) cannot run on the discrete env: the next-ranked C7 backfills it (top-N per env); C1 runs on both
-    assert sorted((r.spec.envId, r.spec.candidate) for r in runs) == [("cont", "C1"), ("cont", "C12"),
-                                                                      ("disc", "C1"), ("disc", "C7")]
+    assert sorted((r.spec.envId, r.spec.candidate) for r in runs) == [
+        ("cont", "C1"),
+        ("cont", "C12"),
+        ("disc", "C1"),
+        ("disc", "C7"),
+    ]
     r = runs[0]
     assert r.metadata.name == ref_run_id("lib", r.spec.envId, r.spec.candidate, 0, 100, r.spec.numEnvs)
     assert r.spec.sweep == "sw" and r.metadata.labels["ldm.dev/sweep"] == "sw"

@@ -27,13 +27,16 @@ def test_welch_matches_scipy():
     assert welch_one_tailed(B, A)[1] == pytest.approx(1 - p)
 
 
-@pytest.mark.parametrize("a,b,expected", [
-    ([1.0], [0.0, 1.0], (math.nan, 1.0)),
-    ([], [], (math.nan, 1.0)),
-    ([5.0, 5.0], [3.0, 3.0, 3.0], (math.inf, 0.0)),
-    ([3.0, 3.0], [3.0, 3.0], (0.0, 0.5)),
-    ([1.0, 1.0], [3.0, 3.0], (-math.inf, 1.0)),
-])
+@pytest.mark.parametrize(
+    "a,b,expected",
+    [
+        ([1.0], [0.0, 1.0], (math.nan, 1.0)),
+        ([], [], (math.nan, 1.0)),
+        ([5.0, 5.0], [3.0, 3.0, 3.0], (math.inf, 0.0)),
+        ([3.0, 3.0], [3.0, 3.0], (0.0, 0.5)),
+        ([1.0, 1.0], [3.0, 3.0], (-math.inf, 1.0)),
+    ],
+)
 def test_welch_degenerate(a, b, expected):
     t, p = welch_one_tailed(a, b)
     assert p == expected[1]

@@ -33,9 +33,13 @@ def collect(recorder, reference=None):
     streams = {}
     for i, part in recorder.streams(reference):
         streams.setdefault(i, []).append(part)
-    return {i: {f: np.concatenate([getattr(p, f) for p in parts]) for f in
-                ("obs", "action", "ref_action", "reward", "terminated", "truncated", "episode")}
-            for i, parts in streams.items()}
+    return {
+        i: {
+            f: np.concatenate([getattr(p, f) for p in parts])
+            for f in ("obs", "action", "ref_action", "reward", "terminated", "truncated", "episode")
+        }
+        for i, parts in streams.items()
+    }
 
 
 @pytest.mark.parametrize("chunk_steps,spill_bytes", [(1024, 1 << 30), (7, 1 << 30), (7, 0)])
@@ -83,7 +87,7 @@ def test_episode_returns_match_recorded_rewards():
         ends = np.flatnonzero(s["terminated"] | s["truncated"])
         start = 0
         for e in ends:
-            expected.append((e, i, float(s["reward"][start:e + 1].sum())))
+            expected.append((e, i, float(s["reward"][start : e + 1].sum())))
             start = e + 1
     expected.sort()
     assert [r for _, _, r in expected] == pytest.approx(rec.episode_returns)
@@ -137,10 +141,15 @@ def test_relabel_equals_final_policy_predictions():
     rec.close()
 
 
-@pytest.mark.parametrize("space", [
-    gym.spaces.Box(-1, 1, (2, 3)), gym.spaces.Discrete(4, start=2), gym.spaces.MultiDiscrete([3, 2]),
-    gym.spaces.Dict({"a": gym.spaces.Box(0, 1, (2,)), "b": gym.spaces.Discrete(3)}),
-])
+@pytest.mark.parametrize(
+    "space",
+    [
+        gym.spaces.Box(-1, 1, (2, 3)),
+        gym.spaces.Discrete(4, start=2),
+        gym.spaces.MultiDiscrete([3, 2]),
+        gym.spaces.Dict({"a": gym.spaces.Box(0, 1, (2,)), "b": gym.spaces.Discrete(3)}),
+    ],
+)
 def test_batch_flattening_follows_the_shared_rule(space):
     from stable_baselines3.common.vec_env.util import dict_to_obs, obs_space_info
 

@@ -20,10 +20,15 @@ from ldm_core.storage import LocalStore
 def arrays(n, obs_dims=3, act_dims=2, image=False, seed=0):
     rng = np.random.default_rng(seed)
     return StreamArrays(
-        obs=rng.normal(size=(n, obs_dims)).astype(np.float32), action=rng.normal(size=(n, act_dims)).astype(np.float32),
-        ref_action=rng.normal(size=(n, act_dims)).astype(np.float32), reward=rng.normal(size=n).astype(np.float32),
-        terminated=rng.random(n) < 0.05, truncated=rng.random(n) < 0.02, episode=(np.arange(n) // 40).astype(np.int32),
-        image=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8) if image else None)
+        obs=rng.normal(size=(n, obs_dims)).astype(np.float32),
+        action=rng.normal(size=(n, act_dims)).astype(np.float32),
+        ref_action=rng.normal(size=(n, act_dims)).astype(np.float32),
+        reward=rng.normal(size=n).astype(np.float32),
+        terminated=rng.random(n) < 0.05,
+        truncated=rng.random(n) < 0.02,
+        episode=(np.arange(n) // 40).astype(np.int32),
+        image=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8) if image else None,
+    )
 
 
 @pytest.mark.parametrize("obs_dims,image", [(3, False), (0, True), (5, True)])
@@ -50,9 +55,12 @@ def test_incremental_writer_continues_t(tmp_path):
     w = StreamWriter(store, "r", 0, 3, 2, rows_per_shard=64)
     whole = arrays(200)
     for start in range(0, 200, 30):
-        part = StreamArrays(**{f: (None if getattr(whole, f) is None else getattr(whole, f)[start:start + 30])
-                               for f in ("obs", "action", "ref_action", "reward", "terminated", "truncated",
-                                         "episode", "image")})
+        part = StreamArrays(
+            **{
+                f: (None if getattr(whole, f) is None else getattr(whole, f)[start : start + 30])
+                for f in ("obs", "action", "ref_action", "reward", "terminated", "truncated", "episode", "image")
+            }
+        )
         w.append(part)
     info = w.close()
     assert [s.rows for s in info.shards] == [64, 64, 64, 8]

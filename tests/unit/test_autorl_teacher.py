@@ -18,13 +18,30 @@ from ldm_core.storage import LocalStore
 
 
 def manifest(run_id, first, last, final, env="cart", p=1e-6, candidate="C8"):
-    fp = None if final is None else FinalPolicyEval(rollouts=1, episodes=2, seed=1000, returns=[[final, final]],
-                                                    mean=final)
-    return RunManifest(run_id=run_id, library="lib", env_id=env, candidate=candidate, seed=0, budget=100,
-                       num_envs=1, observation_space={}, action_space={}, obs_layout={"sizes": [0]},
-                       action_layout={"sizes": [2]}, transitions=10, streams=[],
-                       stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
-                       episode_returns_key="x", created="now", final_policy=fp)
+    fp = (
+        None
+        if final is None
+        else FinalPolicyEval(rollouts=1, episodes=2, seed=1000, returns=[[final, final]], mean=final)
+    )
+    return RunManifest(
+        run_id=run_id,
+        library="lib",
+        env_id=env,
+        candidate=candidate,
+        seed=0,
+        budget=100,
+        num_envs=1,
+        observation_space={},
+        action_space={},
+        obs_layout={"sizes": [0]},
+        action_layout={"sizes": [2]},
+        transitions=10,
+        streams=[],
+        stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
+        episode_returns_key="x",
+        created="now",
+        final_policy=fp,
+    )
 
 
 def test_final_policy_threshold_is_relative_to_the_runs_span():
@@ -79,8 +96,14 @@ DISC = (spaces.Box(-1, 1, (4,), np.float32), spaces.Discrete(2))
 
 def test_plan_ref_runs_replaces_a_run_failing_the_check(tmp_path):
     store = LocalStore(tmp_path)
-    sw = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "sw"},
-                         "spec": {"library": "lib", "budget": 100, "topN": 1, "seeds": [0], "numEnvs": 1}})
+    sw = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "CandidateSweep",
+            "metadata": {"name": "sw"},
+            "spec": {"library": "lib", "budget": 100, "topN": 1, "seeds": [0], "numEnvs": 1},
+        }
+    )
     result = {"ranking": {"order": ["C8", "C1", "C7"]}, "selection": ["C8"]}
     names = lambda runs: [(r.spec.envId, r.spec.candidate) for r in runs]
     assert names(plan.plan_ref_runs(sw, result, {"disc": DISC}, store)) == [("disc", "C8")]
@@ -94,8 +117,12 @@ def test_plan_ref_runs_replaces_a_run_failing_the_check(tmp_path):
 
 
 def test_curation_spec_field_validated():
-    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "sw"},
-           "spec": {"library": "lib", "curation": {"finalPolicyCheck": False, "finalPolicyTolerance": 0.5}}}
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "CandidateSweep",
+        "metadata": {"name": "sw"},
+        "spec": {"library": "lib", "curation": {"finalPolicyCheck": False, "finalPolicyTolerance": 0.5}},
+    }
     assert parse_document(doc).spec.curation.finalPolicyCheck is False
     doc["spec"]["curation"] = {"finalPolicyChek": False}
     with pytest.raises(Exception, match="finalPolicyChek"):
@@ -134,8 +161,9 @@ def test_saved_policy_loads_without_unpickling_and_predicts_the_same(tmp_path, m
 def test_final_policy_evaluation_follows_the_protocol(degenerate_dqn):
     from ldm_core.autorl.teacher import evaluate_final_policy
 
-    ev = evaluate_final_policy(degenerate_dqn, "classic-control", "CartPole-v1", rollouts=2, episodes=2, seed=5,
-                               max_steps=50)
+    ev = evaluate_final_policy(
+        degenerate_dqn, "classic-control", "CartPole-v1", rollouts=2, episodes=2, seed=5, max_steps=50
+    )
     assert [len(r) for r in ev.returns] == [2, 2] and (ev.rollouts, ev.episodes, ev.seed) == (2, 2, 5)
     assert all(length <= 50 for ro in ev.lengths for length in ro)
     assert ev.mean == pytest.approx(np.mean([x for ro in ev.returns for x in ro]))
@@ -190,8 +218,9 @@ def test_real_run_with_a_degenerate_final_policy_is_dropped_and_the_paper_rules_
     from ldm_core.specs.refpolicy import RefPolicyRunSpec
 
     store = LocalStore(tmp_path)
-    m = run_reference(RefPolicyRunSpec(library="classic-control", envId="CartPole-v1", candidate="C8", budget=8192,
-                                       numEnvs=1), store)
+    m = run_reference(
+        RefPolicyRunSpec(library="classic-control", envId="CartPole-v1", candidate="C8", budget=8192, numEnvs=1), store
+    )
     assert m.stats.improvement_p < 0.05 and store.exists(m.policy_key)
     assert (m.final_policy.rollouts, m.final_policy.episodes) == (PROTOCOL_ROLLOUTS, PROTOCOL_EPISODES)
     assert m.versions["stable-baselines3"] and m.versions["library:gymnasium"]
@@ -222,9 +251,15 @@ def _pong_manifest(obs_space, act_space, wrappers):
     from ldm_core.envs.wire import space_to_json
 
     m = manifest("pong", 0, 0, None, env="ALE/Pong-v5", candidate="C1")
-    return m.model_copy(update={"library": "atari", "observation_space": space_to_json(obs_space),
-                                "action_space": space_to_json(act_space), "policy_key": "runs/pong/policy.zip",
-                                "learner_wrappers": wrappers})
+    return m.model_copy(
+        update={
+            "library": "atari",
+            "observation_space": space_to_json(obs_space),
+            "action_space": space_to_json(act_space),
+            "policy_key": "runs/pong/policy.zip",
+            "learner_wrappers": wrappers,
+        }
+    )
 
 
 def test_ale_policy_with_learner_wrappers_loads_on_the_learner_view(tmp_path, pong_a2c):

@@ -20,7 +20,7 @@ def test_pairs_alternate_order_and_ratio_per_pair() -> None:
         return next(b_values)
 
     res = paired_rounds(a, b, pairs=5)
-    assert "".join(calls) == "ab" "ba" "ab" "ba" "ab"  # A first in even rounds, B first in odd ones
+    assert "".join(calls) == "abbaabbaab"  # A first in even rounds, B first in odd ones
     assert res.ratios == [2.0, 3.0, 2.0, 3.0, 0.5]
     assert res.median == 2.0
     s = res.summary(offset=1.0)

@@ -11,8 +11,13 @@ from ldm_core.train.distributed import free_port
 
 @pytest.fixture
 def s3_env(monkeypatch):
-    for k, v in {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "x", "LDM_S3_RETRY_WINDOW": "0",
-                 "LDM_S3_MAX_ATTEMPTS": "1", "COLUMNS": "200"}.items():
+    for k, v in {
+        "AWS_ACCESS_KEY_ID": "x",
+        "AWS_SECRET_ACCESS_KEY": "x",
+        "LDM_S3_RETRY_WINDOW": "0",
+        "LDM_S3_MAX_ATTEMPTS": "1",
+        "COLUMNS": "200",
+    }.items():
         monkeypatch.setenv(k, v)
     yield
     settings.debug = False

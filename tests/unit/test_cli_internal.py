@@ -108,4 +108,3 @@ def test_internal_is_hidden_from_help() -> None:
     assert inner.exit_code == 0
     for name in ("unit", "pretrain", "progress-eval"):
         assert name in inner.output
-

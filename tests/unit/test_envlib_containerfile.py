@@ -36,8 +36,10 @@ def test_tag_follows_what_goes_into_the_image_and_nothing_else() -> None:
     lib = get_library("classic-control")
     tag = envlib_image_tag(lib)
     assert envlib_image_tag(lib) == tag  # deterministic
+
     def changed(**spec: object) -> str:
         return envlib_image_tag(lib.model_copy(update={"spec": lib.spec.model_copy(update=spec)}))
+
     assert changed(packages=["gymnasium[classic-control]==1.1.1"]) != tag
     assert changed(imports=["my_envs"]) != tag
     assert changed(api="gym26") != tag
@@ -104,8 +106,9 @@ def test_missing_paths_are_not_mounted() -> None:
 def test_cli_prints_reference_and_containerfile() -> None:
     runner = CliRunner()
     ref = runner.invoke(app, ["library", "image", "classic-control", "--registry", "reg.example/x"])
-    assert ref.exit_code == 0 and ref.output.strip() == envlib_image_ref(get_library("classic-control"),
-                                                                         "reg.example/x")
+    assert ref.exit_code == 0 and ref.output.strip() == envlib_image_ref(
+        get_library("classic-control"), "reg.example/x"
+    )
     printed = runner.invoke(app, ["library", "build", "toy-text", "--print"])
     assert printed.exit_code == 0 and "gymnasium[toy-text]" in printed.output
     bad = runner.invoke(app, ["library", "build", "no-such-library", "--print"])

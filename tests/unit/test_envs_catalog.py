@@ -22,8 +22,10 @@ def test_builtin_catalog_has_every_library():
 
 def test_library_from_a_yaml_path_and_unknown_names(tmp_path):
     path = tmp_path / "mine.yaml"
-    path.write_text("apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: mine}\n"
-                    "spec: {envPrefix: 'Cart', isolation: inprocess}\n")
+    path.write_text(
+        "apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: mine}\n"
+        "spec: {envPrefix: 'Cart', isolation: inprocess}\n"
+    )
     lib = get_library(str(path))
     assert lib.metadata.name == "mine" and get_library(lib) is lib
     assert enumerate_envs(lib) == ["CartPole-v0", "CartPole-v1"]

@@ -32,8 +32,12 @@ def test_arrays_keep_dtype_shape_and_values(dtype):
 
 
 def test_nested_values_keep_python_and_numpy_types():
-    value = {"a": (np.float32(1.5), 2, 3.25, True, None, "s"), "b": [np.int64(7), {"c": np.zeros((0, 3))}],
-             "nan": float("nan"), "big": np.arange(100_000, dtype=np.float64)}
+    value = {
+        "a": (np.float32(1.5), 2, 3.25, True, None, "s"),
+        "b": [np.int64(7), {"c": np.zeros((0, 3))}],
+        "nan": float("nan"),
+        "big": np.arange(100_000, dtype=np.float64),
+    }
     out = roundtrip(value)
     assert isinstance(out["a"], tuple) and type(out["a"][0]) is np.float32 and out["a"][0] == 1.5
     assert out["a"][1:] == (2, 3.25, True, None, "s") and type(out["a"][1]) is int
@@ -72,8 +76,13 @@ SPACES = [
     spaces.MultiBinary(6),
     spaces.MultiBinary([2, 3]),
     spaces.Tuple([spaces.Discrete(32), spaces.Discrete(11), spaces.Discrete(2)]),
-    spaces.Dict({"image": spaces.Box(0, 255, (16, 16, 3), np.uint8), "direction": spaces.Discrete(4),
-                 "pos": spaces.Tuple([spaces.Box(-1, 1, (2,)), spaces.MultiBinary(2)])}),
+    spaces.Dict(
+        {
+            "image": spaces.Box(0, 255, (16, 16, 3), np.uint8),
+            "direction": spaces.Discrete(4),
+            "pos": spaces.Tuple([spaces.Box(-1, 1, (2,)), spaces.MultiBinary(2)]),
+        }
+    ),
     spaces.Text(12, min_length=1, charset="abc "),
 ]
 
@@ -183,8 +192,10 @@ def test_a_plain_connection_polls_only_when_ldm_env_spin_us_is_a_number(monkeypa
     b.close()
 
 
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or polling._RUSAGE_THREAD is None,
-                    reason="pins a competitor to this CPU and reads thread context switches (Linux)")
+@pytest.mark.skipif(
+    not hasattr(os, "sched_setaffinity") or polling._RUSAGE_THREAD is None,
+    reason="pins a competitor to this CPU and reads thread context switches (Linux)",
+)
 def test_a_poller_blocks_once_another_task_wants_its_cpu():
     """With a busy process on the same CPU, a receive with a long polling budget soon blocks instead of taking
     turns with it (a poller that kept yielding would be switched out once per time slice of the competitor)."""
@@ -272,7 +283,7 @@ def test_a_frame_that_trickles_in_must_still_be_complete_within_the_timeout():
 
 
 def test_limits_in_mib_are_checked():
-    assert wire.max_frame_bytes(1.5) == 3 << 19 and wire.max_frame_bytes(10 ** 6) == wire.MAX_FRAME
+    assert wire.max_frame_bytes(1.5) == 3 << 19 and wire.max_frame_bytes(10**6) == wire.MAX_FRAME
     for bad in (0, -1, "x", float("nan")):
         with pytest.raises(ValueError, match="max frame must be a"):
             wire.max_frame_bytes(bad)

@@ -13,8 +13,9 @@ import pytest
 
 from ldm_core.envs import wire
 
-pytestmark = pytest.mark.skipif(not wire.SHARED_MEMORY or not hasattr(os, "memfd_create"),
-                                reason="the shared-memory transport is Linux x86-64 only")
+pytestmark = pytest.mark.skipif(
+    not wire.SHARED_MEMORY or not hasattr(os, "memfd_create"), reason="the shared-memory transport is Linux x86-64 only"
+)
 
 
 @pytest.fixture

@@ -21,25 +21,50 @@ from hypothesis import strategies as st
 
 from ldm_core.envs import server, wire
 
-FUZZ = settings(max_examples=250, deadline=None, database=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+FUZZ = settings(
+    max_examples=250,
+    deadline=None,
+    database=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
 
-DTYPES = ["<f4", "<f8", "|u1", "<i8", "|b1", "<c8", ">i4", "|O", "<U3", "|V8", "<M8[s]", "f4,i4", "(2,)f4", "nope",
-          "", "float32"]
+DTYPES = [
+    "<f4",
+    "<f8",
+    "|u1",
+    "<i8",
+    "|b1",
+    "<c8",
+    ">i4",
+    "|O",
+    "<U3",
+    "|V8",
+    "<M8[s]",
+    "f4,i4",
+    "(2,)f4",
+    "nope",
+    "",
+    "float32",
+]
 OPS = [op for op in server.OPS if op != "close"] + ["bogus", "__init__", "op_hello", ""]
 
-scalars = st.none() | st.booleans() | st.integers(-(2 ** 70), 2 ** 70) | st.floats() | st.text(max_size=8)
-references = st.fixed_dictionaries({"__nd__": st.integers(-3, 6) | st.text(max_size=3) | st.floats() | st.booleans()},
-                                   optional={"__scalar__": st.integers(0, 1)})
+scalars = st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=8)
+references = st.fixed_dictionaries(
+    {"__nd__": st.integers(-3, 6) | st.text(max_size=3) | st.floats() | st.booleans()},
+    optional={"__scalar__": st.integers(0, 1)},
+)
 tuples = st.fixed_dictionaries({"__tuple__": st.lists(scalars, max_size=3) | scalars})
-values = st.recursive(scalars | references | tuples,
-                      lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner,
-                                                                                  max_size=4),
-                      max_leaves=12)
+values = st.recursive(
+    scalars | references | tuples,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=12,
+)
 shapes = st.lists(st.integers(-2, 6) | st.booleans() | st.text(max_size=2), max_size=3) | scalars
 array_entries = st.lists(st.sampled_from(DTYPES) | st.integers(), min_size=2, max_size=2) | scalars
-array_lists = st.none() | st.lists(st.tuples(st.sampled_from(DTYPES), shapes).map(list) | array_entries, max_size=3) \
-    | scalars
+array_lists = (
+    st.none() | st.lists(st.tuples(st.sampled_from(DTYPES), shapes).map(list) | array_entries, max_size=3) | scalars
+)
 
 
 @st.composite
@@ -55,16 +80,19 @@ def headers(draw):
     """Header bytes: a JSON object from the grammar's valid and invalid parts, deep nesting, or raw bytes."""
     kind = draw(st.sampled_from(["object", "object", "object", "deep", "raw", "not-an-object"]))
     if kind == "raw":
-        return draw(st.binary(max_size=40) | st.sampled_from([b"\xff\xfe{}", b'{"op":"hello"}\xc3', b"{",
-                                                                 b'{"op":"hello"} trailing']))
+        return draw(
+            st.binary(max_size=40)
+            | st.sampled_from([b"\xff\xfe{}", b'{"op":"hello"}\xc3', b"{", b'{"op":"hello"} trailing'])
+        )
     if kind == "not-an-object":
         return json.dumps(draw(st.lists(scalars, max_size=3) | scalars)).encode()
     if kind == "deep":
         return ('{"op":"step","a":' + draw(deep()) + "}").encode()
     header = {}
     if draw(st.integers(0, 9)):
-        header["op"] = draw(st.sampled_from(OPS) | st.integers() | st.lists(st.text(max_size=3), max_size=2)
-                            | st.none())
+        header["op"] = draw(
+            st.sampled_from(OPS) | st.integers() | st.lists(st.text(max_size=3), max_size=2) | st.none()
+        )
     if draw(st.booleans()):
         header["a"] = draw(values)
     if draw(st.booleans()):
@@ -77,8 +105,9 @@ def frames(draw):
     """(header bytes, payload bytes): the payload sized for the header's arrays, or off by a little."""
     head = draw(headers())
     size = _payload_size(head)
-    payload_len = draw(st.sampled_from([size, size, max(size - 1, 0), size + 3, 0]) if size is not None
-                       else st.integers(0, 24))
+    payload_len = draw(
+        st.sampled_from([size, size, max(size - 1, 0), size + 3, 0]) if size is not None else st.integers(0, 24)
+    )
     payload_len = min(payload_len, 4096)
     return head, bytes(draw(st.binary(min_size=payload_len, max_size=payload_len)))
 
@@ -168,10 +197,22 @@ def test_values_of_a_made_env_are_fuzzed_too():
     client.close()
 
 
-templated = st.one_of(st.none(), st.booleans(), st.integers(-(2 ** 70), 2 ** 70), st.floats(width=64),
-                      st.sampled_from([np.zeros(3, np.float32), np.ones((2, 2), np.int64), np.zeros(0, np.uint8),
-                                       np.arange(4, dtype=">i4"), np.zeros(3, np.float32)[::2]]),
-                      st.sampled_from([[], {}]))
+templated = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.floats(width=64),
+    st.sampled_from(
+        [
+            np.zeros(3, np.float32),
+            np.ones((2, 2), np.int64),
+            np.zeros(0, np.uint8),
+            np.arange(4, dtype=">i4"),
+            np.zeros(3, np.float32)[::2],
+        ]
+    ),
+    st.sampled_from([[], {}]),
+)
 messages = templated | st.lists(templated, max_size=5)
 
 

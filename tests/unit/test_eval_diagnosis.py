@@ -43,11 +43,25 @@ def teacher():
 
 
 def _manifest(final: FinalPolicyEval | None = None) -> RunManifest:
-    return RunManifest(run_id="r", library="classic-control", env_id="CartPole-v1", candidate="C8", seed=0,
-                       budget=1, num_envs=1, observation_space={}, action_space=space_to_json(spaces.Discrete(2)),
-                       obs_layout={}, action_layout={}, transitions=0, streams=[],
-                       stats=RunStats(episodes=10, first10_mean=20.0, last10_mean=200.0), episode_returns_key="x",
-                       created="now", final_policy=final)
+    return RunManifest(
+        run_id="r",
+        library="classic-control",
+        env_id="CartPole-v1",
+        candidate="C8",
+        seed=0,
+        budget=1,
+        num_envs=1,
+        observation_space={},
+        action_space=space_to_json(spaces.Discrete(2)),
+        obs_layout={},
+        action_layout={},
+        transitions=0,
+        streams=[],
+        stats=RunStats(episodes=10, first10_mean=20.0, last10_mean=200.0),
+        episode_returns_key="x",
+        created="now",
+        final_policy=final,
+    )
 
 
 def test_agreement_and_action_shape_stats():
@@ -55,8 +69,9 @@ def test_agreement_and_action_shape_stats():
     assert actions_agree(box, np.array([1.0, -1.0]), np.array([1.15, -1.0]))  # within 5% of the range 4
     assert not actions_agree(box, np.array([1.0, -1.0]), np.array([1.3, -1.0]))
     disc = spaces.Discrete(3)
-    assert actions_agree(disc, np.array([2.0]), np.array([2.0])) and not actions_agree(disc, np.array([1.0]),
-                                                                                       np.array([2.0]))
+    assert actions_agree(disc, np.array([2.0]), np.array([2.0])) and not actions_agree(
+        disc, np.array([1.0]), np.array([2.0])
+    )
     edge, top = action_shape_stats(box, [np.array([2.0, 0.0]), np.array([-1.99, 1.0])])
     assert edge == pytest.approx(0.5) and top is None
     edge, top = action_shape_stats(disc, [np.array([1.0])] * 3 + [np.array([0.0])])
@@ -95,8 +110,14 @@ def test_evaluate_with_teachers_diagnoses_both_passes(teacher):
 
 
 def test_teacher_normalised_score():
-    e = EnvResult(library="l", env_id="e", episode_returns=[[150.0, 250.0]], poor=0.0, reference=100.0,
-                  diagnosis=Diagnosis(teacher_return=400.0))
+    e = EnvResult(
+        library="l",
+        env_id="e",
+        episode_returns=[[150.0, 250.0]],
+        poor=0.0,
+        reference=100.0,
+        diagnosis=Diagnosis(teacher_return=400.0),
+    )
     assert e.score == pytest.approx(2.0) and e.teacher_score == pytest.approx(0.5)
     assert EnvResult(library="l", env_id="e", episode_returns=[[1.0]], poor=0.0, reference=1.0).teacher_score is None
 
@@ -104,6 +125,12 @@ def test_teacher_normalised_score():
 @pytest.mark.parametrize("teacher", [-309.3, -179.8])
 def test_no_teacher_normalised_score_when_the_teacher_is_no_better_than_poor(teacher: float):
     # Acrobot's dropped A2C run (docs/curation.md): poor -179.8, teacher -309.3; a model at -396 would "score" 167%
-    e = EnvResult(library="l", env_id="e", episode_returns=[[-396.3]], poor=-179.8, reference=-135.2,
-                  diagnosis=Diagnosis(teacher_return=teacher))
+    e = EnvResult(
+        library="l",
+        env_id="e",
+        episode_returns=[[-396.3]],
+        poor=-179.8,
+        reference=-135.2,
+        diagnosis=Diagnosis(teacher_return=teacher),
+    )
     assert e.score is not None and e.score < 0 and e.teacher_score is None

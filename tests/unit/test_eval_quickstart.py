@@ -71,8 +71,16 @@ def test_pipeline_file_validation(tmp_path):
     odd = job.model_copy(update={"spec": job.spec.model_copy(update={"dataset": "/tmp/x.json"})})
     with pytest.raises(SpecError, match="spec.dataset"):
         qs.dataset_name(odd)
-    mixed = [sweeps[0], job.model_copy(update={"spec": job.spec.model_copy(
-        update={"storage": job.spec.storage.model_copy(update={"uri": "/elsewhere"})})})]
+    mixed = [
+        sweeps[0],
+        job.model_copy(
+            update={
+                "spec": job.spec.model_copy(
+                    update={"storage": job.spec.storage.model_copy(update={"uri": "/elsewhere"})}
+                )
+            }
+        ),
+    ]
     with pytest.raises(SpecError, match="one storage.uri"):
         qs.run_pipeline(mixed)
     assert all(isinstance(r, (CandidateSweep, PretrainJob)) for r in qs.build_resources())

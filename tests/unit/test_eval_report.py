@@ -17,20 +17,55 @@ from ldm_core.storage import open_store
 
 def _result(name: str = "m1", shift: float = 0.0) -> EvaluationResult:
     envs = [
-        EnvResult(library="classic-control", env_id="CartPole-v1", episode_returns=[[500.0] * 3, [480.0] * 3],
-                  poor=20.0, reference=60.0, anchor_run="r1", anchor_candidate="C8"),
-        EnvResult(library="classic-control", env_id="Pendulum-v1",
-                  episode_returns=[[-300.0 + shift] * 3, [-250.0 + shift] * 3], poor=-1300.0, reference=-200.0,
-                  anchor_run="r2", anchor_candidate="C12", runs_on_env=2),
-        EnvResult(library="toy-text", env_id="FrozenLake-v1", episode_returns=[[0.0, 1.0, 1.0], [1.0, 0.0, 0.0]],
-                  poor=0.0, reference=0.7),
-        EnvResult(library="toy-text", env_id="Blackjack-v1", episode_returns=[[1.0] * 3, [0.0] * 3],
-                  poor=-0.2, reference=-0.2),
-        EnvResult(library="minigrid", env_id="MiniGrid-Empty-5x5-v0", episode_returns=[], poor=0.2,
-                  reference=0.9, error="EnvServerError: server died"),
+        EnvResult(
+            library="classic-control",
+            env_id="CartPole-v1",
+            episode_returns=[[500.0] * 3, [480.0] * 3],
+            poor=20.0,
+            reference=60.0,
+            anchor_run="r1",
+            anchor_candidate="C8",
+        ),
+        EnvResult(
+            library="classic-control",
+            env_id="Pendulum-v1",
+            episode_returns=[[-300.0 + shift] * 3, [-250.0 + shift] * 3],
+            poor=-1300.0,
+            reference=-200.0,
+            anchor_run="r2",
+            anchor_candidate="C12",
+            runs_on_env=2,
+        ),
+        EnvResult(
+            library="toy-text",
+            env_id="FrozenLake-v1",
+            episode_returns=[[0.0, 1.0, 1.0], [1.0, 0.0, 0.0]],
+            poor=0.0,
+            reference=0.7,
+        ),
+        EnvResult(
+            library="toy-text", env_id="Blackjack-v1", episode_returns=[[1.0] * 3, [0.0] * 3], poor=-0.2, reference=-0.2
+        ),
+        EnvResult(
+            library="minigrid",
+            env_id="MiniGrid-Empty-5x5-v0",
+            episode_returns=[],
+            poor=0.2,
+            reference=0.9,
+            error="EnvServerError: server died",
+        ),
     ]
-    return EvaluationResult(name=name, model=f"/models/{name}/model", dataset="/datasets/d/manifest.json",
-                            rollouts=2, episodes=3, seed=1000, envs=envs, wall_s=3.0, created="2026-01-01T00:00:00")
+    return EvaluationResult(
+        name=name,
+        model=f"/models/{name}/model",
+        dataset="/datasets/d/manifest.json",
+        rollouts=2,
+        episodes=3,
+        seed=1000,
+        envs=envs,
+        wall_s=3.0,
+        created="2026-01-01T00:00:00",
+    )
 
 
 def test_scores_of_the_record():
@@ -48,9 +83,21 @@ def test_write_report_has_every_section(tmp_path):
     files = write_report(store, _result())
     prefix = report_prefix("m1")
     md = store.get_bytes(prefix + "report.md").decode()
-    for section in ("## Headline", "## Performance-threshold curve", "## Per library", "## Per environment",
-                    "## Notes", "≥ 80%", "≥ 100%", "IQM", "95% CI", "reference == poor",
-                    "toy-text/Blackjack-v1", "server died", "![threshold curve](threshold.png)"):
+    for section in (
+        "## Headline",
+        "## Performance-threshold curve",
+        "## Per library",
+        "## Per environment",
+        "## Notes",
+        "≥ 80%",
+        "≥ 100%",
+        "IQM",
+        "95% CI",
+        "reference == poor",
+        "toy-text/Blackjack-v1",
+        "server died",
+        "![threshold curve](threshold.png)",
+    ):
         assert section in md, section
     assert "Envs at ≥ 80% of reference: **2** of 5" in md  # CartPole (1175%), Pendulum (93%); FrozenLake 71%
     assert store.get_bytes(prefix + "threshold.png")[:8] == b"\x89PNG\r\n\x1a\n"
@@ -63,8 +110,7 @@ def test_write_report_has_every_section(tmp_path):
     assert summary["at_least_80pct"] == 2 and summary["not_scored"] == 2 and len(summary["iqm_ci95"]) == 2
     per_env = list(csv.DictReader(io.StringIO(store.get_bytes(prefix + "scores.csv").decode())))
     assert {r["env_id"] for r in per_env} == {e.env_id for e in _result().envs}
-    assert set(files) == {"threshold.png", "threshold.csv", "scores.csv", "report.md", "report.html",
-                          "summary.json"}
+    assert set(files) == {"threshold.png", "threshold.csv", "scores.csv", "report.md", "report.html", "summary.json"}
 
 
 def test_compare_overlays_curves(tmp_path):

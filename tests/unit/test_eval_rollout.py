@@ -28,8 +28,16 @@ class RecordingPolicy(Policy):
     def act(self, obs, prev_action, prev_reward, prev_terminated, prev_truncated, first=None):
         before = self.length.clone()
         actions = super().act(obs, prev_action, prev_reward, prev_terminated, prev_truncated, first)
-        self.calls.append(dict(stepped=[o is not None for o in obs], before=before, after=self.length.clone(),
-                               term=list(prev_terminated), trunc=list(prev_truncated), actions=actions))
+        self.calls.append(
+            dict(
+                stepped=[o is not None for o in obs],
+                before=before,
+                after=self.length.clone(),
+                term=list(prev_terminated),
+                trunc=list(prev_truncated),
+                actions=actions,
+            )
+        )
         return actions
 
 
@@ -84,7 +92,8 @@ def test_masked_argmax_gives_valid_actions_even_when_invalid_classes_dominate():
 
 
 def test_failing_env_fails_alone():
-    res = run_rollouts(_policy(), [("classic-control", "NoSuchEnv-v9"), ENVS[0]], rollouts=1, episodes=1,
-                       seed=0, max_steps=10)
+    res = run_rollouts(
+        _policy(), [("classic-control", "NoSuchEnv-v9"), ENVS[0]], rollouts=1, episodes=1, seed=0, max_steps=10
+    )
     assert res[0].error and "NoSuchEnv-v9" in res[0].error and res[0].returns == []
     assert res[1].error is None and len(res[1].returns[0]) == 1

@@ -21,8 +21,20 @@ def _docs(args: list[str]) -> list[dict]:
 
 
 def test_pretrain_dry_run_shows_the_pytorchjob() -> None:
-    docs = _docs(["pretrain", "--nodes", "2", "--gpus", "8", "--dataset", "s3://b/datasets/d/manifest.json",
-                  "--dry-run", "-o", "yaml"])
+    docs = _docs(
+        [
+            "pretrain",
+            "--nodes",
+            "2",
+            "--gpus",
+            "8",
+            "--dataset",
+            "s3://b/datasets/d/manifest.json",
+            "--dry-run",
+            "-o",
+            "yaml",
+        ]
+    )
     assert [d["kind"] for d in docs] == ["PretrainJob", "PyTorchJob"]
     for d in docs:
         assert manifest_errors(d) == []
@@ -37,14 +49,21 @@ def test_apply_dry_run_validates_without_a_cluster() -> None:
 
 
 def test_unknown_kind_is_a_clear_error() -> None:
-    proc = subprocess.run([LDMCTL, "get", "widgets"], capture_output=True, text=True,
-                          env={"KUBECONFIG": "/nonexistent", "PATH": "/usr/bin:/bin"})
+    proc = subprocess.run(
+        [LDMCTL, "get", "widgets"],
+        capture_output=True,
+        text=True,
+        env={"KUBECONFIG": "/nonexistent", "PATH": "/usr/bin:/bin"},
+    )
     assert proc.returncode != 0 and "unknown kind 'widgets'" in proc.stderr
 
 
-VALUES = {"storage": {"uri": "s3://ldm/store", "endpoint": "http://minio:9000", "secretName": "ldm-s3"},
-          "imagePullSecrets": ["regcred"], "images": {"envlibRegistry": "reg.example/envlibs"},
-          "workUnits": {"serviceAccountName": "ldm-units"}}
+VALUES = {
+    "storage": {"uri": "s3://ldm/store", "endpoint": "http://minio:9000", "secretName": "ldm-s3"},
+    "imagePullSecrets": ["regcred"],
+    "images": {"envlibRegistry": "reg.example/envlibs"},
+    "workUnits": {"serviceAccountName": "ldm-units"},
+}
 LIBRARY_AND_SWEEP = """\
 apiVersion: ldm.dev/v1alpha1
 kind: EnvLibrary
@@ -81,8 +100,10 @@ def test_apply_dry_run_children_renders_what_the_operator_creates_first(tmp_path
     for d in docs:
         assert manifest_errors(d) == [], d["metadata"]["name"]
     lib_job, sweep_job, ptjob = docs[3:]
-    assert {lib_job["metadata"]["ownerReferences"][0]["kind"], sweep_job["metadata"]["ownerReferences"][0]["kind"]} \
-        == {"EnvLibrary", "CandidateSweep"}
+    assert {lib_job["metadata"]["ownerReferences"][0]["kind"], sweep_job["metadata"]["ownerReferences"][0]["kind"]} == {
+        "EnvLibrary",
+        "CandidateSweep",
+    }
     assert lib_job["metadata"]["name"] != sweep_job["metadata"]["name"]
     pod = lib_job["spec"]["template"]["spec"]
     assert pod["imagePullSecrets"] == [{"name": "regcred"}] and pod["serviceAccountName"] == "ldm-units"
@@ -107,12 +128,30 @@ def test_apply_dry_run_children_with_an_observed_catalog_shows_the_trials(tmp_pa
     spec, values = _files(tmp_path)
     lib, sweep, _ = load_documents(spec)
     settings, _ = chart_settings(values)
-    probe_library(probe_for(for_cluster(sweep, settings), for_cluster(lib, settings)), str(tmp_path / "store"),
-                  isolation="inprocess", progress=False)
-    docs = _docs(["apply", "-f", str(spec), "--dry-run", "-o", "yaml", "--children", "--values", str(values),
-                  "--observe-store", str(tmp_path / "store")])
-    trials = [d for d in docs
-              if d["kind"] == "Job" and d["metadata"]["labels"]["ldm.dev/owner-kind"] == "CandidateSweep"]
+    probe_library(
+        probe_for(for_cluster(sweep, settings), for_cluster(lib, settings)),
+        str(tmp_path / "store"),
+        isolation="inprocess",
+        progress=False,
+    )
+    docs = _docs(
+        [
+            "apply",
+            "-f",
+            str(spec),
+            "--dry-run",
+            "-o",
+            "yaml",
+            "--children",
+            "--values",
+            str(values),
+            "--observe-store",
+            str(tmp_path / "store"),
+        ]
+    )
+    trials = [
+        d for d in docs if d["kind"] == "Job" and d["metadata"]["labels"]["ldm.dev/owner-kind"] == "CandidateSweep"
+    ]
     assert len(trials) == 2
     for job in trials:
         container = job["spec"]["template"]["spec"]["containers"][0]
@@ -125,6 +164,10 @@ def test_apply_dry_run_children_with_an_observed_catalog_shows_the_trials(tmp_pa
 def test_apply_dry_run_bad_values_is_a_clear_error(tmp_path: Path) -> None:
     spec, values = _files(tmp_path)
     values.write_text(yaml.safe_dump({"storage": {"uri": "ftp://nope"}}))
-    proc = subprocess.run([LDMCTL, "apply", "-f", str(spec), "--dry-run", "-o", "yaml", "--children", "--values",
-                           str(values)], capture_output=True, text=True, cwd=ROOT)
+    proc = subprocess.run(
+        [LDMCTL, "apply", "-f", str(spec), "--dry-run", "-o", "yaml", "--children", "--values", str(values)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert proc.returncode != 0 and "/storage/uri" in proc.stderr

@@ -24,12 +24,19 @@ from ldm_core.kube.settings import ClusterSettings
 from ldm_core.kube.validate import manifest_errors
 from ldm_core.specs import EnvLibrary, PretrainJob, RefPolicyRun, SpecError
 
-S = ClusterSettings(storage_uri="s3://ldm/store", s3_endpoint="http://minio:9000", s3_secret="ldm-s3",
-                    run_as_user=1000, unit_deadline_s=3600)
+S = ClusterSettings(
+    storage_uri="s3://ldm/store",
+    s3_endpoint="http://minio:9000",
+    s3_secret="ldm-s3",
+    run_as_user=1000,
+    unit_deadline_s=3600,
+)
 DNS_1123_LABEL = re.compile(r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$")
 DNS_1035_LABEL = re.compile(r"^[a-z]([-a-z0-9]*[a-z0-9])?$")
-LIB = EnvLibrary(metadata={"name": "minigrid"}, spec={"envPrefix": "MiniGrid-", "imports": ["minigrid"],
-                                                       "image": "reg.example/minigrid:1"})
+LIB = EnvLibrary(
+    metadata={"name": "minigrid"},
+    spec={"envPrefix": "MiniGrid-", "imports": ["minigrid"], "image": "reg.example/minigrid:1"},
+)
 
 
 def owner(kind: str, name: str, uid: str = "u-1") -> dict:
@@ -50,10 +57,13 @@ def test_env_server_listens_where_the_kubelet_probes() -> None:
     """kubelet: a tcpSocket probe connects to the pod IP (its `host` defaults to the pod IP), never to the
     container's loopback; a server bound to 127.0.0.1 never passes its startup probe, the sidecar is restarted
     and the trainer never starts. The trainer shares the pod's network namespace and uses 127.0.0.1."""
-    run = RefPolicyRun(metadata={"name": "r"}, spec={"library": "minigrid", "envId": "MiniGrid-Empty-5x5-v0",
-                                                     "candidate": "C1"})
-    for job in (probe_job(owner("EnvLibrary", "minigrid"), LIB, 0, S),
-                unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, LIB)):
+    run = RefPolicyRun(
+        metadata={"name": "r"}, spec={"library": "minigrid", "envId": "MiniGrid-Empty-5x5-v0", "candidate": "C1"}
+    )
+    for job in (
+        probe_job(owner("EnvLibrary", "minigrid"), LIB, 0, S),
+        unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, LIB),
+    ):
         pod = _pod(job)
         (sidecar,) = pod["initContainers"]
         host, port = _listen(sidecar["args"])
@@ -88,8 +98,10 @@ def test_children_of_same_named_owners_of_different_kinds_differ() -> None:
 def test_refpolicyrun_names_depend_on_the_sweep() -> None:
     """Two sweeps that plan the same reference run (same library, env, candidate, seed) each create their own
     RefPolicyRun: equal names would make the second a 409 and leave it waiting for a child it does not own."""
-    run = RefPolicyRun(metadata={"name": "classic-control-cartpole-v1-c1-s0-0123456789"},
-                       spec={"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1"})
+    run = RefPolicyRun(
+        metadata={"name": "classic-control-cartpole-v1-c1-s0-0123456789"},
+        spec={"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1"},
+    )
     a = owned_resource(owner("CandidateSweep", "sweep-a", "u-a"), run)
     b = owned_resource(owner("CandidateSweep", "sweep-b", "u-b"), run)
     assert a["metadata"]["name"] != b["metadata"]["name"]
@@ -128,8 +140,9 @@ def test_pytorchjob_restarts_as_a_whole_and_frees_its_gpus() -> None:
     needs them. So: no per-pod restarts (Never, backoffLimit 0: the LDM operator retries the whole job as a new
     attempt, which resumes from the checkpoint), running pods cleaned up when the job ends, and NCCL errors that
     abort instead of hanging."""
-    job = PretrainJob(metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "output": "s3://b/m", "nodes": 2,
-                                                      "gpusPerNode": 8})
+    job = PretrainJob(
+        metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "output": "s3://b/m", "nodes": 2, "gpusPerNode": 8}
+    )
     obj = pytorchjob(owner("PretrainJob", "pt"), job, 0, S)
     assert manifest_errors(obj) == []
     assert obj["spec"]["runPolicy"]["cleanPodPolicy"] == "Running"
@@ -182,10 +195,21 @@ def test_job_ignores_disruptions_and_has_a_deadline() -> None:
 
 # --- pod status → parent status -----------------------------------------------------------------------------
 def _status(waiting: str = "", message: str = "", unschedulable: bool = False, init: bool = True) -> dict:
-    statuses = [{"name": "env-server", "state": {"waiting": {"reason": waiting, "message": message}}}] if waiting \
+    statuses = (
+        [{"name": "env-server", "state": {"waiting": {"reason": waiting, "message": message}}}] if waiting else []
+    )
+    conds = (
+        [
+            {
+                "type": "PodScheduled",
+                "status": "False",
+                "reason": "Unschedulable",
+                "message": "0/3 nodes are available: 3 Insufficient nvidia.com/gpu.",
+            }
+        ]
+        if unschedulable
         else []
-    conds = [{"type": "PodScheduled", "status": "False", "reason": "Unschedulable",
-              "message": "0/3 nodes are available: 3 Insufficient nvidia.com/gpu."}] if unschedulable else []
+    )
     key = "initContainerStatuses" if init else "containerStatuses"
     return {"metadata": {"name": "p"}, "status": {"phase": "Pending", key: statuses, "conditions": conds}}
 
@@ -196,8 +220,10 @@ def test_pod_problem_names_image_pull_and_scheduling_failures() -> None:
     reason, message = pod_problem(_status("ImagePullBackOff", 'Back-off pulling image "reg/x:1"'))
     assert reason == "ImagePullBackOff" and "env-server" in message and "reg/x:1" in message
     assert pod_problem(_status("ErrImagePull", init=False))[0] == "ErrImagePull"
-    assert pod_problem(_status(unschedulable=True)) == ("Unschedulable",
-                                                          "0/3 nodes are available: 3 Insufficient nvidia.com/gpu.")
+    assert pod_problem(_status(unschedulable=True)) == (
+        "Unschedulable",
+        "0/3 nodes are available: 3 Insufficient nvidia.com/gpu.",
+    )
     assert pod_problem(_status("ContainerCreating")) == ("", "")  # transient: not a problem
 
 
@@ -220,10 +246,13 @@ def test_pull_secrets_service_account_and_optional_uid() -> None:
     """The chart's imagePullSecrets reach every work-unit pod (a private registry otherwise ImagePullBackOffs);
     IRSA / Workload Identity need the units' serviceAccountName; OpenShift assigns the uid itself, so with
     runAsUser unset no uid is written."""
-    settings = ClusterSettings(storage_uri="s3://ldm/store", image_pull_secrets=["regcred"],
-                               service_account_name="ldm-units")
-    lib = EnvLibrary(metadata={"name": "l"}, spec={"envIds": ["A-v0"], "image": "img:1",
-                                                   "scheduling": {"imagePullSecrets": ["mine", "regcred"]}})
+    settings = ClusterSettings(
+        storage_uri="s3://ldm/store", image_pull_secrets=["regcred"], service_account_name="ldm-units"
+    )
+    lib = EnvLibrary(
+        metadata={"name": "l"},
+        spec={"envIds": ["A-v0"], "image": "img:1", "scheduling": {"imagePullSecrets": ["mine", "regcred"]}},
+    )
     pod = _pod(probe_job(owner("EnvLibrary", "l"), lib, 0, settings))
     assert pod["imagePullSecrets"] == [{"name": "regcred"}, {"name": "mine"}]
     assert pod["serviceAccountName"] == "ldm-units" and pod["automountServiceAccountToken"] is False
@@ -233,8 +262,14 @@ def test_pull_secrets_service_account_and_optional_uid() -> None:
 
 def test_settings_from_environment() -> None:
     """The chart → LDM_* → settings contract, parsed by pydantic-settings (JSON for lists and dicts)."""
-    env = {"LDM_MAX_RETRIES": "5", "LDM_ENV_READ_ONLY_ROOT": "false", "LDM_IMAGE_PULL_SECRETS": '["a","b"]',
-           "LDM_TRAINER_RESOURCES": '{"requests":{"cpu":"2"}}', "LDM_RUN_AS_USER": "", "LDM_API_TIMEOUT_S": "2.5"}
+    env = {
+        "LDM_MAX_RETRIES": "5",
+        "LDM_ENV_READ_ONLY_ROOT": "false",
+        "LDM_IMAGE_PULL_SECRETS": '["a","b"]',
+        "LDM_TRAINER_RESOURCES": '{"requests":{"cpu":"2"}}',
+        "LDM_RUN_AS_USER": "",
+        "LDM_API_TIMEOUT_S": "2.5",
+    }
     settings = ClusterSettings.from_env(env)
     assert (settings.max_retries, settings.env_read_only_root, settings.image_pull_secrets) == (5, False, ["a", "b"])
     assert settings.trainer_resources == {"requests": {"cpu": "2"}} and settings.run_as_user is None

@@ -53,8 +53,13 @@ def test_rules_carried_over() -> None:
     spec = lambda k: crd(k)["spec"]["versions"][0]["schema"]["openAPIV3Schema"]["properties"]["spec"]
     sweep, pretrain, ref, lib = spec("CandidateSweep"), spec("PretrainJob"), spec("RefPolicyRun"), spec("EnvLibrary")
     assert sweep["required"] == ["library"]
-    assert sweep["properties"]["alpha"] == {**sweep["properties"]["alpha"], "minimum": 0.0, "exclusiveMinimum": True,
-                                            "maximum": 1.0, "exclusiveMaximum": True}
+    assert sweep["properties"]["alpha"] == {
+        **sweep["properties"]["alpha"],
+        "minimum": 0.0,
+        "exclusiveMinimum": True,
+        "maximum": 1.0,
+        "exclusiveMaximum": True,
+    }
     assert sweep["properties"]["seeds"]["minItems"] == 1
     assert pretrain["properties"]["preset"]["enum"] == ["tiny", "32M", "70M", "308M", "736M"]
     assert pretrain["properties"]["betas"]["minItems"] == pretrain["properties"]["betas"]["maxItems"] == 2
@@ -62,7 +67,8 @@ def test_rules_carried_over() -> None:
     assert ref["properties"]["candidate"]["pattern"] == "^C([1-9]|1[0-9])$"
     assert lib["x-kubernetes-validations"][0]["rule"] == (
         "(has(self.envIds) && size(self.envIds) > 0) || (has(self.envPrefix) && size(self.envPrefix) > 0)"
-        " || (has(self.envRegex) && size(self.envRegex) > 0)")
+        " || (has(self.envRegex) && size(self.envRegex) > 0)"
+    )
     assert lib["properties"]["makeKwargs"]["x-kubernetes-preserve-unknown-fields"] is True
 
 
@@ -74,19 +80,22 @@ def test_every_example_validates_against_the_crds(path: Path) -> None:
         assert manifest_errors(doc) == [], f"{path}: {doc['kind']}/{doc['metadata']['name']}"
 
 
-@pytest.mark.parametrize("kind,spec,field", [
-    ("CandidateSweep", {"library": "x", "alpha": 1.5}, "spec.alpha"),
-    ("CandidateSweep", {"budget": 10}, "spec"),  # library missing
-    ("PretrainJob", {"dataset": "d", "preset": "huge"}, "spec.preset"),
-    ("PretrainJob", {"dataset": "d", "betas": [0.9]}, "spec.betas"),
-    ("RefPolicyRun", {"library": "x", "envId": "E", "candidate": "C20"}, "spec.candidate"),
-    ("RefPolicyRun", {"library": "x", "envId": "E", "candidate": "C1", "numEnvs": 0}, "spec.numEnvs"),
-    ("EnvLibrary", {"packages": ["gym"]}, "spec"),  # none of envIds / envPrefix / envRegex
-    ("EnvLibrary", {"envIds": []}, "spec"),  # CEL has() is true for [], the rule needs size() > 0
-    ("EnvLibrary", {"envIds": [], "envPrefix": ""}, "spec"),
-    ("EnvLibrary", {"envPrefix": None}, "spec"),  # CEL has() is false for null
-    ("EnvLibrary", {"envIds": ["A"], "typo": 1}, "spec"),
-])
+@pytest.mark.parametrize(
+    "kind,spec,field",
+    [
+        ("CandidateSweep", {"library": "x", "alpha": 1.5}, "spec.alpha"),
+        ("CandidateSweep", {"budget": 10}, "spec"),  # library missing
+        ("PretrainJob", {"dataset": "d", "preset": "huge"}, "spec.preset"),
+        ("PretrainJob", {"dataset": "d", "betas": [0.9]}, "spec.betas"),
+        ("RefPolicyRun", {"library": "x", "envId": "E", "candidate": "C20"}, "spec.candidate"),
+        ("RefPolicyRun", {"library": "x", "envId": "E", "candidate": "C1", "numEnvs": 0}, "spec.numEnvs"),
+        ("EnvLibrary", {"packages": ["gym"]}, "spec"),  # none of envIds / envPrefix / envRegex
+        ("EnvLibrary", {"envIds": []}, "spec"),  # CEL has() is true for [], the rule needs size() > 0
+        ("EnvLibrary", {"envIds": [], "envPrefix": ""}, "spec"),
+        ("EnvLibrary", {"envPrefix": None}, "spec"),  # CEL has() is false for null
+        ("EnvLibrary", {"envIds": ["A"], "typo": 1}, "spec"),
+    ],
+)
 def test_bad_resources_are_rejected_naming_the_field(kind: str, spec: dict, field: str) -> None:
     errors = manifest_errors({"apiVersion": "ldm.dev/v1alpha1", "kind": kind, "metadata": {"name": "x"}, "spec": spec})
     assert errors and any(e.startswith(field) for e in errors), errors
@@ -121,9 +130,40 @@ def test_status_has_observed_generation_and_no_defaults() -> None:
 
 # Short names of built-in resources (kubectl api-resources): kubectl resolves a short name to the first
 # match, built-ins first, so one of ours that equals a built-in is unreachable.
-BUILTIN_SHORT_NAMES = {"cm", "cs", "csr", "cj", "crd", "crds", "deploy", "ds", "ep", "ev", "hpa", "ing", "limits",
-                       "netpol", "no", "ns", "pc", "pdb", "po", "psp", "pv", "pvc", "quota", "rc", "rs", "sa", "sc",
-                       "sts", "svc", "ipc", "vac", "lease"}
+BUILTIN_SHORT_NAMES = {
+    "cm",
+    "cs",
+    "csr",
+    "cj",
+    "crd",
+    "crds",
+    "deploy",
+    "ds",
+    "ep",
+    "ev",
+    "hpa",
+    "ing",
+    "limits",
+    "netpol",
+    "no",
+    "ns",
+    "pc",
+    "pdb",
+    "po",
+    "psp",
+    "pv",
+    "pvc",
+    "quota",
+    "rc",
+    "rs",
+    "sa",
+    "sc",
+    "sts",
+    "svc",
+    "ipc",
+    "vac",
+    "lease",
+}
 
 
 def test_short_names_are_not_shadowed_by_builtins() -> None:

@@ -13,8 +13,9 @@ from ldm_core.kube.settings import ClusterSettings
 from ldm_core.kube.validate import manifest_errors
 from ldm_core.specs import EnvLibrary, PretrainJob, RefPolicyRun, StorageRef
 
-S = ClusterSettings(storage_uri="s3://ldm/store", s3_endpoint="http://minio:9000", s3_secret="ldm-s3",
-                    queue_name="default-q")
+S = ClusterSettings(
+    storage_uri="s3://ldm/store", s3_endpoint="http://minio:9000", s3_secret="ldm-s3", queue_name="default-q"
+)
 
 
 def owner(kind: str, name: str) -> dict:
@@ -36,8 +37,9 @@ def test_pytorchjob_shape(nodes: int, gpus: int) -> None:
 
 
 def test_unit_job_security_and_storage() -> None:
-    run = RefPolicyRun(metadata={"name": "r"}, spec={"library": "classic-control", "envId": "CartPole-v1",
-                                                     "candidate": "C1"})
+    run = RefPolicyRun(
+        metadata={"name": "r"}, spec={"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1"}
+    )
     lib = EnvLibrary(metadata={"name": "classic-control"}, spec={"envIds": ["CartPole-v1"]})
     job = unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, lib)
     assert manifest_errors(job) == []
@@ -57,16 +59,19 @@ def test_unit_job_security_and_storage() -> None:
 
 
 def test_read_only_root_opt_out_by_annotation() -> None:
-    lib = EnvLibrary(metadata={"name": "l", "annotations": {"ldm.dev/read-only-root-filesystem": "false"}},
-                     spec={"envIds": ["A-v0"], "image": "img:1"})
+    lib = EnvLibrary(
+        metadata={"name": "l", "annotations": {"ldm.dev/read-only-root-filesystem": "false"}},
+        spec={"envIds": ["A-v0"], "image": "img:1"},
+    )
     pod = probe_job(owner("EnvLibrary", "l"), lib, 0, S)["spec"]["template"]["spec"]
     assert pod["initContainers"][0]["securityContext"]["readOnlyRootFilesystem"] is False
 
 
 def test_names_are_deterministic_and_dns_safe() -> None:
     a = child_name("CandidateSweep", "a-very-long-sweep-name-that-goes-on-and-on", "cartpole-v1-c13-s0-deadbeef", 3)
-    assert a == child_name("CandidateSweep", "a-very-long-sweep-name-that-goes-on-and-on",
-                           "cartpole-v1-c13-s0-deadbeef", 3)
+    assert a == child_name(
+        "CandidateSweep", "a-very-long-sweep-name-that-goes-on-and-on", "cartpole-v1-c13-s0-deadbeef", 3
+    )
     assert len(a) <= 63 and a.endswith("-3")
     assert child_name("CandidateSweep", "s", "u1", 0) != child_name("CandidateSweep", "s", "u2", 0)
 
@@ -78,8 +83,19 @@ def test_explicit_storage_is_kept() -> None:
 
 def _job(attempt: int, state: str | None, minutes_ago: float = 10) -> dict:
     when = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=minutes_ago)).isoformat()
-    conds = [{"type": state, "status": "True", "lastTransitionTime": when, "reason": "BackoffLimitExceeded",
-              "message": "boom"}] if state else []
+    conds = (
+        [
+            {
+                "type": state,
+                "status": "True",
+                "lastTransitionTime": when,
+                "reason": "BackoffLimitExceeded",
+                "message": "boom",
+            }
+        ]
+        if state
+        else []
+    )
     return {"metadata": {"labels": {"ldm.dev/attempt": str(attempt)}}, "status": {"conditions": conds}}
 
 

@@ -35,11 +35,20 @@ def stalled_api(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Non
     thread = threading.Thread(target=accept, daemon=True)
     thread.start()
     config = tmp_path / "kubeconfig"
-    config.write_text(json.dumps({
-        "apiVersion": "v1", "kind": "Config", "current-context": "stalled",
-        "clusters": [{"name": "stalled", "cluster": {"server": f"http://127.0.0.1:{listener.getsockname()[1]}"}}],
-        "users": [{"name": "u", "user": {"token": "t"}}],
-        "contexts": [{"name": "stalled", "context": {"cluster": "stalled", "user": "u", "namespace": "ml"}}]}))
+    config.write_text(
+        json.dumps(
+            {
+                "apiVersion": "v1",
+                "kind": "Config",
+                "current-context": "stalled",
+                "clusters": [
+                    {"name": "stalled", "cluster": {"server": f"http://127.0.0.1:{listener.getsockname()[1]}"}}
+                ],
+                "users": [{"name": "u", "user": {"token": "t"}}],
+                "contexts": [{"name": "stalled", "context": {"cluster": "stalled", "user": "u", "namespace": "ml"}}],
+            }
+        )
+    )
     import kubernetes
 
     monkeypatch.setenv("KUBECONFIG", str(config))  # read by kubernetes at import time: set its module value too

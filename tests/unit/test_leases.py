@@ -21,6 +21,7 @@ def _worker(root: str, log: str, start: float, order: int) -> None:
     while time.time() < start:  # both processes begin together
         time.sleep(0.001)
     for key in UNITS[::order]:  # from both ends: they meet in the middle
+
         def unit(key: str = key) -> None:
             with open(log, "a") as fh:  # O_APPEND: one line per execution, from either process
                 fh.write(f"{os.getpid()} {key}\n")
@@ -34,8 +35,7 @@ def test_two_concurrent_runs_never_repeat_a_unit(tmp_path):
     root, log = tmp_path / "store", tmp_path / "log"
     ctx = mp.get_context("spawn")
     start = time.time() + 1.5
-    procs = [ctx.Process(target=_worker, args=(str(root), str(log), start, order))
-             for order in (1, -1)]
+    procs = [ctx.Process(target=_worker, args=(str(root), str(log), start, order)) for order in (1, -1)]
     for p in procs:
         p.start()
     for p in procs:
@@ -119,7 +119,12 @@ def test_lease_of_a_dead_local_process_is_taken_over_at_once(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     store = LocalStore(tmp_path)
     key = UNITS[4]
-    stale = LeaseRecord(unit=key, owner=f"{socket.gethostname()}:{dead.stdout.strip()}", token="t",
-                        expires=time.time() + 3600, acquired=time.time())
+    stale = LeaseRecord(
+        unit=key,
+        owner=f"{socket.gethostname()}:{dead.stdout.strip()}",
+        token="t",
+        expires=time.time() + 3600,
+        acquired=time.time(),
+    )
     store.put_bytes(lease_key(key), stale.encode())
     assert isinstance(try_acquire(store, key, ttl=5), Lease)

@@ -25,8 +25,9 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[LocalStore, Path
     store = LocalStore(root)
     write_rollout_dataset(store, envs=("CartPole-v1", "Pendulum-v1"), streams=2, steps=300, name="mini")
     out_dir = tmp_path_factory.mktemp("minari")
-    result = CliRunner().invoke(app, ["dataset", "export", "mini", str(out_dir), "--format", "minari",
-                                      "--store", str(root)])
+    result = CliRunner().invoke(
+        app, ["dataset", "export", "mini", str(out_dir), "--format", "minari", "--store", str(root)]
+    )
     assert result.exit_code == 0, result.output
     return store, out_dir
 
@@ -80,7 +81,8 @@ def test_every_episode_ends_and_the_budget_cut_is_a_truncation(exported: tuple[L
 
 
 def test_unknown_format_is_named(tmp_path: Path) -> None:
-    result = CliRunner().invoke(app, ["dataset", "export", "x", str(tmp_path), "--format", "d4rl",
-                                      "--store", str(tmp_path)])
+    result = CliRunner().invoke(
+        app, ["dataset", "export", "x", str(tmp_path), "--format", "d4rl", "--store", str(tmp_path)]
+    )
     assert result.exit_code != 0
     assert "--format" in result.output

@@ -48,8 +48,8 @@ def test_absent_dims_padding_and_first_step_use_the_padding_rows(model: LDM, mix
     pad, rows = model.rows.pad, model.rows
     cart = list(ENVS).index("CartPole-v1")
     assert (idx[cart, :, 4:128] == pad).all()  # obs dims beyond CartPole's 4
-    assert (idx[cart, :, 128 + 1:128 + 28] == pad).all()  # action dims beyond its 1
-    assert (idx[cart, 0, 128:128 + 28] == pad).all() and idx[cart, 0, -2] == rows.no_prev and idx[cart, 0, -1] == pad
+    assert (idx[cart, :, 128 + 1 : 128 + 28] == pad).all()  # action dims beyond its 1
+    assert (idx[cart, 0, 128 : 128 + 28] == pad).all() and idx[cart, 0, -2] == rows.no_prev and idx[cart, 0, -1] == pad
     assert (idx[cart, 1:, 128] != pad).all()
     assert float(model.table.weight[pad].detach().abs().sum()) == 0.0
     # values in absent dims never change the token
@@ -62,8 +62,10 @@ def test_categorical_and_continuous_inputs_use_separate_tables(model: LDM, mixed
     idx = model.transition_indices(mixed_batch)
     lake = list(ENVS).index("FrozenLake-v1")
     state = mixed_batch.obs[lake, :, 0].long()
-    assert torch.equal(idx[lake, :mixed_batch.valid[lake].sum(), 0],
-                       (model.cfg.tokenizer.n_bins + state)[:mixed_batch.valid[lake].sum()])
+    assert torch.equal(
+        idx[lake, : mixed_batch.valid[lake].sum(), 0],
+        (model.cfg.tokenizer.n_bins + state)[: mixed_batch.valid[lake].sum()],
+    )
 
 
 def test_causality(model: LDM) -> None:
@@ -198,7 +200,11 @@ def test_paper_batch_is_each_presets_default() -> None:
     from ldm_core.specs.pretrain import PretrainJobSpec
 
     assert {p: PretrainJobSpec(dataset="d", preset=p).batchSize for p in PRESETS if p != "tiny"} == {
-        "32M": 1024, "70M": 1024, "308M": 1024, "736M": 384}  # paper l.364
+        "32M": 1024,
+        "70M": 1024,
+        "308M": 1024,
+        "736M": 384,
+    }  # paper l.364
     assert PretrainJobSpec(dataset="d", preset="736M", batchSize=64).batchSize == 64
 
 
@@ -221,8 +227,12 @@ def test_checkpoint_round_trip(model: LDM, mixed_batch, tmp_path) -> None:
     torch.testing.assert_close(loaded(mixed_batch), model(mixed_batch), rtol=0, atol=0)
     store = open_store(str(tmp_path / "store")).sub("models/m1")
     save_model(model, store)
-    assert store.get_json("config.json")["config"]["tokenizer"] == {"mu": 100.0, "M": 256.0, "n_bins": 1024,
-                                                                    "actions": "mu-law"}
+    assert store.get_json("config.json")["config"]["tokenizer"] == {
+        "mu": 100.0,
+        "M": 256.0,
+        "n_bins": 1024,
+        "actions": "mu-law",
+    }
     torch.testing.assert_close(load_model(store)(mixed_batch), model(mixed_batch), rtol=0, atol=0)
     with pytest.raises(CheckpointError, match="missing config.json"):
         load_model(tmp_path / "nothing-here")
@@ -247,16 +257,18 @@ def test_cli_model_info_and_benches_run() -> None:
     assert p["total"] == p["embeddings"] + p["backbone"] + p["decoder"]
     assert info["flops_per_transition"]["train"] == 3 * info["flops_per_transition"]["forward"]
     assert runner.invoke(app, ["model", "info", "--preset", "9B"]).exit_code != 0
-    res = runner.invoke(app, ["bench", "inference", "--preset", "tiny", "--context", "32", "--steps", "2",
-                              "--pairs", "3"])
+    res = runner.invoke(
+        app, ["bench", "inference", "--preset", "tiny", "--context", "32", "--steps", "2", "--pairs", "3"]
+    )
     assert res.exit_code == 0, res.output
     inf = json.loads(res.stdout.strip().splitlines()[-1])
     assert inf["kv_max_abs_diff"] < 1e-4
     paired = inf["kv_speedup_32_paired"]  # the headline is the median of the paired ratios, spread beside it
     assert paired["pairs"] == 3 and inf["kv_speedup_32"] == paired["median"] > 0
     assert paired["min"] <= paired["median"] <= paired["max"] and len(paired["loadavg_before"]) == 3
-    res = runner.invoke(app, ["bench", "model", "--preset", "tiny", "--context", "32", "--pairs", "2",
-                              "--matmul-size", "256"])
+    res = runner.invoke(
+        app, ["bench", "model", "--preset", "tiny", "--context", "32", "--pairs", "2", "--matmul-size", "256"]
+    )
     assert res.exit_code == 0, res.output
     mfu = json.loads(res.stdout.strip().splitlines()[-1])
     assert mfu["cpu_model_flops_util"] == mfu["cpu_model_flops_util_paired"]["median"] > 0

@@ -44,10 +44,12 @@ def test_tiny_model_overfits_mixed_envs_and_policy_replays_it() -> None:
     agree = []
     for t in range(STEPS):
         actions = policy.act(
-            [r.obs[t] for r in rollouts], [r.action[t - 1] if t else None for r in rollouts],
+            [r.obs[t] for r in rollouts],
+            [r.action[t - 1] if t else None for r in rollouts],
             [r.reward[t - 1] if t else 0.0 for r in rollouts],
             [r.terminated[t - 1] if t else False for r in rollouts],
-            [r.truncated[t - 1] if t else False for r in rollouts])
+            [r.truncated[t - 1] if t else False for r in rollouts],
+        )
         for r, a in zip(rollouts, actions):
             got, ref = flatten_action(r.act_space, a), flatten_action(r.act_space, r.ref_action[t])
             if r.name == "Pendulum-v1":  # continuous: the reference's class, decoded (the action code's round trip)

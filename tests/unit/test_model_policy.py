@@ -67,7 +67,7 @@ def test_kv_cache_equals_full_forward_across_slides(setup) -> None:
         step = cursors[0]
         with torch.no_grad():
             full = model.logits(model(make_batch(rollouts, starts[step], step + 1))[:, -1])
-        worst = max(worst, float((full[rows, :logits.shape[1]] - logits).abs().max()))
+        worst = max(worst, float((full[rows, : logits.shape[1]] - logits).abs().max()))
     assert worst < 1e-4, worst
     assert starts[-1] > 2 * SLIDE  # the test went through several slides
 
@@ -101,17 +101,27 @@ def test_reset_env_empties_one_context(setup) -> None:
     list(_replay(policy, rollouts[:2], 4))
     policy.reset_env(1)
     obs = [rollouts[0].obs[4], rollouts[1].obs[0]]
-    policy.act(obs, [rollouts[0].action[3], None], [rollouts[0].reward[3], 0.0],
-               [rollouts[0].terminated[3], False], [rollouts[0].truncated[3], False])
+    policy.act(
+        obs,
+        [rollouts[0].action[3], None],
+        [rollouts[0].reward[3], 0.0],
+        [rollouts[0].terminated[3], False],
+        [rollouts[0].truncated[3], False],
+    )
     with torch.no_grad():
         fresh = model.logits(model(make_batch([rollouts[1]], 0, 1))[:, -1])
     width = policy.last_logits.shape[1]
     torch.testing.assert_close(policy.last_logits[1:], fresh[:, :width], atol=1e-4, rtol=0)
     assert policy.length.tolist() == [5, 1]
     # first=True does the same for env 0, and ignores the previous-step values passed with it
-    policy.act([rollouts[0].obs[0], rollouts[1].obs[1]], [rollouts[0].action[3], rollouts[1].action[0]],
-               [9.0, rollouts[1].reward[0]], [True, rollouts[1].terminated[0]], [False, rollouts[1].truncated[0]],
-               first=[True, False])
+    policy.act(
+        [rollouts[0].obs[0], rollouts[1].obs[1]],
+        [rollouts[0].action[3], rollouts[1].action[0]],
+        [9.0, rollouts[1].reward[0]],
+        [True, rollouts[1].terminated[0]],
+        [False, rollouts[1].truncated[0]],
+        first=[True, False],
+    )
     with torch.no_grad():
         fresh = model.logits(model(make_batch([rollouts[0]], 0, 1))[:, -1])
     torch.testing.assert_close(policy.last_logits[:1, :1], fresh[:, :1], atol=1e-4, rtol=0)
@@ -153,7 +163,7 @@ def test_mu_law_mask_keeps_the_argmax_inside_the_box_and_unbounded_actions_work(
     first, last = (int(c) for c in tok.action_class_range(torch.tensor([-2.0]), torch.tensor([2.0]), cfg))
     logits = policy.last_logits
     assert int(logits[0, 0].argmax()) == int(logits[1, 0].argmax()) == cfg.n_bins - 1  # unmasked: the edge bin
-    best = first + int(logits[0, 0, first:last + 1].argmax())  # the best bin inside the Box
+    best = first + int(logits[0, 0, first : last + 1].argmax())  # the best bin inside the Box
     assert boxed.contains(a)
     value = tok.decode_action(torch.tensor(best), torch.tensor(-2.0), torch.tensor(2.0), cfg)
     assert float(a[0]) == pytest.approx(float(value), abs=1e-5)

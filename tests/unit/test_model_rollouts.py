@@ -54,8 +54,9 @@ def _minigrid() -> gym.Env:
     from minigrid.wrappers import RGBImgPartialObsWrapper
 
     # MiniGrid's "mission" is a MissionSpace the flattening rule does not know; keep the Dict's other members.
-    return gym.wrappers.FilterObservation(RGBImgPartialObsWrapper(gym.make("MiniGrid-Empty-5x5-v0")),
-                                          ["direction", "image"])
+    return gym.wrappers.FilterObservation(
+        RGBImgPartialObsWrapper(gym.make("MiniGrid-Empty-5x5-v0")), ["direction", "image"]
+    )
 
 
 def _cartpole_ref(o: np.ndarray) -> int:
@@ -125,32 +126,40 @@ def make_batch(rollouts: list[Rollout], start: int = 0, stop: int | None = None)
     stop = max(len(r.obs) for r in rollouts) if stop is None else stop
     b, t = len(rollouts), stop - start
     batch = Batch(
-        obs=torch.zeros(b, t, MAX_OBS_DIMS), obs_sizes=torch.full((b, MAX_OBS_DIMS), -1, dtype=torch.long),
-        image=torch.zeros(b, t, *IMAGE_SHAPE, dtype=torch.uint8), has_image=torch.zeros(b, dtype=torch.bool),
-        prev_action=torch.zeros(b, t, MAX_ACT_DIMS), prev_reward=torch.zeros(b, t),
-        prev_terminated=torch.zeros(b, t, dtype=torch.bool), prev_truncated=torch.zeros(b, t, dtype=torch.bool),
-        first=torch.zeros(b, t, dtype=torch.bool), act_sizes=torch.full((b, MAX_ACT_DIMS), -1, dtype=torch.long),
-        act_low=torch.zeros(b, MAX_ACT_DIMS), act_high=torch.zeros(b, MAX_ACT_DIMS),
-        target=torch.zeros(b, t, MAX_ACT_DIMS), valid=torch.zeros(b, t, dtype=torch.bool),
-        env_index=torch.arange(b))
+        obs=torch.zeros(b, t, MAX_OBS_DIMS),
+        obs_sizes=torch.full((b, MAX_OBS_DIMS), -1, dtype=torch.long),
+        image=torch.zeros(b, t, *IMAGE_SHAPE, dtype=torch.uint8),
+        has_image=torch.zeros(b, dtype=torch.bool),
+        prev_action=torch.zeros(b, t, MAX_ACT_DIMS),
+        prev_reward=torch.zeros(b, t),
+        prev_terminated=torch.zeros(b, t, dtype=torch.bool),
+        prev_truncated=torch.zeros(b, t, dtype=torch.bool),
+        first=torch.zeros(b, t, dtype=torch.bool),
+        act_sizes=torch.full((b, MAX_ACT_DIMS), -1, dtype=torch.long),
+        act_low=torch.zeros(b, MAX_ACT_DIMS),
+        act_high=torch.zeros(b, MAX_ACT_DIMS),
+        target=torch.zeros(b, t, MAX_ACT_DIMS),
+        valid=torch.zeros(b, t, dtype=torch.bool),
+        env_index=torch.arange(b),
+    )
     for i, r in enumerate(rollouts):
         ol, al = obs_layout(r.obs_space), action_layout(r.act_space)
-        batch.obs_sizes[i, :ol.dims] = torch.tensor(ol.sizes)
+        batch.obs_sizes[i, : ol.dims] = torch.tensor(ol.sizes)
         batch.has_image[i] = ol.image
-        batch.act_sizes[i, :al.dims] = torch.tensor(al.sizes)
-        batch.act_low[i, :al.dims] = torch.tensor(al.low)
-        batch.act_high[i, :al.dims] = torch.tensor(al.high)
+        batch.act_sizes[i, : al.dims] = torch.tensor(al.sizes)
+        batch.act_low[i, : al.dims] = torch.tensor(al.low)
+        batch.act_high[i, : al.dims] = torch.tensor(al.high)
         for j, step in enumerate(range(start, min(stop, len(r.obs)))):
             vec, img = flatten_obs(r.obs_space, r.obs[step])
-            batch.obs[i, j, :vec.shape[0]] = torch.from_numpy(vec)
+            batch.obs[i, j, : vec.shape[0]] = torch.from_numpy(vec)
             if img is not None:
                 batch.image[i, j] = torch.from_numpy(np.array(img))
-            batch.target[i, j, :al.dims] = torch.from_numpy(flatten_action(r.act_space, r.ref_action[step]))
+            batch.target[i, j, : al.dims] = torch.from_numpy(flatten_action(r.act_space, r.ref_action[step]))
             batch.valid[i, j] = True
             if step == 0:
                 batch.first[i, j] = True
                 continue
-            batch.prev_action[i, j, :al.dims] = torch.from_numpy(flatten_action(r.act_space, r.action[step - 1]))
+            batch.prev_action[i, j, : al.dims] = torch.from_numpy(flatten_action(r.act_space, r.action[step - 1]))
             batch.prev_reward[i, j] = r.reward[step - 1]
             batch.prev_terminated[i, j] = r.terminated[step - 1]
             batch.prev_truncated[i, j] = r.truncated[step - 1]

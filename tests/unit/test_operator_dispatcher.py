@@ -112,8 +112,9 @@ def test_delayed_wake_up_and_a_failing_pass_is_retried():
         d.stop()
 
 
-def _resource(kind: str, name: str, uid: str, spec: dict[str, Any], status: dict[str, Any] | None = None,
-              owner: str = "") -> dict[str, Any]:
+def _resource(
+    kind: str, name: str, uid: str, spec: dict[str, Any], status: dict[str, Any] | None = None, owner: str = ""
+) -> dict[str, Any]:
     meta: dict[str, Any] = {"name": name, "namespace": "ml", "uid": uid}
     if owner:
         meta["labels"] = {LABEL_OWNER_UID: owner}
@@ -161,9 +162,18 @@ def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(e
     for body in (sweep, pj, other):
         send(watch.on_resource, None, body)
     events.marked.clear()
-    job = {"apiVersion": "batch/v1", "kind": "Job", "metadata": {
-        "name": "j", "namespace": "ml", "uid": "u-j", "labels": {LABEL_OWNER_UID: "u-s"},
-        "ownerReferences": [{"uid": "u-s", "controller": True}]}, "status": {}}
+    job = {
+        "apiVersion": "batch/v1",
+        "kind": "Job",
+        "metadata": {
+            "name": "j",
+            "namespace": "ml",
+            "uid": "u-j",
+            "labels": {LABEL_OWNER_UID: "u-s"},
+            "ownerReferences": [{"uid": "u-s", "controller": True}],
+        },
+        "status": {},
+    }
     send(watch.on_child, None, job)
     send(watch.on_child, "ADDED", job)  # re-listed unchanged after a watch reconnect: nothing
     send(watch.on_child, "MODIFIED", {**job, "status": {"succeeded": 1}})
@@ -186,14 +196,20 @@ def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(e
 def test_wake_ups_for_what_only_time_changes():
     s = ClusterSettings(retry_backoff_s=30.0, stuck_after_s=60.0, operator_resync_s=600.0, operator_interval=10.0)
     now = dt.datetime(2026, 12, 15, 12, 0, tzinfo=dt.UTC)
-    iso = (lambda seconds_ago: (now - dt.timedelta(seconds=seconds_ago)).isoformat())
+    iso = lambda seconds_ago: (now - dt.timedelta(seconds=seconds_ago)).isoformat()
     body = _resource("RefPolicyRun", "r", "u-r", {})
     running = Outcome("Running")
 
     def job(attempt: int, created_ago: float, status: dict[str, Any]) -> dict[str, Any]:
-        return {"kind": "Job", "metadata": {"name": f"j{attempt}", "creationTimestamp": iso(created_ago),
-                                            "labels": {LABEL_UNIT: "u", LABEL_ATTEMPT: str(attempt)}},
-                "status": status}
+        return {
+            "kind": "Job",
+            "metadata": {
+                "name": f"j{attempt}",
+                "creationTimestamp": iso(created_ago),
+                "labels": {LABEL_UNIT: "u", LABEL_ATTEMPT: str(attempt)},
+            },
+            "status": status,
+        }
 
     assert watch.next_wake_s(body, running, [], s, now) == 600.0  # the safety-net resync
     assert watch.next_wake_s(body, Outcome("Succeeded"), [], s, now) is None

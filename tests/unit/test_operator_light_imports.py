@@ -65,8 +65,9 @@ DISCRETE2 = {"type": "Discrete", "n": 2, "start": 0}
 
 
 def blocked_pass(store: Path) -> dict:
-    proc = subprocess.run([sys.executable, "-c", PASS, str(store)], capture_output=True, text=True, timeout=120,
-                          cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", PASS, str(store)], capture_output=True, text=True, timeout=120, cwd=ROOT
+    )
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["heavy"] == []
@@ -79,22 +80,42 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
     (probe,) = [units.Unit.from_json(u) for u in first["units"]]
     assert probe.kind == "probe" and first["jobs"][0]["command"] == ["ldmctl", "internal", "unit", "probe"]
     # the probe Job (in the library's image) writes the catalog: spaces as JSON descriptions
-    store.put_json(probe.done_key, {"library": "classic-control", "spec": probe.args["library"]["spec"],
-                                    "envs": [{"id": "CartPole-v1", "ok": True, "usable": True,
-                                              "observation_space": BOX4, "action_space": DISCRETE2}],
-                                    "error": None})
+    store.put_json(
+        probe.done_key,
+        {
+            "library": "classic-control",
+            "spec": probe.args["library"]["spec"],
+            "envs": [
+                {"id": "CartPole-v1", "ok": True, "usable": True, "observation_space": BOX4, "action_space": DISCRETE2}
+            ],
+            "error": None,
+        },
+    )
 
     second = blocked_pass(tmp_path)
     trials = [units.Unit.from_json(u) for u in second["units"]]
     # C12 (SAC) needs Box actions: decided from the catalog's JSON `type`, no gymnasium in the process
     assert second["reason"] == "TrialsRunning" and sorted({u.args["candidate"] for u in trials}) == ["C1", "C7"]
-    assert len(trials) == 4 and all(j["kind"] == "Job" and j["command"] == ["ldmctl", "internal", "unit", "trial"]
-                                    and j["sidecar"] for j in second["jobs"])
+    assert len(trials) == 4 and all(
+        j["kind"] == "Job" and j["command"] == ["ldmctl", "internal", "unit", "trial"] and j["sidecar"]
+        for j in second["jobs"]
+    )
     for i, u in enumerate(trials):  # what the trial Jobs write (one candidate clearly better)
         returns = [float(i // 2 * 100 + k) for k in range(20)]
-        store.put_json(u.done_key, {"id": u.id, "env_id": u.args["env_id"], "candidate": u.args["candidate"],
-                                    "seed": u.args["seed"], "score": returns[-1], "transitions": 100,
-                                    "wall_s": 1.0, "returns": returns, "last10": returns[-2:]})
+        store.put_json(
+            u.done_key,
+            {
+                "id": u.id,
+                "env_id": u.args["env_id"],
+                "candidate": u.args["candidate"],
+                "seed": u.args["seed"],
+                "score": returns[-1],
+                "transitions": 100,
+                "wall_s": 1.0,
+                "returns": returns,
+                "last10": returns[-2:],
+            },
+        )
 
     third = blocked_pass(tmp_path)
     (rank,) = [units.Unit.from_json(u) for u in third["units"]]
@@ -111,8 +132,11 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
 
 
 def test_operator_entrypoint_imports_none_of_the_heavy_libraries():
-    code = ("import sys; import ldm_operator.__main__, ldm_operator.handlers, ldm_operator.reconcile; "
-            f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120,
-                         cwd=ROOT)
+    code = (
+        "import sys; import ldm_operator.__main__, ldm_operator.handlers, ldm_operator.reconcile; "
+        f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120, cwd=ROOT
+    )
     assert out.stdout.strip() == "[]"

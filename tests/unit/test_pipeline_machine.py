@@ -19,16 +19,38 @@ from ldm_core.specs import SpecError, parse_document
 from ldm_core.storage import LocalStore, open_store
 
 ROOT = Path(__file__).resolve().parents[2]
-USER_LIB = {"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "my-lib"},
-            "spec": {"packages": ["gym==0.26.2", "numpy<2"], "python": "3.8", "isolation": "venv", "api": "gym26",
-                     "envIds": ["CartPole-v1"]}}
+USER_LIB = {
+    "apiVersion": "ldm.dev/v1alpha1",
+    "kind": "EnvLibrary",
+    "metadata": {"name": "my-lib"},
+    "spec": {
+        "packages": ["gym==0.26.2", "numpy<2"],
+        "python": "3.8",
+        "isolation": "venv",
+        "api": "gym26",
+        "envIds": ["CartPole-v1"],
+    },
+}
 
 
 def sweep(store, **spec):
-    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep", "metadata": {"name": "sw"},
-           "spec": {"library": "my-lib", "envs": ["CartPole-v1"], "refEnvs": ["CartPole-v1"],
-                    "candidates": ["C1", "C7"], "budget": 100, "numEnvs": 1, "seeds": [0, 1], "topN": 1,
-                    "storage": {"uri": str(store)}, **spec}}
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "CandidateSweep",
+        "metadata": {"name": "sw"},
+        "spec": {
+            "library": "my-lib",
+            "envs": ["CartPole-v1"],
+            "refEnvs": ["CartPole-v1"],
+            "candidates": ["C1", "C7"],
+            "budget": 100,
+            "numEnvs": 1,
+            "seeds": [0, 1],
+            "topN": 1,
+            "storage": {"uri": str(store)},
+            **spec,
+        },
+    }
     return parse_document(doc)
 
 
@@ -40,16 +62,20 @@ def observed(units_state=None, phases=None, parallelism=None, libraries=None):
             raise SpecError(f"spec.library: no EnvLibrary {name!r}")
         return libs[name]
 
-    return machine.Observed(lambda ref: open_store(ref.uri), library, units_state or {}, phases or {},
-                            default_parallelism=parallelism)
+    return machine.Observed(
+        lambda ref: open_store(ref.uri), library, units_state or {}, phases or {}, default_parallelism=parallelism
+    )
 
 
 def write_catalog(store: LocalStore, lib_spec: dict) -> None:
-    row = {"id": "CartPole-v1", "ok": True, "usable": True,
-           "observation_space": space_to_json(gym.spaces.Box(-1.0, 1.0, (4,))),
-           "action_space": space_to_json(gym.spaces.Discrete(2))}
-    store.put_json(layout.catalog_key("my-lib"), {"library": "my-lib", "spec": lib_spec, "envs": [row],
-                                                  "error": None})
+    row = {
+        "id": "CartPole-v1",
+        "ok": True,
+        "usable": True,
+        "observation_space": space_to_json(gym.spaces.Box(-1.0, 1.0, (4,))),
+        "action_space": space_to_json(gym.spaces.Discrete(2)),
+    }
+    store.put_json(layout.catalog_key("my-lib"), {"library": "my-lib", "spec": lib_spec, "envs": [row], "error": None})
 
 
 def probed(tmp_path, sw):
@@ -128,15 +154,31 @@ def test_tally_lists_the_records_of_many_units_once(tmp_path):
 
 
 def test_deterministic_failure_record_fails_the_resource_without_retry(tmp_path):
-    run = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "RefPolicyRun", "metadata": {"name": "r"},
-                          "spec": {"library": "classic-control", "envId": "CartPole-v1", "candidate": "C12",
-                                   "budget": 64, "storage": {"uri": str(tmp_path)}}})
+    run = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "RefPolicyRun",
+            "metadata": {"name": "r"},
+            "spec": {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C12",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path)},
+            },
+        }
+    )
     first = machine.step(run, observed())
     (action,) = first.actions
     unit = action.unit
     assert unit.args["library"]["metadata"]["name"] == "classic-control"
-    LocalStore(tmp_path).put_json(unit.failure_key, {"error": "IncompatibleCandidate: C12 on classic-control/"
-                                                     "CartPole-v1: SAC needs Box actions", "deterministic": True})
+    LocalStore(tmp_path).put_json(
+        unit.failure_key,
+        {
+            "error": "IncompatibleCandidate: C12 on classic-control/CartPole-v1: SAC needs Box actions",
+            "deterministic": True,
+        },
+    )
     failed = machine.step(run, observed())
     assert failed.phase == "Failed" and failed.reason == "RunFailed" and not failed.actions
     assert "SAC needs Box actions" in failed.message
@@ -147,8 +189,9 @@ def test_deterministic_failure_record_fails_the_resource_without_retry(tmp_path)
     assert out.phase == "Failed" and "failed 3 times" in out.message
 
 
-@pytest.mark.parametrize("spec,field", [({"library": "no-such-lib"}, "spec.library"),
-                                        ({"candidates": ["C99"]}, "spec.candidates")])
+@pytest.mark.parametrize(
+    "spec,field", [({"library": "no-such-lib"}, "spec.library"), ({"candidates": ["C99"]}, "spec.candidates")]
+)
 def test_invalid_spec_is_failed_with_the_field(tmp_path, spec, field):
     step = machine.step(sweep(tmp_path, **spec), observed())
     assert step.phase == "Failed" and step.reason == "InvalidSpec" and field in step.message and not step.actions
@@ -157,8 +200,10 @@ def test_invalid_spec_is_failed_with_the_field(tmp_path, spec, field):
 def test_env_not_in_the_library_is_an_invalid_spec(tmp_path):
     sw = sweep(tmp_path, envs=["CartPole-v1", "NoSuchEnv-v0"])
     store = LocalStore(tmp_path)
-    write_catalog(store, units.probe_unit(machine.probe_for(sw, parse_document(USER_LIB)),
-                                          sw.spec.storage).args["library"]["spec"])
+    write_catalog(
+        store,
+        units.probe_unit(machine.probe_for(sw, parse_document(USER_LIB)), sw.spec.storage).args["library"]["spec"],
+    )
     catalog = store.get_json(layout.catalog_key("my-lib"))
     catalog["envs"].append({"id": "NoSuchEnv-v0", "ok": False, "error": "NameNotFound"})
     store.put_json(layout.catalog_key("my-lib"), catalog)
@@ -167,9 +212,19 @@ def test_env_not_in_the_library_is_an_invalid_spec(tmp_path):
 
 
 def test_pretrainjob_waits_for_its_sweeps_then_curates_them(tmp_path):
-    job = parse_document({"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "pj"},
-                          "spec": {"dataset": f"{tmp_path}/datasets/all/manifest.json", "sweeps": ["a", "b"],
-                                   "output": f"{tmp_path}/models/pj", "storage": {"uri": str(tmp_path)}}})
+    job = parse_document(
+        {
+            "apiVersion": "ldm.dev/v1alpha1",
+            "kind": "PretrainJob",
+            "metadata": {"name": "pj"},
+            "spec": {
+                "dataset": f"{tmp_path}/datasets/all/manifest.json",
+                "sweeps": ["a", "b"],
+                "output": f"{tmp_path}/models/pj",
+                "storage": {"uri": str(tmp_path)},
+            },
+        }
+    )
     waiting = machine.step(job, observed(phases={("CandidateSweep", "a"): "Succeeded"}))
     assert waiting.phase == "Pending" and "b" in waiting.message and not waiting.actions
     assert machine.step(job, observed(phases={("CandidateSweep", "a"): "Failed"})).reason == "SweepFailed"
@@ -183,17 +238,24 @@ def test_pretrainjob_waits_for_its_sweeps_then_curates_them(tmp_path):
 
 def test_unit_entrypoint_exit_status_says_deterministic(tmp_path):
     bad = units.Unit("trial", "t", {"storage": {"uri": str(tmp_path)}}, "x.json", "failed/t.json")
-    proc = subprocess.run([sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", bad.arg()],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-m", "ldm_core.cli", "internal", "unit", "probe", "--unit", bad.arg()],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+    )
     assert proc.returncode == units.EXIT_DETERMINISTIC and proc.stdout == ""
     assert "`ldmctl internal unit probe` runs probe units, got a trial unit" in proc.stderr
 
 
 def test_operator_planning_imports_stay_light():
     # the whole sweep pass under an import block: tests/unit/test_operator_light_imports.py
-    code = ("import sys; import ldm_core.pipeline.machine, ldm_core.pipeline.plan, ldm_core.pipeline.units, "
-            "ldm_core.layout, ldm_core.autorl.candidates, ldm_core.autorl.selection, ldm_core.data.manifests; "
-            "print(sorted(m for m in ('gymnasium', 'scipy', 'pyarrow', 'torch', 'stable_baselines3') "
-            "if m in sys.modules))")
+    code = (
+        "import sys; import ldm_core.pipeline.machine, ldm_core.pipeline.plan, ldm_core.pipeline.units, "
+        "ldm_core.layout, ldm_core.autorl.candidates, ldm_core.autorl.selection, ldm_core.data.manifests; "
+        "print(sorted(m for m in ('gymnasium', 'scipy', 'pyarrow', 'torch', 'stable_baselines3') "
+        "if m in sys.modules))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "[]"

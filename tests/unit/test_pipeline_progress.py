@@ -27,20 +27,34 @@ S = ClusterSettings(storage_uri="s3://ldm/store", s3_endpoint="http://minio:9000
 
 
 def job(tmp_path: Path, **spec: Any) -> PretrainJob:
-    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "pj"},
-           "spec": {"dataset": f"{tmp_path}/datasets/d/manifest.json", "output": f"{tmp_path}/models/pj",
-                    "preset": "tiny", "steps": 8, "evaluateEvery": 2, "storage": {"uri": str(tmp_path)}, **spec}}
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": "pj"},
+        "spec": {
+            "dataset": f"{tmp_path}/datasets/d/manifest.json",
+            "output": f"{tmp_path}/models/pj",
+            "preset": "tiny",
+            "steps": 8,
+            "evaluateEvery": 2,
+            "storage": {"uri": str(tmp_path)},
+            **spec,
+        },
+    }
     out = parse_document(doc)
     assert isinstance(out, PretrainJob)
-    LocalStore(tmp_path).put_json(layout.dataset_key("d"), {"runs": [
-        {"library": "classic-control", "included": True}, {"library": "not-used", "included": False}]})
+    LocalStore(tmp_path).put_json(
+        layout.dataset_key("d"),
+        {"runs": [{"library": "classic-control", "included": True}, {"library": "not-used", "included": False}]},
+    )
     return out
 
 
 def observed(units_state: dict[str, machine.UnitState] | None = None, snapshots: bool = True) -> machine.Observed:
     libs = builtin_libraries()
-    return machine.Observed(lambda ref: open_store(ref.uri), lambda name: libs[name], units_state or {},
-                            evaluate_snapshots=snapshots)
+    return machine.Observed(
+        lambda ref: open_store(ref.uri), lambda name: libs[name], units_state or {}, evaluate_snapshots=snapshots
+    )
 
 
 def out_store(tmp_path: Path) -> LocalStore:
@@ -78,8 +92,10 @@ def test_each_snapshot_without_its_evaluation_becomes_a_unit_capped_while_traini
     assert u.args["step"] == 4 and u.done_key == layout.progress_evaluation_key(4)
     assert u.failure_key == layout.progress_evaluation_failure_key(4)
     assert set(u.args["libraries"]) == {"classic-control"}  # the dataset's included runs' libraries, resolved
-    assert u.args["libraries"]["classic-control"]["spec"] == builtin_libraries()["classic-control"].model_dump(
-        mode="json", exclude_none=True)["spec"]
+    assert (
+        u.args["libraries"]["classic-control"]["spec"]
+        == builtin_libraries()["classic-control"].model_dump(mode="json", exclude_none=True)["spec"]
+    )
     assert u.storage.uri == f"{tmp_path}/models/pj" and u.args["job"]["metadata"]["name"] == "pj"
     assert units.Unit.from_json(u.arg()) == u  # what `--unit` carries round-trips
     # in flight counts against the cap: one running → one more
@@ -146,8 +162,9 @@ def test_a_failed_snapshot_evaluation_fails_the_job_once_training_is_done(tmp_pa
     pj = job(tmp_path)
     snapshot(tmp_path, 2, 4)
     store = out_store(tmp_path)
-    store.put_json(layout.progress_evaluation_failure_key(2), {"error": "EvaluationError: no env", "deterministic":
-                                                               True})
+    store.put_json(
+        layout.progress_evaluation_failure_key(2), {"error": "EvaluationError: no env", "deterministic": True}
+    )
     store.put_json(layout.progress_evaluation_key(4), {})
     training = machine.step(pj, observed(TRAINING))
     assert training.phase == "Running" and not progress_units(training)  # not retried, training goes on
@@ -177,13 +194,20 @@ def test_failed_training_is_failed_whatever_the_snapshots(tmp_path: Path) -> Non
 
 # --- what the cluster runs ----------------------------------------------------------------------------------
 def body(pj: PretrainJob) -> dict[str, Any]:
-    return {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob",
-            "metadata": {"name": pj.metadata.name, "namespace": "ml", "uid": "u-1"}}
+    return {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": pj.metadata.name, "namespace": "ml", "uid": "u-1"},
+    }
 
 
 def test_a_progress_unit_renders_as_the_final_evaluations_job(tmp_path: Path) -> None:
-    pj = job(tmp_path, output="s3://ldm/models/pj", dataset="s3://ldm/datasets/d/manifest.json",
-             scheduling={"nodeSelector": {"pool": "cpu"}})
+    pj = job(
+        tmp_path,
+        output="s3://ldm/models/pj",
+        dataset="s3://ldm/datasets/d/manifest.json",
+        scheduling={"nodeSelector": {"pool": "cpu"}},
+    )
     libs = {"classic-control": builtin_libraries()["classic-control"]}
     snap = units.progress_unit(pj, 4, libs)
     got = unit_manifest(body(pj), pj, snap, 0, S)
@@ -202,8 +226,10 @@ def test_a_progress_unit_renders_as_the_final_evaluations_job(tmp_path: Path) ->
     assert pod["nodeSelector"] == {"pool": "cpu"}
     carried = units.Unit.from_json(container["args"][container["args"].index("--unit") + 1])
     assert carried == snap and carried.args["step"] == 4
-    assert got["metadata"]["name"] != unit_manifest(body(pj), pj, units.progress_unit(pj, 6, libs), 0, S)[
-        "metadata"]["name"]  # one Job per snapshot
+    assert (
+        got["metadata"]["name"]
+        != unit_manifest(body(pj), pj, units.progress_unit(pj, 6, libs), 0, S)["metadata"]["name"]
+    )  # one Job per snapshot
     assert {e["name"]: e["value"] for e in container["env"]}.get(SNAPSHOTS_ONLY_ENV) is None
     # the trainer of the PyTorchJob only saves the snapshots: each is evaluated by a Job like the one above
     master = pytorchjob(body(pj), pj, 0, S)["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]

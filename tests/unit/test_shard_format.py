@@ -29,10 +29,15 @@ FIELDS = ("t", "obs", "action", "ref_action", "reward", "terminated", "truncated
 def arrays(n: int, obs_dims: int, image: bool) -> StreamArrays:
     rng = np.random.default_rng(1)
     return StreamArrays(
-        obs=rng.normal(size=(n, obs_dims)).astype(np.float32), action=rng.normal(size=(n, 2)).astype(np.float32),
-        ref_action=rng.normal(size=(n, 2)).astype(np.float32), reward=rng.normal(size=n).astype(np.float32),
-        terminated=rng.random(n) < 0.05, truncated=rng.random(n) < 0.02, episode=(np.arange(n) // 40).astype(np.int32),
-        image=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8) if image else None)
+        obs=rng.normal(size=(n, obs_dims)).astype(np.float32),
+        action=rng.normal(size=(n, 2)).astype(np.float32),
+        ref_action=rng.normal(size=(n, 2)).astype(np.float32),
+        reward=rng.normal(size=n).astype(np.float32),
+        terminated=rng.random(n) < 0.05,
+        truncated=rng.random(n) < 0.02,
+        episode=(np.arange(n) // 40).astype(np.int32),
+        image=rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8) if image else None,
+    )
 
 
 def same(a: StreamArrays, b: StreamArrays) -> None:
@@ -78,8 +83,9 @@ def _stream_arrays(store: LocalStore) -> list[StreamArrays]:
 @pytest.mark.parametrize("image", [False, True])
 def test_a_converted_v1_store_gives_identical_arrays(tmp_path, image):
     store = LocalStore(tmp_path / "store")
-    write_synthetic_dataset(store, runs=2, streams=2, steps=150, obs_dims=0 if image else 3, act_dims=2, image=image,
-                            name="ds")
+    write_synthetic_dataset(
+        store, runs=2, streams=2, steps=150, obs_dims=0 if image else 3, act_dims=2, image=image, name="ds"
+    )
     for m in _runs(store):
         convert_run(store, m, version=1)  # an old store: the v1 writer, v1 manifests
     assert all(m.format_version == 1 for m in _runs(store))

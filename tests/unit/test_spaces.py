@@ -19,16 +19,22 @@ from ldm_core.envs.spaces import (
 
 
 def test_dict_with_image_vector_and_discrete() -> None:
-    sp = spaces.Dict({
-        "pixels": spaces.Box(0, 255, (96, 80, 3), np.uint8),
-        "pos": spaces.Box(-1.0, 1.0, (2,), np.float32),
-        "dir": spaces.Discrete(4, start=1),
-        "text": spaces.Text(5),
-    })
+    sp = spaces.Dict(
+        {
+            "pixels": spaces.Box(0, 255, (96, 80, 3), np.uint8),
+            "pos": spaces.Box(-1.0, 1.0, (2,), np.float32),
+            "dir": spaces.Discrete(4, start=1),
+            "text": spaces.Text(5),
+        }
+    )
     layout = obs_layout(sp)
     assert layout.image and layout.sizes == [4, 0, 0]
-    obs = {"pixels": np.full((96, 80, 3), 7, np.uint8), "pos": np.array([0.5, -0.5], np.float32), "dir": 3,
-           "text": "hi"}
+    obs = {
+        "pixels": np.full((96, 80, 3), 7, np.uint8),
+        "pos": np.array([0.5, -0.5], np.float32),
+        "dir": 3,
+        "text": "hi",
+    }
     vec, img = flatten_obs(sp, obs)
     assert img is not None and img.shape == IMAGE_SHAPE and int(img[0, 0, 0]) == 7
     np.testing.assert_allclose(vec, [2.0, 0.5, -0.5])
@@ -87,8 +93,9 @@ def test_minigrid_mission_text_is_dropped() -> None:
     # the mission text is dropped; what is left is the 7x7x3 symbolic grid + direction: too many dims
     with pytest.raises(UnsupportedSpace, match="148 dims"):
         obs_layout(env.observation_space)
-    sub = gym.spaces.Dict({"direction": env.observation_space["direction"],
-                           "mission": env.observation_space["mission"]})
+    sub = gym.spaces.Dict(
+        {"direction": env.observation_space["direction"], "mission": env.observation_space["mission"]}
+    )
     obs, _ = env.reset(seed=0)
     assert obs_layout(sub).sizes == [4]
     vec, img = flatten_obs(sub, {"direction": obs["direction"], "mission": obs["mission"]})

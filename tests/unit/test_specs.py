@@ -93,18 +93,36 @@ def _refs(*docs: dict) -> list:
 @pytest.mark.parametrize(
     ("docs", "field", "what"),
     [
-        ([_doc("CandidateSweep", {"library": "classic-control", "candidates": ["C1", "C99"]})],
-         "CandidateSweep/demo: spec.candidates[1]", "unknown candidate 'C99'"),
-        ([_doc("CandidateSweep", {"library": "no-such-lib"})], "CandidateSweep/demo: spec.library",
-         "unknown library 'no-such-lib'"),
-        ([_doc("CandidateSweep", {"library": "classic-control", "envs": ["CartPole-v1", "CartPoel-v1"]})],
-         "CandidateSweep/demo: spec.envs[1]", "env 'CartPoel-v1' is not in library classic-control"),
-        ([_doc("CandidateSweep", {"library": "classic-control", "refEnvs": ["Pong-v5"]})],
-         "CandidateSweep/demo: spec.refEnvs[0]", "'Pong-v5'"),
-        ([_doc("RefPolicyRun", {"library": "classic-control", "envId": "Nope-v0", "candidate": "C1"})],
-         "RefPolicyRun/demo: spec.envId", "env 'Nope-v0'"),
-        ([_doc("PretrainJob", {"dataset": "d", "evaluation": {"envs": ["classic-control/Nope-v1"]}})],
-         "PretrainJob/demo: spec.evaluation.envs[0]", "env 'Nope-v1'"),
+        (
+            [_doc("CandidateSweep", {"library": "classic-control", "candidates": ["C1", "C99"]})],
+            "CandidateSweep/demo: spec.candidates[1]",
+            "unknown candidate 'C99'",
+        ),
+        (
+            [_doc("CandidateSweep", {"library": "no-such-lib"})],
+            "CandidateSweep/demo: spec.library",
+            "unknown library 'no-such-lib'",
+        ),
+        (
+            [_doc("CandidateSweep", {"library": "classic-control", "envs": ["CartPole-v1", "CartPoel-v1"]})],
+            "CandidateSweep/demo: spec.envs[1]",
+            "env 'CartPoel-v1' is not in library classic-control",
+        ),
+        (
+            [_doc("CandidateSweep", {"library": "classic-control", "refEnvs": ["Pong-v5"]})],
+            "CandidateSweep/demo: spec.refEnvs[0]",
+            "'Pong-v5'",
+        ),
+        (
+            [_doc("RefPolicyRun", {"library": "classic-control", "envId": "Nope-v0", "candidate": "C1"})],
+            "RefPolicyRun/demo: spec.envId",
+            "env 'Nope-v0'",
+        ),
+        (
+            [_doc("PretrainJob", {"dataset": "d", "evaluation": {"envs": ["classic-control/Nope-v1"]}})],
+            "PretrainJob/demo: spec.evaluation.envs[0]",
+            "env 'Nope-v1'",
+        ),
     ],
 )
 def test_unknown_references_are_named(docs, field, what) -> None:
@@ -119,8 +137,12 @@ def test_references_in_the_file_and_probe_catalogs_are_known(tmp_path: Path) -> 
     from ldm_core.specs.references import check_references
     from ldm_core.storage import LocalStore
 
-    lib = {"apiVersion": GROUP_VERSION, "kind": "EnvLibrary", "metadata": {"name": "mine"},
-           "spec": {"envPrefix": "ALE/", "exclude": ["ALE/Pong-v5"]}}
+    lib = {
+        "apiVersion": GROUP_VERSION,
+        "kind": "EnvLibrary",
+        "metadata": {"name": "mine"},
+        "spec": {"envPrefix": "ALE/", "exclude": ["ALE/Pong-v5"]},
+    }
     ok = _doc("CandidateSweep", {"library": "mine", "envs": ["ALE/Breakout-v5"], "candidates": ["C1"]})
     check_references(_refs(lib, ok))
     bad = _doc("CandidateSweep", {"library": "mine", "envs": ["ALE/Pong-v5"]})
@@ -128,13 +150,14 @@ def test_references_in_the_file_and_probe_catalogs_are_known(tmp_path: Path) -> 
         check_references(_refs(lib, bad))
     # a library applied earlier: its probe catalog in the spec's store names the envs that passed
     store = LocalStore(tmp_path)
-    store.put_json("catalogs/applied.json", {"spec": {"envIds": ["A-v0", "B-v0"]},
-                                             "envs": [{"id": "A-v0", "ok": True}, {"id": "B-v0", "ok": False}]})
+    store.put_json(
+        "catalogs/applied.json",
+        {"spec": {"envIds": ["A-v0", "B-v0"]}, "envs": [{"id": "A-v0", "ok": True}, {"id": "B-v0", "ok": False}]},
+    )
     storage = {"uri": str(tmp_path)}
     check_references(_refs(_doc("CandidateSweep", {"library": "applied", "envs": ["A-v0"], "storage": storage})))
     with pytest.raises(SpecError, match="'B-v0' is not among the 1 envs of library applied that passed the probe"):
-        check_references(_refs(_doc("CandidateSweep", {"library": "applied", "envs": ["B-v0"],
-                                                       "storage": storage})))
+        check_references(_refs(_doc("CandidateSweep", {"library": "applied", "envs": ["B-v0"], "storage": storage})))
     # on a cluster an EnvLibrary may exist there: not an error here
     check_references(_refs(_doc("CandidateSweep", {"library": "on-cluster"})), local=False)
 
@@ -146,8 +169,14 @@ def test_dry_run_fails_on_unknown_references(tmp_path: Path) -> None:
     from ldm_core.cli import app
 
     path = tmp_path / "sweep.yaml"
-    path.write_text(yaml.safe_dump(_doc("CandidateSweep", {"library": "classic-control", "candidates": ["C42"],
-                                                           "storage": {"uri": str(tmp_path / "s")}})))
+    path.write_text(
+        yaml.safe_dump(
+            _doc(
+                "CandidateSweep",
+                {"library": "classic-control", "candidates": ["C42"], "storage": {"uri": str(tmp_path / "s")}},
+            )
+        )
+    )
     res = CliRunner().invoke(app, ["apply", "-f", str(path), "--local", "--dry-run"])
     assert res.exit_code == 1
     assert "error: CandidateSweep/demo: spec.candidates[0]: unknown candidate 'C42'" in " ".join(res.output.split())

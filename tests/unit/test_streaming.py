@@ -45,8 +45,10 @@ def _windows(uri: str, **kw) -> StreamingWindows:
 
 
 def _same(a, b) -> bool:
-    return all(torch.equal(getattr(a, f), getattr(b, f)) for f in ("obs", "target", "prev_action", "prev_reward",
-                                                                    "prev_terminated", "valid", "env_index"))
+    return all(
+        torch.equal(getattr(a, f), getattr(b, f))
+        for f in ("obs", "target", "prev_action", "prev_reward", "prev_terminated", "valid", "env_index")
+    )
 
 
 def test_streamed_windows_are_the_in_memory_windows(dataset_uri: str) -> None:
@@ -76,7 +78,7 @@ def test_buffer_is_bounded_and_shards_are_read_once_per_epoch(dataset_uri: str) 
         assert len(w._data) + len(w._loads) <= len(w.resident) + w.prefetch
     assert seen >= 2
     plan = [u for u, _ in epoch_plan(catalog, 7, 0, 1)[0]]
-    assert w.units_read[:len(plan)] == plan and len(set(plan)) == len(plan)
+    assert w.units_read[: len(plan)] == plan and len(set(plan)) == len(plan)
     w.close()
 
 
@@ -108,8 +110,7 @@ def test_mixing_follows_the_sampling_weights(tmp_path: Path) -> None:
     # CartPole: 1 stream, Pendulum: 3 streams of the same length → runs: 1/2 each, transitions: 1/4 vs 3/4
     store = open_store(str(tmp_path))
     small = open_manifest(write_rollout_dataset(store, envs=("CartPole-v1",), streams=1, steps=600))
-    big = open_manifest(write_rollout_dataset(store, envs=("Pendulum-v1",), streams=3, steps=600, seed=1,
-                                              name="big"))
+    big = open_manifest(write_rollout_dataset(store, envs=("Pendulum-v1",), streams=3, steps=600, seed=1, name="big"))
     merged = DatasetManifest(name="m", store=store.uri, runs=small.runs + big.runs, created=small.created)
     manifests, runs = read_runs(merged, store)
     for sampling, expect in (("runs", 0.5), ("transitions", 0.25)):
@@ -223,12 +224,14 @@ def test_cache_rejects_a_corrupt_shard_naming_it(dataset_uri: str, tmp_path: Pat
 
 
 def test_lazy_images_match_the_decoded_column(tmp_path: Path) -> None:
-    uri = write_synthetic_dataset(open_store(str(tmp_path)), runs=1, streams=1, steps=3000, image=True,
-                                  obs_dims=0, name="img")
+    uri = write_synthetic_dataset(
+        open_store(str(tmp_path)), runs=1, streams=1, steps=3000, image=True, obs_dims=0, name="img"
+    )
     ds = WindowDataset.load(uri, 600)
     catalog, store = _catalog(uri, context=600)
-    w = StreamingWindows(catalog, InPlaceShards(store), micro_batch=3, seed=1, buffer_bytes=10**8,
-                         image_cache_bytes=3 * 1024 * 12288)
+    w = StreamingWindows(
+        catalog, InPlaceShards(store), micro_batch=3, seed=1, buffer_bytes=10**8, image_cache_bytes=3 * 1024 * 12288
+    )
     for _ in range(4):
         b = w.next_batch()
         k = np.array([s for s, _ in w.last_windows])
@@ -246,8 +249,9 @@ def test_windows_across_image_shard_boundaries_match_the_decoded_column(tmp_path
     ds = WindowDataset.load(uri, 600)
     catalog, _ = _catalog(uri, context=600)
     assert len(catalog.units) >= 2
-    w = StreamingWindows(catalog, InPlaceShards(store), micro_batch=4, seed=2, buffer_bytes=10**8,
-                         image_cache_bytes=10**8)
+    w = StreamingWindows(
+        catalog, InPlaceShards(store), micro_batch=4, seed=2, buffer_bytes=10**8, image_cache_bytes=10**8
+    )
     crossing = 0
     for _ in range(6):
         b = w.next_batch()

@@ -11,9 +11,20 @@ from ldm_core.pipeline import machine, units
 
 def finish(store, unit, score: float) -> None:
     returns = [score] * 20
-    store.put_json(unit.done_key, {"id": unit.id, "env_id": unit.args["env_id"], "candidate": unit.args["candidate"],
-                                   "seed": unit.args["seed"], "score": score, "transitions": 100, "wall_s": 1.0,
-                                   "returns": returns, "last10": returns[-2:]})
+    store.put_json(
+        unit.done_key,
+        {
+            "id": unit.id,
+            "env_id": unit.args["env_id"],
+            "candidate": unit.args["candidate"],
+            "seed": unit.args["seed"],
+            "score": score,
+            "transitions": 100,
+            "wall_s": 1.0,
+            "returns": returns,
+            "last10": returns[-2:],
+        },
+    )
 
 
 def test_trials_lost_to_an_outage_fail_the_sweep_without_a_ranking(tmp_path):
@@ -24,8 +35,10 @@ def test_trials_lost_to_an_outage_fail_the_sweep_without_a_ranking(tmp_path):
     for i, u in enumerate(trials[:3]):
         finish(store, u, float(i))
     lost = trials[3]
-    store.put_json(lost.failure_key, {"error": "StorageError: cannot write s3://b/p/…: still failing after 300 s",
-                                      "deterministic": False})
+    store.put_json(
+        lost.failure_key,
+        {"error": "StorageError: cannot write s3://b/p/…: still failing after 300 s", "deterministic": False},
+    )
     step = machine.step(sw, observed({lost.id: machine.UnitState("exhausted", "failed 3 time(s); last: outage")}))
     assert step.phase == "Failed" and step.reason == "TrialsMissing" and not step.actions
     assert f"1 of 4 trials have no result after their retries (first: {lost.id}" in step.message

@@ -9,16 +9,43 @@ from ldm_core.cli import app
 
 
 def test_pretrain_dry_run_prints_the_job_built_from_flags() -> None:
-    result = CliRunner().invoke(app, ["pretrain", "--dataset", "s3://b/datasets/d", "--preset", "tiny", "--nodes",
-                                      "2", "--gpus", "4", "--steps", "50", "--batch-size", "64", "--sampling",
-                                      "temperature", "--temperature", "3", "--dry-run", "-o", "yaml"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "pretrain",
+            "--dataset",
+            "s3://b/datasets/d",
+            "--preset",
+            "tiny",
+            "--nodes",
+            "2",
+            "--gpus",
+            "4",
+            "--steps",
+            "50",
+            "--batch-size",
+            "64",
+            "--sampling",
+            "temperature",
+            "--temperature",
+            "3",
+            "--dry-run",
+            "-o",
+            "yaml",
+        ],
+    )
     assert result.exit_code == 0, result.output
     docs = [d for d in yaml.safe_load_all(result.stdout) if d and d["kind"] == "PretrainJob"]
     assert len(docs) == 1 and docs[0]["metadata"]["name"] == "ldm"
     doc = docs[0]
     spec = doc["spec"]
     assert (spec["dataset"], spec["preset"], spec["nodes"], spec["gpusPerNode"], spec["steps"]) == (
-        "s3://b/datasets/d", "tiny", 2, 4, 50)
+        "s3://b/datasets/d",
+        "tiny",
+        2,
+        4,
+        50,
+    )
     assert (spec["batchSize"], spec["sampling"], spec["temperature"]) == (64, "temperature", 3.0)
 
 

@@ -23,8 +23,17 @@ def dataset_uri(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 def _spec(dataset: str, output, **kw) -> PretrainJobSpec:
-    base = dict(dataset=dataset, output=str(output), preset="tiny", context=16, steps=6, batchSize=4,
-                checkpointEvery=3, lr=1e-3, seed=5)
+    base = dict(
+        dataset=dataset,
+        output=str(output),
+        preset="tiny",
+        context=16,
+        steps=6,
+        batchSize=4,
+        checkpointEvery=3,
+        lr=1e-3,
+        seed=5,
+    )
     return PretrainJobSpec(**{**base, **kw})
 
 
@@ -53,7 +62,9 @@ def test_checkpoints_rotate_and_latest_points_to_newest(dataset_uri: str, tmp_pa
     train(_spec(dataset_uri, tmp_path, steps=8, checkpointEvery=2, keepCheckpoints=2), progress=False)
     store = open_store(str(tmp_path))
     assert [k for k in store.list("checkpoints/") if k.endswith(".pt")] == [
-        "checkpoints/step-00000006.pt", "checkpoints/step-00000008.pt"]
+        "checkpoints/step-00000006.pt",
+        "checkpoints/step-00000008.pt",
+    ]
     state = load_latest(store)
     assert state is not None and state["step"] == 8 and state["loader"] == {"step": 8, "ranks": [{"step": 8}]}
     # a finished job re-applied does nothing and reports the same final step
@@ -97,6 +108,9 @@ def test_metrics_have_loss_accuracy_per_env_and_throughput(dataset_uri: str, tmp
     assert [r["step"] for r in records] == [1, 2]
     for r in records:
         assert r["loss"] > 0 and 0 <= r["accuracy"] <= 1 and r["transitions_per_s"] > 0
-        assert set(r["accuracy_per_env"]) <= {"gymnasium/CartPole-v1", "gymnasium/Pendulum-v1",
-                                              "gymnasium/FrozenLake-v1"}
+        assert set(r["accuracy_per_env"]) <= {
+            "gymnasium/CartPole-v1",
+            "gymnasium/Pendulum-v1",
+            "gymnasium/FrozenLake-v1",
+        }
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))

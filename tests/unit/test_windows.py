@@ -64,15 +64,15 @@ def test_windows_are_slices_of_one_stream_with_shifted_prev(dataset_uri: str) ->
             hits = []
             for s in ref[env]:
                 for a in range(len(s) - 64 + 1):
-                    if np.array_equal(s.obs[a:a + 64], b.obs[i, :, :d].numpy()):
+                    if np.array_equal(s.obs[a : a + 64], b.obs[i, :, :d].numpy()):
                         hits.append((s, a))
             assert len(hits) == 1, env
             s, a = hits[0]
-            np.testing.assert_array_equal(b.target[i, :, :na].numpy(), s.ref_action[a:a + 64])
-            np.testing.assert_array_equal(b.prev_action[i, 1:, :na].numpy(), s.action[a:a + 63])
-            np.testing.assert_array_equal(b.prev_reward[i, 1:].numpy(), s.reward[a:a + 63])
-            np.testing.assert_array_equal(b.prev_terminated[i, 1:].numpy(), s.terminated[a:a + 63])
-            np.testing.assert_array_equal(b.prev_truncated[i, 1:].numpy(), s.truncated[a:a + 63])
+            np.testing.assert_array_equal(b.target[i, :, :na].numpy(), s.ref_action[a : a + 64])
+            np.testing.assert_array_equal(b.prev_action[i, 1:, :na].numpy(), s.action[a : a + 63])
+            np.testing.assert_array_equal(b.prev_reward[i, 1:].numpy(), s.reward[a : a + 63])
+            np.testing.assert_array_equal(b.prev_terminated[i, 1:].numpy(), s.terminated[a : a + 63])
+            np.testing.assert_array_equal(b.prev_truncated[i, 1:].numpy(), s.truncated[a : a + 63])
             assert b.prev_action[i, 0].abs().sum() == 0 and b.prev_reward[i, 0] == 0 and not b.prev_terminated[i, 0]
             crossed += int(b.prev_terminated[i, 1:].any() or b.prev_truncated[i, 1:].any())
     assert crossed > 0, "windows should run across episode boundaries"
@@ -169,8 +169,9 @@ def test_missing_and_corrupt_shards_fail_naming_the_object(tmp_path) -> None:
 def test_image_and_vector_envs_mix_in_one_batch(tmp_path) -> None:
     store = open_store(str(tmp_path))
     vec = open_manifest(write_rollout_dataset(store, envs=("CartPole-v1",), streams=1, steps=64))
-    img = open_manifest(write_synthetic_dataset(store, runs=1, streams=1, steps=64, obs_dims=0, act_dims=2,
-                                                image=True, name="img"))
+    img = open_manifest(
+        write_synthetic_dataset(store, runs=1, streams=1, steps=64, obs_dims=0, act_dims=2, image=True, name="img")
+    )
     merged = DatasetManifest(name="m", store=store.uri, runs=vec.runs + img.runs, created=vec.created)
     ds = WindowDataset.load(merged, context=16)
     ref = _streams(store.url("datasets/img/manifest.json"))["synthetic/Synthetic0-v0"][0]
@@ -190,9 +191,13 @@ def _stream(rng: np.random.Generator, rows: int, obs_dims: int, act_dims: int, i
         obs=rng.standard_normal((rows, obs_dims), np.float32),
         action=rng.standard_normal((rows, act_dims), np.float32),
         ref_action=rng.standard_normal((rows, act_dims), np.float32),
-        reward=rng.standard_normal(rows, np.float32), terminated=rng.random(rows) < 0.1,
-        truncated=rng.random(rows) < 0.1, episode=np.zeros(rows, np.int32), t=t,
-        image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None)
+        reward=rng.standard_normal(rows, np.float32),
+        terminated=rng.random(rows) < 0.1,
+        truncated=rng.random(rows) < 0.1,
+        episode=np.zeros(rows, np.int32),
+        t=t,
+        image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None,
+    )
 
 
 def test_refilled_batch_buffers_give_the_values_of_fresh_arrays_and_spare_held_batches() -> None:
@@ -200,11 +205,19 @@ def test_refilled_batch_buffers_give_the_values_of_fresh_arrays_and_spare_held_b
     rng = np.random.default_rng(0)
     shapes = [(40, 7, 4, False), (9, 3, 1, False), (40, 0, 2, True), (25, 11, 6, False), (3, 1, 1, False)]
     streams = [_stream(rng, *s) for s in shapes]
-    layouts = [RunLayout(name=f"r/{k}", env_index=k, transitions=s[0],
-                         obs_sizes=np.array([0] * s[1] + [-1] * (MAX_OBS_DIMS - s[1])),
-                         act_sizes=np.array([0] * s[2] + [-1] * (MAX_ACT_DIMS - s[2])),
-                         act_low=np.full(MAX_ACT_DIMS, -1, np.float32), act_high=np.ones(MAX_ACT_DIMS, np.float32),
-                         image=s[3]) for k, s in enumerate(shapes)]
+    layouts = [
+        RunLayout(
+            name=f"r/{k}",
+            env_index=k,
+            transitions=s[0],
+            obs_sizes=np.array([0] * s[1] + [-1] * (MAX_OBS_DIMS - s[1])),
+            act_sizes=np.array([0] * s[2] + [-1] * (MAX_ACT_DIMS - s[2])),
+            act_low=np.full(MAX_ACT_DIMS, -1, np.float32),
+            act_high=np.ones(MAX_ACT_DIMS, np.float32),
+            image=s[3],
+        )
+        for k, s in enumerate(shapes)
+    ]
     tables = RunTables(layouts)
     buffers = BatchBuffers(keep=3)
     held: list[tuple[Batch, Batch]] = []

@@ -29,8 +29,28 @@ from .shm import SHARED_MEMORY, TRANSPORT_ENV, SharedChannel
 from .spaces import SPACE_TYPES, space_from_json, space_kind, space_to_json
 from .stream import FramedSocket, set_send_timeout
 
-__all__ = ["DEFAULT_SERVER_MAX_FRAME_MB", "MAX_FRAME", "MAX_FRAME_ENV", "PREFIX", "PROTOCOL_VERSION",
-           "SHARED_MEMORY", "SPACE_TYPES", "SPIN_ENV", "TRANSPORT_ENV", "ConnectionLost", "FramedSocket",
-           "FramingError", "ProtocolError", "SharedChannel", "decode_frame", "encode_frame", "max_frame_bytes",
-           "poll_until", "set_send_timeout", "space_from_json", "space_kind", "space_to_json",
-           "spin_from_env"]
+__all__ = [
+    "DEFAULT_SERVER_MAX_FRAME_MB",
+    "MAX_FRAME",
+    "MAX_FRAME_ENV",
+    "PREFIX",
+    "PROTOCOL_VERSION",
+    "SHARED_MEMORY",
+    "SPACE_TYPES",
+    "SPIN_ENV",
+    "TRANSPORT_ENV",
+    "ConnectionLost",
+    "FramedSocket",
+    "FramingError",
+    "ProtocolError",
+    "SharedChannel",
+    "decode_frame",
+    "encode_frame",
+    "max_frame_bytes",
+    "poll_until",
+    "set_send_timeout",
+    "space_from_json",
+    "space_kind",
+    "space_to_json",
+    "spin_from_env",
+]

@@ -61,6 +61,7 @@ def max_frame_bytes(mb: Any, name: str = "max frame") -> int:
 
 # ---------------------------------------------------------------------------------------------- encoding
 
+
 def _encode(x: Any, bufs: list) -> Any:
     t = type(x)
     if t in _PLAIN:
@@ -175,7 +176,7 @@ def _template(op: str, value: Any) -> tuple:
         slots, marked = (), value
     parts = _encode_frame(op, marked)
     payload = sum(len(p) for p in parts[1:])
-    head = bytes(parts[0][PREFIX.size:])
+    head = bytes(parts[0][PREFIX.size :])
     if not slots:
         return parts[0], slots, payload
     return head.replace(b"%", b"%%").replace(_SLOT_JSON, b"%b"), slots, payload
@@ -220,6 +221,7 @@ def _encode_frame(op: str, value: Any) -> list:
 
 
 # ---------------------------------------------------------------------------------------------- decoding
+
 
 def _decode(x: Any, arrays: Any) -> Any:
     t = type(x)
@@ -322,8 +324,9 @@ def _check_tree(x: Any, arrays: int, depth: int) -> None:
     if _ND in x:
         i = x[_ND]
         if type(i) is not int or not 0 <= i < arrays:
-            raise ProtocolError("malformed frame header: array reference %s, the frame has %d arrays"
-                                % (_brief(i), arrays))
+            raise ProtocolError(
+                "malformed frame header: array reference %s, the frame has %d arrays" % (_brief(i), arrays)
+            )
         return
     if _TUPLE in x:
         if type(x[_TUPLE]) is not list:

@@ -43,8 +43,15 @@ class SharedChannel:
 
     RECHECK_S = 0.1
 
-    def __init__(self, sock: socket.socket, mm: mmap.mmap, side: int, timeout: Optional[float] = None,
-                 spin: float = 0.0, max_frame: int = MAX_FRAME) -> None:
+    def __init__(
+        self,
+        sock: socket.socket,
+        mm: mmap.mmap,
+        side: int,
+        timeout: Optional[float] = None,
+        spin: float = 0.0,
+        max_frame: int = MAX_FRAME,
+    ) -> None:
         self.sock = sock
         self.mm = mm
         half = len(mm) // 2
@@ -52,8 +59,8 @@ class SharedChannel:
         self._out: Any = np.frombuffer(mm, np.uint64, 3, out_at)  # frames published, frame length, reader sleeps
         self._in: Any = np.frombuffer(mm, np.uint64, 3, in_at)
         view = memoryview(mm)
-        self._out_data: Any = view[out_at + _BOX_HEAD:out_at + half]
-        self._in_data: Any = view[in_at + _BOX_HEAD:in_at + half]
+        self._out_data: Any = view[out_at + _BOX_HEAD : out_at + half]
+        self._in_data: Any = view[in_at + _BOX_HEAD : in_at + half]
         self._sent = 0
         self._seen = 0
         self._bell = bytearray(64)
@@ -77,8 +84,10 @@ class SharedChannel:
         for part in parts:
             end = pos + len(part)
             if end > len(data):
-                raise ProtocolError("a frame of more than %d bytes does not fit the shared mailbox (%d bytes); "
-                                    "set %s=socket" % (end, len(data), TRANSPORT_ENV))
+                raise ProtocolError(
+                    "a frame of more than %d bytes does not fit the shared mailbox (%d bytes); "
+                    "set %s=socket" % (end, len(data), TRANSPORT_ENV)
+                )
             data[pos:end] = part
             pos = end
         box = self._out
@@ -102,10 +111,11 @@ class SharedChannel:
         if end != length or end > len(data):
             raise ProtocolError("mailbox frame of %d bytes announces %d" % (length, end))
         if end - PREFIX.size > self.max_frame:
-            raise ProtocolError("a frame of %d bytes exceeds this receiver's limit of %d bytes"
-                                % (end - PREFIX.size, self.max_frame))
-        head = bytes(data[PREFIX.size:PREFIX.size + head_len])
-        payload = bytearray(data[PREFIX.size + head_len:end]) if payload_len else b""
+            raise ProtocolError(
+                "a frame of %d bytes exceeds this receiver's limit of %d bytes" % (end - PREFIX.size, self.max_frame)
+            )
+        head = bytes(data[PREFIX.size : PREFIX.size + head_len])
+        payload = bytearray(data[PREFIX.size + head_len : end]) if payload_len else b""
         return decode_frame(head, payload)
 
     def _wait(self, want: int) -> None:

@@ -28,14 +28,23 @@ def space_to_json(space: Any) -> dict:
     """JSON form of a gym or gymnasium space; `ProtocolError` naming it for a space with no wire form."""
     kind = space_kind(space)
     if kind == "Box":
-        return {"type": "Box", "shape": list(space.shape), "dtype": np.dtype(space.dtype).str,
-                "low": _bounds_json(space.low), "high": _bounds_json(space.high)}
+        return {
+            "type": "Box",
+            "shape": list(space.shape),
+            "dtype": np.dtype(space.dtype).str,
+            "low": _bounds_json(space.low),
+            "high": _bounds_json(space.high),
+        }
     if kind == "Discrete":
         return {"type": "Discrete", "n": int(space.n), "start": int(getattr(space, "start", 0))}
     if kind == "MultiDiscrete":
         start = getattr(space, "start", None)
-        return {"type": "MultiDiscrete", "nvec": np.asarray(space.nvec).tolist(), "dtype": np.dtype(space.dtype).str,
-                "start": np.asarray(start).tolist() if start is not None else None}
+        return {
+            "type": "MultiDiscrete",
+            "nvec": np.asarray(space.nvec).tolist(),
+            "dtype": np.dtype(space.dtype).str,
+            "start": np.asarray(start).tolist() if start is not None else None,
+        }
     if kind == "MultiBinary":
         n = space.n
         return {"type": "MultiBinary", "n": list(n) if isinstance(n, (list, tuple, np.ndarray)) else int(n)}
@@ -44,10 +53,15 @@ def space_to_json(space: Any) -> dict:
     if kind == "Tuple":
         return {"type": "Tuple", "spaces": [space_to_json(v) for v in space.spaces]}
     if kind == "Text":
-        return {"type": "Text", "min_length": int(space.min_length), "max_length": int(space.max_length),
-                "charset": "".join(sorted(space.character_set))}
-    raise ProtocolError("space %r (%s) has no wire form; supported: %s"
-                        % (space, type(space).__name__, ", ".join(SPACE_TYPES)))
+        return {
+            "type": "Text",
+            "min_length": int(space.min_length),
+            "max_length": int(space.max_length),
+            "charset": "".join(sorted(space.character_set)),
+        }
+    raise ProtocolError(
+        "space %r (%s) has no wire form; supported: %s" % (space, type(space).__name__, ", ".join(SPACE_TYPES))
+    )
 
 
 def space_from_json(obj: dict) -> Any:
@@ -63,8 +77,9 @@ def space_from_json(obj: dict) -> Any:
         return spaces.Discrete(obj["n"], start=obj.get("start", 0))
     if kind == "MultiDiscrete":
         start = obj.get("start")
-        return spaces.MultiDiscrete(np.asarray(obj["nvec"]), dtype=obj.get("dtype", "int64"),
-                                    start=None if start is None else np.asarray(start))
+        return spaces.MultiDiscrete(
+            np.asarray(obj["nvec"]), dtype=obj.get("dtype", "int64"), start=None if start is None else np.asarray(start)
+        )
     if kind == "MultiBinary":
         return spaces.MultiBinary(obj["n"])
     if kind == "Dict":

@@ -32,8 +32,14 @@ class FramedSocket:
     wake-up of an idle CPU (on a VM: no trip through the hypervisor). Polling gives way to real work (poll_until).
     """
 
-    def __init__(self, sock: socket.socket, timeout: Optional[float] = None, spin: float = 0.0,
-                 max_frame: int = MAX_FRAME, idle_timeout: Optional[float] = None) -> None:
+    def __init__(
+        self,
+        sock: socket.socket,
+        timeout: Optional[float] = None,
+        spin: float = 0.0,
+        max_frame: int = MAX_FRAME,
+        idle_timeout: Optional[float] = None,
+    ) -> None:
         self.sock = sock
         self._buf = bytearray(_INITIAL_BUFFER)
         self._view = memoryview(self._buf)
@@ -78,14 +84,16 @@ class FramedSocket:
             self._fill(PREFIX.size)
         head_len, payload_len = PREFIX.unpack_from(self._buf, self._start)
         if head_len + payload_len > self.max_frame:
-            raise FramingError("a frame of %d bytes exceeds this receiver's limit of %d bytes"
-                               % (head_len + payload_len, self.max_frame))
+            raise FramingError(
+                "a frame of %d bytes exceeds this receiver's limit of %d bytes"
+                % (head_len + payload_len, self.max_frame)
+            )
         size = PREFIX.size + head_len + payload_len
         if self._end - self._start < size:
             self._fill(size)
         pos = self._start + PREFIX.size
-        head = bytes(self._view[pos:pos + head_len])
-        payload = self._buf[pos + head_len:pos + head_len + payload_len] if payload_len else b""
+        head = bytes(self._view[pos : pos + head_len])
+        payload = self._buf[pos + head_len : pos + head_len + payload_len] if payload_len else b""
         self._start = pos + head_len + payload_len
         if self._start == self._end:
             self._start = self._end = 0
@@ -101,7 +109,7 @@ class FramedSocket:
             if self._end == len(self._buf):
                 self._make_room(need)
             try:
-                k = self.sock.recv_into(self._view[self._end:])
+                k = self.sock.recv_into(self._view[self._end :])
             except (socket.timeout, BlockingIOError):
                 self._timed_out()
                 continue
@@ -110,8 +118,9 @@ class FramedSocket:
             except OSError as exc:
                 raise ConnectionLost("connection error: %s" % exc) from None
             if k == 0:
-                raise ConnectionLost("connection closed by peer"
-                                     + (" in the middle of a frame" if self._end > self._start else ""))
+                raise ConnectionLost(
+                    "connection closed by peer" + (" in the middle of a frame" if self._end > self._start else "")
+                )
             self._end += k
             if self.timeout is not None and self._end - self._start < need:
                 self._partial(self.timeout)
@@ -121,7 +130,7 @@ class FramedSocket:
         doubling (up to `need`): its size follows what arrived, not what a header claims."""
         rest = self._end - self._start
         if self._start:
-            self._buf[:rest] = self._buf[self._start:self._end]  # a copy first: the two ranges may overlap
+            self._buf[:rest] = self._buf[self._start : self._end]  # a copy first: the two ranges may overlap
             self._start, self._end = 0, rest
         if self._end == len(self._buf) and need > len(self._buf):
             grown = bytearray(min(need, 2 * len(self._buf)))
@@ -135,14 +144,16 @@ class FramedSocket:
         if self._deadline is None:
             self._deadline = now + timeout
         elif now > self._deadline:
-            raise ConnectionLost("incomplete frame: %d bytes arrived, not the rest within %ss"
-                                 % (self._end - self._start, timeout))
+            raise ConnectionLost(
+                "incomplete frame: %d bytes arrived, not the rest within %ss" % (self._end - self._start, timeout)
+            )
 
     def _timed_out(self) -> None:
         """A receive timed out: keep waiting while idle between frames within `idle_timeout`, else give up."""
         if self._end > self._start:
-            raise ConnectionLost("incomplete frame: %d bytes arrived, not the rest within %ss"
-                                 % (self._end - self._start, self.timeout))
+            raise ConnectionLost(
+                "incomplete frame: %d bytes arrived, not the rest within %ss" % (self._end - self._start, self.timeout)
+            )
         if self.idle_timeout is not None and self.timeout is not None:
             now = time.monotonic()
             if self._idle_until is None:
@@ -155,9 +166,10 @@ class FramedSocket:
     def _poll(self, need: int) -> None:
         """Non-blocking receives while polling (see poll_until): until `need` bytes are there, the buffer is full
         or the peer closed."""
+
         def ready() -> bool:
             try:
-                k = self.sock.recv_into(self._view[self._end:], 0, socket.MSG_DONTWAIT)
+                k = self.sock.recv_into(self._view[self._end :], 0, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return False
             except OSError:
