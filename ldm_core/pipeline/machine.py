@@ -107,6 +107,9 @@ class Observed:
     # Whether the snapshots of a PretrainJob's `evaluateEvery` are evaluated as units planned here (a cluster: the
     # trainer only saves them); False where the trainer evaluates its own in processes (the local executor).
     evaluate_snapshots: bool = True
+    # At most this many units started by one step (None: all that `parallelism` allows). The operator bounds what
+    # one pass renders and creates (a sweep of 10,000 trials) and steps again at once for the rest.
+    launch_per_step: int | None = None
 
 
 # --- unit bookkeeping ---------------------------------------------------------------------------------------
@@ -118,6 +121,7 @@ class Tally:
     running: list[U.Unit] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # unit id → reason (final: deterministic or exhausted)
     todo: list[U.Unit] = field(default_factory=list)
+    launch_per_step: int | None = None  # Observed.launch_per_step
 
     @property
     def settled(self) -> bool:
@@ -127,6 +131,8 @@ class Tally:
     def launch(self, limit: int | None) -> list[Action]:
         """RunUnit actions for the units to start now, keeping at most `limit` in flight."""
         room = len(self.todo) if limit is None else max(0, limit - len(self.running))
+        if self.launch_per_step is not None:
+            room = min(room, self.launch_per_step)
         return [RunUnit(u) for u in self.todo[:room]]
 
     def progress(self, what: str) -> str:
@@ -157,7 +163,7 @@ def listed_keys(unit_list: Sequence[U.Unit], store: Store) -> set[str] | None:
 
 def tally(unit_list: Sequence[U.Unit], store: Store, obs: Observed) -> Tally:
     """Sort `unit_list`: done (its result is in storage), finally failed, in flight, or still to run."""
-    out = Tally()
+    out = Tally(launch_per_step=obs.launch_per_step)
     present = listed_keys(unit_list, store)
     for u in unit_list:
         if U.is_done(u, store, present):

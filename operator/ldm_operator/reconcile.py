@@ -29,6 +29,9 @@ from ldm_operator import kube, planning
 
 EventFn = Callable[[str, str, str], None]  # (type, reason, message)
 PLANNED_NAME = "ldm.dev/planned-name"
+# Units started per pass in events mode: bounds the manifests and API answers one pass holds (a sweep of 10,000
+# trials); a pass that created children is followed at once by another (watch.reconcile): the next ones.
+LAUNCH_PER_PASS = 500
 
 
 @dataclass
@@ -139,6 +142,8 @@ def run_pass(
             phases=phases,
             resources=related,
             default_parallelism=None,
+            # poll mode (the bench's baseline, the previous design) waits a tick between passes: no bound there
+            launch_per_step=LAUNCH_PER_PASS if settings.operator_mode == "events" else None,
         )
         step = machine.step(resource, obs)
         for action in step.actions:

@@ -144,10 +144,14 @@ def test_tally_lists_the_records_of_many_units_once(tmp_path):
     for u in trials[:5]:
         store.put_json(u.done_key, {"id": u.id})
     store.put_json(trials[5].failure_key, {"error": "EnvServerError: died", "deterministic": False})
-    t = machine.tally(trials, store, observed())
+    obs_ = observed()
+    t = machine.tally(trials, store, obs_)
     assert len(t.done) == 5 and len(t.todo) == 15 and not t.failed
     # one listing of the sweep's folder; a GET only for the one failure record; no per-unit existence check
     assert store.calls == {"list": 1, "get_json": 1}
+    # an executor may bound what one step starts; the rest comes on the next step
+    bounded = machine.Observed(obs_.open_store, obs_.library, launch_per_step=4)
+    assert len(machine.step(sw, bounded).actions) == 4 and len(machine.step(sw, obs_).actions) == 15
     # a single unit keeps the direct check (no listing of a folder for one key)
     store.calls.clear()
     assert machine.tally(trials[:1], store, observed()).done == trials[:1] and store.calls == {"exists": 1}
