@@ -43,13 +43,14 @@ from typing import Any
 import numpy as np
 
 from ldm_core.data.cache import shard_source
-from ldm_core.data.schema import DatasetManifest, DatasetRun, RunManifest, RunStats, ShardInfo, StreamInfo
+from ldm_core.data.schema import RunManifest, RunStats, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
 from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
 from ldm_core.envs.spaces import IMAGE_SHAPE, Layout
 from ldm_core.layout import dataset_key, manifest_key, run_prefix, run_returns_key, shard_key
 from ldm_core.storage import Store, open_store
+from ldm_core.train.sample_data import write_dataset_manifest
 
 GB = 2**30
 RUNS = 16
@@ -145,29 +146,6 @@ def write_bench_dataset(
         manifests.append(m)
     write_dataset_manifest(store, name, manifests)
     return manifests
-
-
-def write_dataset_manifest(store: Store, name: str, manifests: list[RunManifest]) -> str:
-    """A dataset manifest over (a subset of) the bench runs; returns its URI."""
-    runs = [
-        DatasetRun(
-            run_id=m.run_id,
-            manifest_key=manifest_key(m.run_id),
-            library=m.library,
-            env_id=m.env_id,
-            candidate=m.candidate,
-            transitions=m.transitions,
-            included=True,
-            first10_mean=0.0,
-            last10_mean=1.0,
-        )
-        for m in manifests
-    ]
-    store.put_json(
-        dataset_key(name),
-        DatasetManifest(name=name, store=store.uri, runs=runs, created=datetime.now(UTC).isoformat()).model_dump(),
-    )
-    return store.url(dataset_key(name))
 
 
 def _peak_rss_mb() -> float:

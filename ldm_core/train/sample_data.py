@@ -129,7 +129,9 @@ def _run_manifest(
     )
 
 
-def _dataset(store: Store, name: str, manifests: list[RunManifest]) -> str:
+def write_dataset_manifest(store: Store, name: str, manifests: list[RunManifest]) -> str:
+    """A dataset manifest `name` that includes every one of `manifests` (sample and bench data: no curation);
+    returns its URI."""
     runs = [
         DatasetRun(
             run_id=m.run_id,
@@ -185,7 +187,7 @@ def write_rollout_dataset(
         )
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)
-    return _dataset(store, name, manifests)
+    return write_dataset_manifest(store, name, manifests)
 
 
 def write_synthetic_dataset(
@@ -224,4 +226,4 @@ def write_synthetic_dataset(
         m = _run_manifest(run_id, f"Synthetic{r}-v0", "synthetic", obs_l, act_l, infos, seed, {}, {})
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)
-    return _dataset(store, name, manifests)
+    return write_dataset_manifest(store, name, manifests)
