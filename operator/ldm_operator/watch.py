@@ -104,11 +104,9 @@ async def on_resource(event: kopf.RawEvent, **_: Any) -> None:
         if changed:
             _mark(meta["uid"])
     owner = REGISTRY.drop_child(body) if event["type"] == "DELETED" else REGISTRY.put_child(body)[0]
-    if owner and (changed or _phase(old) != _phase(body)):
-        _mark(owner)  # a sweep's RefPolicyRun
-    if (body["kind"] == "CandidateSweep" and (changed or _phase(old) != _phase(body))) or (
-        body["kind"] == "EnvLibrary" and changed
-    ):
+    if changed or _phase(old) != _phase(body):
+        _mark_readers(body, owner)
+    if body["kind"] == "EnvLibrary" and changed:
         _mark_dependents(body)
 
 
@@ -118,11 +116,11 @@ def _mark_dependents(body: Body) -> None:
         _mark(uid)
 
 
-def _mark_readers(body: Body) -> None:
-    """A pass wrote a new phase: the owner (a sweep's RefPolicyRun) and, for a CandidateSweep, the PretrainJobs
-    curating it need a pass. The watch event of that write may come after the registry holds the new phase, and
-    then sees no phase change: the pass tells them itself."""
-    _mark(REGISTRY.put_child(body)[0])
+def _mark_readers(body: Body, owner: str) -> None:
+    """A resource's spec or phase changed: its owner (a sweep's RefPolicyRun) and, for a CandidateSweep, the
+    PretrainJobs curating it need a pass. Called by the watch and by the pass that wrote a new phase: the watch
+    event of that write may come after the registry holds the new phase, and then sees no change."""
+    _mark(owner)
     if body["kind"] == "CandidateSweep":
         _mark_dependents(body)
 
@@ -203,7 +201,7 @@ def reconcile(uid: str) -> float | None:
         REGISTRY.put_resource(updated)
         REGISTRY.wrote_status(uid, new)
         if status.get("phase") != outcome.phase:
-            _mark_readers(updated)
+            _mark_readers(updated, REGISTRY.put_child(updated)[0])
             event("Warning" if outcome.phase == "Failed" else "Normal", outcome.phase, outcome.message or outcome.phase)
             log.info(
                 "%s/%s: phase %s -> %s: %s",
