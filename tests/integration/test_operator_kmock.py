@@ -22,6 +22,8 @@ import pytest
 kmock = pytest.importorskip("kmock")
 pytest.importorskip("kopf")
 
+from helpers.specs import USER_LIBRARY  # noqa: E402
+
 # The emulator, its client and the operator process live in ldm_core.kube.emulator (shared with `ldmctl bench
 # operator`); re-exported here for the other kmock test modules that import them from this one.
 from ldm_core.kube.emulator import (  # noqa: E402,F401
@@ -117,10 +119,12 @@ def unfinished(cluster: Cluster, seen: set[str]) -> list[dict[str, Any]]:
     return out
 
 
-def drive(cluster: Cluster, done: Callable[[], Any], timeout: float = 600.0) -> dict[str, tuple[int, str]]:
-    """The test-side runner: run every Job the operator creates (as `run_job`) until `done()` is truthy →
-    {Job name: (exit status, last line of its stderr)} of what ran."""
-    seen: set[str] = set()
+def drive(
+    cluster: Cluster, done: Callable[[], Any], timeout: float = 600.0, skip: set[str] | None = None
+) -> dict[str, tuple[int, str]]:
+    """The test-side runner: run every Job the operator creates (as `run_job`, except those whose uid is in
+    `skip`) until `done()` is truthy → {Job name: (exit status, last line of its stderr)} of what ran."""
+    seen: set[str] = set(skip or ())
     ran: dict[str, tuple[int, str]] = {}
     deadline = time.monotonic() + timeout
     while not done():
@@ -407,22 +411,7 @@ def test_ldmctl_pretrain_get_delete_against_the_api(cluster: Cluster, operator: 
     )
 
 
-# --- one spec, one planner, two executors ----------------------------------------------------------------
-USER_LIBRARY = """\
-# not built in: legacy gym 0.26 with numpy < 2 on Python 3.8, in its own venv (locally) or image (on a cluster)
-apiVersion: ldm.dev/v1alpha1
-kind: EnvLibrary
-metadata: {name: my-gym26}
-spec:
-  packages: ["gym==0.26.2", "numpy>=1.17,<2"]
-  python: "3.8"
-  isolation: venv
-  api: gym26
-  envIds: [CartPole-v1]
-  storage: {uri: STORE}
-"""
-
-
+# --- one spec, one planner, two executors (the user library: tests/helpers/specs.py) ----------------------
 def pipeline_docs(store: str) -> list[dict[str, Any]]:
     """Two libraries (one built in, one a user library from YAML), a sweep each, a PretrainJob that curates
     both sweeps' reference runs, pretrains a tiny model and evaluates it. Budgets are tiny."""
@@ -531,11 +520,13 @@ def test_parity_local_executor_and_operator(cluster: Cluster, operator: Operator
     summary = run_resources([parse_document(d) for d in pipeline_docs(str(local_store))])
     assert all(s["phase"] == "Succeeded" for s in summary.values()), summary
 
+    # Jobs left by the module's earlier tests (kmock has no garbage collector for a deleted owner's children)
+    earlier = {job["metadata"]["uid"] for job in unfinished(cluster, set())}
     created = [
         cluster.create({**d, "metadata": {**d["metadata"], "namespace": NS}}) for d in pipeline_docs(str(cluster_store))
     ]
     pj = created[-1]
-    ran = drive(cluster, lambda: phase_of(cluster, pj, "Succeeded") or phase_of(cluster, pj, "Failed"), 2000)
+    ran = drive(cluster, lambda: phase_of(cluster, pj, "Succeeded") or phase_of(cluster, pj, "Failed"), 2000, earlier)
     done = phase_of(cluster, pj, "Succeeded")
     assert done is not None, cluster.get(GROUP_VERSION, "PretrainJob", "parity")["status"]
     assert not {name: r for name, r in ran.items() if r[0]}, "a Job failed"

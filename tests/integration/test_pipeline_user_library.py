@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from helpers.specs import USER_LIBRARY
 from typer.testing import CliRunner
 
 from ldm_core import layout
@@ -16,17 +17,9 @@ from ldm_core.pipeline.local import run_resources
 from ldm_core.specs import parse_document
 from ldm_core.storage import LocalStore
 
-FILE = """\
-apiVersion: ldm.dev/v1alpha1
-kind: EnvLibrary
-metadata: {name: my-gym26}
-spec:
-  packages: ["gym==0.26.2", "numpy>=1.17,<2"]
-  python: "3.8"
-  isolation: venv
-  api: gym26
-  envIds: [CartPole-v1]
-  storage: {uri: STORE}
+FILE = (
+    USER_LIBRARY
+    + """\
 ---
 apiVersion: ldm.dev/v1alpha1
 kind: CandidateSweep
@@ -42,6 +35,7 @@ spec:
   topN: 1
   storage: {uri: STORE}
 """
+)
 
 
 @pytest.mark.slow  # builds the library's venv once (pip), then probe, trial, reference run and curation processes
