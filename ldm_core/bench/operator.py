@@ -10,7 +10,9 @@ the Job's status patched Complete) while it polls the sweep's `status.progress`.
 Measured over that steady window, at the emulator (the operator's requests only, by verb): LIST requests per
 minute and all requests per completed child; from each completion to the first status showing it, p50 / p95
 seconds; and the operator process's peak RSS (VmHWM). The pods' stuck check is switched off in both designs
-(the emulator has no pods). Final line: JSON with the events figures, the same under `baseline`, and ratios.
+(the emulator has no pods); the operator keeps one watch connection for the whole run, and the bench LISTs the
+Jobs only once the emulator has counted the operator's N creates (the emulator is single-threaded: the bench
+must not load it while the operator is timed on it). Final line: JSON with the events figures, the same under `baseline`, and ratios.
 """
 
 from __future__ import annotations
@@ -126,7 +128,9 @@ def run_design(
             "LDM_OPERATOR_MODE": mode,
             "LDM_STORAGE_URI": store,
             "LDM_OPERATOR_INTERVAL": str(interval),
-            "LDM_WATCH_TIMEOUT": "300",
+            # One watch connection for the whole run: kmock ignores a reconnecting watch's resourceVersion and
+            # replays every object as ADDED (10,000 Job bodies), which an API server does not do.
+            "LDM_WATCH_TIMEOUT": "86400",
             "LDM_STUCK_AFTER_S": "86400",
             "LDM_API_TIMEOUT_S": "120",
         },
@@ -160,6 +164,7 @@ def run_design(
                 j for j in cluster.list("batch/v1", "Job") if j["metadata"]["labels"].get("ldm.dev/owner") == "bench"
             ]
 
+        probe_jobs = int(catalog is None)  # this run's probe Job: one of the Jobs the operator creates
         if catalog is None:
             probe = _wait("the probe Job", lambda: [j for j in jobs() if _unit_arg(j)["kind"] == "probe"], 120)[0]
             run_unit(_unit_arg(probe))  # the real probe (one env): the sweep's catalog
@@ -181,6 +186,12 @@ def run_design(
             ramp_timeout,
         )
         deadline = time.monotonic() + ramp_timeout
+        # Until the operator has asked to create them all (its requests, counted by the emulator), no LIST: a LIST
+        # of thousands of Jobs every few seconds would load the single-threaded emulator the operator is timed on.
+        while cluster.emulator.counts_by_plural[("CREATE", "jobs")] < children + probe_jobs:
+            if time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
         while len(trials := [j for j in jobs() if _unit_arg(j)["kind"] == "trial"]) < children:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"only {len(trials)} of {children} trial Jobs after {ramp_timeout:.0f}s")

@@ -2,9 +2,10 @@
 
 Shared by the operator's kmock tests (`tests/integration/test_operator_kmock.py`) and `ldmctl bench operator`.
 kmock stores objects and serves list/watch/patch; `ApiServerEmulator` adds what the API server assigns on create
-(uid, resourceVersion, creationTimestamp, generateName), programmable rejections, and a count of the requests
-it serves by verb. kmock is a test dependency (`pip install -e '.[test]'`); importing this module without it
-raises ImportError with that hint.
+(uid, creationTimestamp, generateName), a resourceVersion on every change that a watch resumes from (kmock would
+send every object again on each reconnect), lookups by key instead of kmock's scan of every object, programmable
+rejections, and a count of the requests it serves by verb. kmock is a test dependency (`pip install -e '.[test]'`);
+importing this module without it raises ImportError with that hint.
 """
 
 from __future__ import annotations
@@ -23,11 +24,12 @@ import urllib.request
 import uuid
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 try:
     import aiohttp.web
     import kmock
+    from kmock._internal.aiobus import Bus
 except ImportError as exc:  # pragma: no cover  (the hint is the point)
     raise ImportError(
         f"the kmock API emulator is not installed ({exc}); install the test extras: "
@@ -42,7 +44,29 @@ ROOT = Path(__file__).resolve().parents[2]
 NS = "ml"
 TIMEOUT = 30.0
 CLIENT_AGENT = "ldm-emulator-client"  # the User-Agent of `Cluster.request`: not counted as the operator's
-REQUEST_HISTORY = 8  # requests kmock keeps (for its own assertions API; nothing here reads them)
+REQUEST_HISTORY = 2  # requests kmock keeps (for its own assertions API; nothing here reads them)
+WATCH_HISTORY = 100_000  # change events kept per resource for watches resuming from a resourceVersion
+
+
+class _VersionedBus(Bus[Any]):
+    """kmock's per-resource event bus, numbering what passes through it with the emulator's resourceVersions and
+    keeping the last `WATCH_HISTORY` events for watches that resume from one (`ApiServerEmulator._serve_watch`)."""
+
+    def __init__(self, emulator: ApiServerEmulator) -> None:
+        super().__init__()
+        self.emulator = emulator
+        self.history: collections.deque[tuple[int, dict[str, Any]]] = collections.deque(maxlen=WATCH_HISTORY)
+        self.evicted = 0  # the resourceVersion of the newest event no longer in `history`
+
+    async def put(self, item: Any) -> None:
+        # kmock publishes every change here, under its lock: the one place that sees them all, in order
+        if isinstance(item, dict) and isinstance(item.get("object"), dict):
+            self.emulator.revision += 1
+            item["object"].setdefault("metadata", {})["resourceVersion"] = str(self.emulator.revision)
+            if len(self.history) == self.history.maxlen:
+                self.evicted = self.history[0][0]
+            self.history.append((self.emulator.revision, item))
+        await super().put(item)
 
 
 class ApiServerEmulator(kmock.KubernetesEmulator):
@@ -62,11 +86,14 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
         # UPDATE (a PATCH or PUT), DELETE; and (verb, plural) → count
         self.counts: collections.Counter[str] = collections.Counter()
         self.counts_by_plural: collections.Counter[tuple[str, str]] = collections.Counter()
+        self.revision = 0  # the last resourceVersion given out (one counter for all kinds, as etcd's)
+        buses: Any = self._buses  # kmock's defaultdict of buses, one per resource, made on first use
+        buses.default_factory = lambda: _VersionedBus(self)
 
     async def _handle(self, request: Any) -> Any:
         # kmock keeps every request and matches each new one against that whole history before it answers: the
         # emulator would slow down quadratically (10,000 children: seconds per request). Keep the recent ones.
-        if len(self._requests) > 4 * REQUEST_HISTORY:
+        if len(self._requests) > 2 * REQUEST_HISTORY:
             del self._requests[:-REQUEST_HISTORY]
             for payload in self._payloads:
                 del payload._requests[:-REQUEST_HISTORY]
@@ -93,13 +120,62 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
                         status=code,
                     )
             if not meta.get("name") and meta.get("generateName"):
-                meta["name"] = meta["generateName"] + uuid.uuid4().hex[:5]
+                meta["name"] = meta["generateName"] + uuid.uuid4().hex[:10]  # kube-apiserver retries a taken name
             if request.namespace:
                 meta.setdefault("namespace", request.namespace)
             meta.setdefault("uid", str(uuid.uuid4()))
-            meta.setdefault("resourceVersion", "1")
             meta.setdefault("creationTimestamp", dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
         return await super()._handle(request)
+
+    def _KubernetesEmulator__get_obj(self, request: Any, strict: bool) -> Any:
+        # kmock finds the one object of a GET, create, patch or delete by scanning every object it stores (its
+        # private `__get_obj`): 10,000 children made each request cost milliseconds, and the emulator, not the
+        # operator, set the pace. An API server looks it up by key; so does this, under the key kmock stores.
+        if strict and request.resource is not None and request.name is not None:
+            key = (request.resource, request.namespace, request.name)
+            return self._objects[key] if key in self._objects else None
+        return super()._KubernetesEmulator__get_obj(request, strict)  # type: ignore[misc]
+
+    async def _serve_list(self, request: Any) -> Any:
+        # kmock answers resourceVersion "..."; the current one lets the client's watch resume from the list
+        revision = self.revision  # read first: events after it may also be in the list, none are lost
+        out: Any = await super()._serve_list(request)
+        out["metadata"]["resourceVersion"] = str(revision)
+        return out
+
+    async def _serve_watch(self, request: Any) -> Any:
+        # kmock ignores a watch's resourceVersion and sends every object as ADDED each time a client reconnects
+        # (10,000 Job bodies every few minutes). An API server sends only the changes after that version, or an
+        # ERROR 410 Gone when it no longer has them (the client then lists again); so does this.
+        since = str(request.params.get("resourceVersion") or "")
+        if not since.isdigit() or since == "0" or request.resource is None:  # from "any version": kmock's own
+            async for item in super()._serve_watch(request):
+                yield item
+            return
+        yield b""
+        bus = cast(_VersionedBus, self._buses[request.resource])
+        async with self._lock:  # kmock publishes under this lock: nothing slips between the history and the mark
+            marker = await bus.mark()
+            missed = [event for revision, event in bus.history if revision > int(since)]
+            gone = int(since) < bus.evicted
+        try:
+            if gone:
+                status = {"kind": "Status", "apiVersion": "v1", "status": "Failure", "reason": "Expired", "code": 410}
+                yield {"type": "ERROR", "object": {**status, "message": f"too old resource version: {since}"}}
+                return
+            for event in missed:
+                if self._watched(request, event):
+                    yield event
+            async for event in bus.stream(since=marker):
+                if self._watched(request, event):
+                    yield event
+        finally:
+            await bus.unmark(marker)
+
+    def _watched(self, request: Any, event: dict[str, Any]) -> bool:
+        meta = event.get("object", {}).get("metadata", {})
+        check = self._KubernetesEmulator__check  # type: ignore[attr-defined]
+        return bool(check(request, request.resource, meta.get("namespace"), meta.get("name"), strict=False))
 
 
 class Cluster:

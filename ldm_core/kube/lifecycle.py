@@ -7,6 +7,7 @@ attempt n failed and its backoff (`backoff_s · 2^(n)`) has elapsed, up to `max_
 from __future__ import annotations
 
 import datetime as dt
+import functools
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -40,12 +41,16 @@ def failure_reason(obj: dict[str, Any]) -> str:
     return f"{reason}: {message}" if message else reason
 
 
+@functools.lru_cache(maxsize=4096)  # children made together share their timestamps; passes read them again and again
+def timestamp(raw: str) -> dt.datetime:
+    """An RFC 3339 timestamp as the API server writes it ('…Z' or '…+00:00') → an aware datetime."""
+    return dt.datetime.fromisoformat(raw.replace("Z", "+00:00"))
+
+
 def _time(obj: dict[str, Any]) -> dt.datetime | None:
     cond = _true_conditions(obj).get("Failed", {})
     raw = cond.get("lastTransitionTime") or (obj.get("status") or {}).get("completionTime")
-    if not raw:
-        return None
-    return dt.datetime.fromisoformat(raw.replace("Z", "+00:00"))
+    return timestamp(raw) if raw else None
 
 
 def attempt_of(obj: dict[str, Any]) -> int:
@@ -167,7 +172,7 @@ def waiting_unready(obj: dict[str, Any], grace_s: float = 0.0, now: dt.datetime 
     created = (obj.get("metadata") or {}).get("creationTimestamp")
     if grace_s and created:
         now = now or dt.datetime.now(dt.UTC)
-        if (now - dt.datetime.fromisoformat(created.replace("Z", "+00:00"))).total_seconds() < grace_s:
+        if (now - timestamp(created)).total_seconds() < grace_s:
             return False
     state = child_state(obj)
     status = obj.get("status") or {}

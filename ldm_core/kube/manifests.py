@@ -8,6 +8,7 @@ restarts finds what exists instead of creating duplicates.
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import posixpath
 from typing import Any, TypeVar, cast
@@ -50,6 +51,7 @@ DISRUPTION_POLICY = {
 R = TypeVar("R", bound=Resource)  # `for_cluster` returns the kind it is given
 
 
+@functools.lru_cache(maxsize=65536)  # every pass looks up each of a sweep's (up to 10,000s of) units by its label
 def unit_label(unit_key: str) -> str:
     """A label value (≤63 chars, valid charset) that identifies a unit key uniquely."""
     return f"{dns_slug(unit_key, 52)}-{short_digest(unit_key, 10)}"

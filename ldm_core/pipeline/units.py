@@ -17,6 +17,7 @@ nothing); the planner then fails the owner with that reason instead of retrying.
 
 from __future__ import annotations
 
+import functools
 import json
 import traceback
 from collections.abc import Callable, Container, Mapping, Sequence
@@ -130,6 +131,7 @@ def probe_unit(library: EnvLibrary, storage: StorageRef) -> Unit:
     )
 
 
+@functools.lru_cache(maxsize=65536)  # a sweep's trials are planned again on every pass (10,000s of ids)
 def trial_id(env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
     """Deterministic, DNS-label-safe trial id, unique within its sweep (a changed budget is a new trial)."""
     ident = f"{env_id}|{candidate}|{seed}|{budget}|{num_envs}"

@@ -15,12 +15,13 @@ GroupVersion = Literal["ldm.dev/v1alpha1"]
 GROUP_VERSION = cast(GroupVersion, f"{API_GROUP}/{API_VERSION}")
 
 DNS_LABEL = r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$"
+_NOT_SLUG = re.compile(r"[^a-z0-9]+")
 
 
 def dns_slug(text: str, limit: int) -> str:
     """`text` lower-cased, every run of other characters than [a-z0-9] as one '-', cut to at most `limit`
     characters with no '-' at either end ("x" when nothing is left): a piece of a DNS-1123 name."""
-    slug = re.sub(r"[^a-z0-9]+", "-", text.lower()).strip("-")
+    slug = _NOT_SLUG.sub("-", text.lower()).strip("-")
     return slug[:limit].rstrip("-") or "x"
 
 

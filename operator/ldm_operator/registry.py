@@ -10,8 +10,9 @@ bodies are stored as the watch delivered them and must not be mutated by readers
 
 from __future__ import annotations
 
+import sys
 import threading
-from typing import Any
+from typing import Any, cast
 
 from ldm_core.kube.manifests import LABEL_OWNER_UID
 
@@ -28,12 +29,24 @@ def owner_uid(body: Body) -> str:
     return ""
 
 
-_CHILD_META = ("name", "namespace", "uid", "labels", "annotations", "ownerReferences", "creationTimestamp")
+_CHILD_META = ("name", "namespace", "uid", "labels", "annotations", "creationTimestamp")
+
+
+def _interned(value: Any) -> Any:
+    """`value` with every string in it (dict keys included) interned: each watch event's JSON is decoded on its
+    own, so 10,000 children would otherwise each hold their own copy of every label key, owner uid and
+    condition type. Roughly halves what a child costs in the registry."""
+    if isinstance(value, dict):
+        return {sys.intern(k): _interned(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_interned(v) for v in value]
+    return sys.intern(value) if isinstance(value, str) else value
 
 
 def slim(body: Body) -> Body:
-    """The part of a child a pass reads (identity, labels, annotations, owner, creation time, `spec.suspend`, status):
-    a Job's pod template (the unit's whole JSON argument) is most of its size and is never read back."""
+    """The part of a child a pass reads (identity, labels, annotations, creation time, `spec.suspend`, status),
+    strings interned: a Job's pod template (the unit's whole JSON argument) is most of its size and is never read
+    back, and its owner reference was checked when it was indexed (`owner_uid`)."""
     meta = body.get("metadata") or {}
     out: Body = {
         "apiVersion": body.get("apiVersion"),
@@ -43,7 +56,7 @@ def slim(body: Body) -> Body:
     }
     if "suspend" in (body.get("spec") or {}):
         out["spec"] = {"suspend": body["spec"]["suspend"]}
-    return out
+    return cast(Body, _interned(out))
 
 
 class Registry:

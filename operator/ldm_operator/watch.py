@@ -27,7 +27,7 @@ from typing import Any, cast
 import kopf
 
 from ldm_core.kube.crds import KIND_INFO
-from ldm_core.kube.lifecycle import retry_due_s, waiting_unready
+from ldm_core.kube.lifecycle import retry_due_s, timestamp, waiting_unready
 from ldm_core.kube.manifests import LABEL_OWNER_UID
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
@@ -159,11 +159,10 @@ def next_wake_s(
         if due is not None:
             wakes.append(due + 0.05)
     for child in children:
-        if waiting_unready(child, settings.stuck_after_s, now):
-            wakes.append(STUCK_RECHECK_S)
-        elif waiting_unready(child, 0.0, now):
-            created = dt.datetime.fromisoformat(child["metadata"]["creationTimestamp"].replace("Z", "+00:00"))
-            wakes.append(max(0.0, settings.stuck_after_s - (now - created).total_seconds()) + 0.05)
+        created = child["metadata"].get("creationTimestamp")
+        if created and waiting_unready(child, 0.0, now):  # stuck past the grace period: re-checked; else: at its end
+            age = (now - timestamp(created)).total_seconds()
+            wakes.append(STUCK_RECHECK_S if age >= settings.stuck_after_s else settings.stuck_after_s - age + 0.05)
     return min(wakes)
 
 

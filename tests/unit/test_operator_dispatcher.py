@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import json
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import pytest
 
@@ -191,6 +192,37 @@ def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(e
     assert events.marked == ["u-r", "u-s", "u-s"]  # new run: its own pass and its sweep's; then its phase
     send(watch.on_resource, "DELETED", run)
     assert events.marked[-2:] == ["forget:u-r", "u-s"]
+
+
+def test_the_registry_keeps_a_slim_copy_of_a_child_with_shared_strings():
+    def job(i: int) -> dict[str, Any]:  # decoded on its own, as each watch event is
+        doc = {
+            "apiVersion": "batch/v1",
+            "kind": "Job",
+            "metadata": {
+                "name": f"j{i}",
+                "namespace": "ml",
+                "uid": f"u-j{i}",
+                "labels": {LABEL_OWNER_UID: "u-s", LABEL_UNIT: f"trial-{i}", LABEL_ATTEMPT: "0"},
+                "ownerReferences": [{"uid": "u-s", "controller": True}],
+                "creationTimestamp": "2026-12-15T12:00:00Z",
+            },
+            "spec": {"suspend": False, "template": {"spec": {"containers": [{"args": ["--unit", "{...}"]}]}}},
+            "status": {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1},
+        }
+        return cast(dict[str, Any], json.loads(json.dumps(doc)))
+
+    reg = Registry()
+    for i in range(2):
+        assert reg.put_child(job(i))[0] == "u-s"
+    a, b = sorted(reg.children("Job", "u-s"), key=lambda c: c["metadata"]["name"])
+    assert a["spec"] == {"suspend": False}  # the pod template is not kept
+    assert "ownerReferences" not in a["metadata"]  # checked once, when indexed
+    assert a["metadata"]["labels"][LABEL_UNIT] == "trial-0" and a["status"] == job(0)["status"]
+    key_a = next(k for k in a["metadata"]["labels"] if k == LABEL_OWNER_UID)
+    key_b = next(k for k in b["metadata"]["labels"] if k == LABEL_OWNER_UID)
+    assert key_a is key_b and a["metadata"]["labels"][key_a] is b["metadata"]["labels"][key_b]
+    assert a["status"]["conditions"][0]["type"] is b["status"]["conditions"][0]["type"]
 
 
 def test_wake_ups_for_what_only_time_changes():
