@@ -12,7 +12,8 @@ minute and all requests per completed child; from each completion to the first s
 seconds; and the operator process's peak RSS (VmHWM). The pods' stuck check is switched off in both designs
 (the emulator has no pods); the operator keeps one watch connection for the whole run, and the bench LISTs the
 Jobs only once the emulator has counted the operator's N creates (the emulator is single-threaded: the bench
-must not load it while the operator is timed on it). Final line: JSON with the events figures, the same under `baseline`, and ratios.
+must not load it while the operator is timed on it). Final line: JSON with the events figures, the same under
+`baseline`, and ratios.
 """
 
 from __future__ import annotations
