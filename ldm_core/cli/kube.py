@@ -14,9 +14,11 @@ from ldm_core.cli.common import console, fail, out
 
 
 def _age(created: str | None) -> str:
+    from ldm_core.kube.lifecycle import timestamp
+
     if not created:
         return "-"
-    seconds = dt.datetime.now(dt.UTC) - dt.datetime.fromisoformat(created.replace("Z", "+00:00"))
+    seconds = dt.datetime.now(dt.UTC) - timestamp(created)
     s = int(seconds.total_seconds())
     return f"{s // 86400}d" if s >= 86400 else f"{s // 3600}h" if s >= 3600 else f"{s // 60}m" if s >= 60 else f"{s}s"
 

@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ldm_core.envs import wire
-from ldm_core.envs.launch import make_env, open_connection
+from ldm_core.envs.launch import list_request, make_env, open_connection
 from ldm_core.envs.libraries import get_library
 from ldm_core.envs.spaces import UnsupportedSpace, action_layout, is_image_space, leaf_spaces, obs_layout
 from ldm_core.layout import catalog_key
@@ -134,19 +134,7 @@ def probe_library(
         conn = open_connection(lib, isolation)
         try:
             catalog["server"] = conn.server_info
-            spec = lib.spec
-            ids = conn.call(
-                "list",
-                {
-                    "api": spec.api,
-                    "imports": spec.imports,
-                    "ids": spec.envIds,
-                    "prefix": spec.envPrefix,
-                    "regex": spec.envRegex,
-                    "exclude": spec.exclude,
-                    "max": min(spec.maxEnvs, max_envs or spec.maxEnvs),
-                },
-            )
+            ids = conn.call("list", list_request(lib, max_envs))
         finally:
             conn.close()
     except Exception as exc:  # install failure, server death, bad selection: reported in the catalog
