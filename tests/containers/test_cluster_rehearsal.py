@@ -156,7 +156,7 @@ def test_operator_image_runs_a_cartpole_sweep_to_succeeded(
             created = cluster.create(sweep)
             done = helpers.wait_for(
                 "the sweep to reach Succeeded",
-                lambda: helpers.phase_of(cluster, created, "Succeeded") or _failed(cluster, created),
+                lambda: helpers.phase_of(cluster, created, "Succeeded") or helpers.phase_of(cluster, created, "Failed"),
                 timeout=SWEEP_TIMEOUT_S,
             )
             assert (done.get("status") or {}).get("phase") == "Succeeded", json.dumps(done.get("status"), indent=1)
@@ -175,8 +175,3 @@ def test_operator_image_runs_a_cartpole_sweep_to_succeeded(
     store = open_store("s3://ldm/store", endpoint=s3_env["local_endpoint"])
     manifest = store.get_json(unit.done_key)
     assert "CartPole-v1" in json.dumps(manifest)
-
-
-def _failed(cluster: Any, obj: dict[str, Any]) -> dict[str, Any] | None:
-    current = cluster.get(obj["apiVersion"], obj["kind"], obj["metadata"]["name"])
-    return current if (current.get("status") or {}).get("phase") == "Failed" else None

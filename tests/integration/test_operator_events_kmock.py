@@ -20,17 +20,27 @@ import pytest
 pytest.importorskip("kmock")
 pytest.importorskip("kopf")
 
-from ldm_core.kube.emulator import NS, ROOT, Cluster, Operator, wait_for
+from test_operator_kmock import children, phase_of, resource
+
+from ldm_core.kube.emulator import ROOT, Cluster, Operator, wait_for
 from ldm_core.kube.manifests import LABEL_OWNER_UID
 from ldm_core.specs import GROUP_VERSION
 
 
+def _cartpole_run(cluster: Cluster, name: str, tmp_path: Path) -> dict[str, Any]:
+    """A RefPolicyRun of one small CartPole unit (one Job), as created."""
+    spec = {
+        "library": "classic-control",
+        "envId": "CartPole-v1",
+        "candidate": "C1",
+        "budget": 64,
+        "storage": {"uri": str(tmp_path / "store")},
+    }
+    return cluster.create(resource("RefPolicyRun", name, spec))
+
+
 def _owned_jobs(cluster: Cluster, owner: dict[str, Any]) -> list[dict[str, Any]]:
-    return [
-        {**j, "apiVersion": "batch/v1", "kind": "Job"}
-        for j in cluster.list("batch/v1", "Job")
-        if any(r["uid"] == owner["metadata"]["uid"] for r in j["metadata"].get("ownerReferences", []))
-    ]
+    return children(cluster, "batch/v1", "Job", owner)
 
 
 def _operator_requests(cluster: Cluster) -> dict[tuple[str, str], int]:
@@ -42,25 +52,12 @@ def _new(before: dict[tuple[str, str], int], after: dict[tuple[str, str], int]) 
 
 
 def test_steady_state_lists_nothing_and_skips_unchanged_status(cluster: Cluster, operator: Operator, tmp_path: Path):
-    run = cluster.create(
-        {
-            "apiVersion": GROUP_VERSION,
-            "kind": "RefPolicyRun",
-            "metadata": {"name": "steady", "namespace": NS},
-            "spec": {
-                "library": "classic-control",
-                "envId": "CartPole-v1",
-                "candidate": "C1",
-                "budget": 64,
-                "storage": {"uri": str(tmp_path / "store")},
-            },
-        }
-    )
+    run = _cartpole_run(cluster, "steady", tmp_path)
     (job,) = wait_for("the run's Job", lambda: _owned_jobs(cluster, run))
     assert job["metadata"]["labels"][LABEL_OWNER_UID] == run["metadata"]["uid"]  # what the watches select on
     wait_for(
         "phase Running",
-        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status") or {}).get("phase") == "Running",
+        lambda: phase_of(cluster, run, "Running"),
     )
     # event handlers put no finalizer on the resource (Kopf's timers did): deleting it never waits on us
     assert not cluster.get(GROUP_VERSION, "RefPolicyRun", "steady")["metadata"].get("finalizers")
@@ -78,7 +75,7 @@ def test_steady_state_lists_nothing_and_skips_unchanged_status(cluster: Cluster,
     cluster.patch_status(job, {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
     wait_for(
         "the run's new status",
-        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "steady").get("status") or {}).get("phase") == "Failed",
+        lambda: phase_of(cluster, run, "Failed"),
     )  # succeeded without its result
     acted = _new(before, _operator_requests(cluster))
     assert acted.get(("UPDATE", "refpolicyruns")) == 1, acted
@@ -90,20 +87,7 @@ def test_a_child_made_before_the_owner_uid_label_is_labelled_and_adopted(
 ):
     """Upgrade from an operator that did not label children by owner uid: the watches cannot see such a child, so
     the create's 409 makes the operator label it (one PATCH), after which it is indexed like its own."""
-    run = cluster.create(
-        {
-            "apiVersion": GROUP_VERSION,
-            "kind": "RefPolicyRun",
-            "metadata": {"name": "legacy", "namespace": NS},
-            "spec": {
-                "library": "classic-control",
-                "envId": "CartPole-v1",
-                "candidate": "C1",
-                "budget": 64,
-                "storage": {"uri": str(tmp_path / "store")},
-            },
-        }
-    )
+    run = _cartpole_run(cluster, "legacy", tmp_path)
     (job,) = wait_for("the run's Job", lambda: _owned_jobs(cluster, run))
     operator.stop("kill")
     try:
@@ -127,7 +111,7 @@ def test_a_child_made_before_the_owner_uid_label_is_labelled_and_adopted(
     cluster.patch_status(labelled[0], {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
     wait_for(
         "its completion seen through the watch",
-        lambda: (cluster.get(GROUP_VERSION, "RefPolicyRun", "legacy").get("status") or {}).get("phase") == "Failed",
+        lambda: phase_of(cluster, run, "Failed"),
     )
 
 
