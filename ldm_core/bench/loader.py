@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from ldm_core.bench.paired import load_average
 from ldm_core.data.cache import shard_source
 from ldm_core.data.schema import RunManifest, RunStats, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
@@ -321,7 +322,7 @@ def bench_loader(
             cache_dir = str(tmp / "cache") if s3 else None
             cache_gb = dataset_gb / 2  # S3: the cache holds half the dataset, so it evicts and refetches
             common = (seconds, cache_dir, cache_gb, buffer_mb)
-            load_before = os.getloadavg()[0]
+            load_before = load_average()[0]
             big = _child(_measure_streaming, (store.url(dataset_key("bench")), endpoint, context, batch, *common, True))
             ref = _child(_measure_streaming, (ref_uri, endpoint, context, batch, *common, False))
             reused = _child(
@@ -338,7 +339,7 @@ def bench_loader(
                         base_store.put_bytes(key, store.get_bytes(key))
             base_uri = write_dataset_manifest(base_store, "bench-base", manifests[:base_runs])
             base = _child(_measure_in_memory, (base_uri, context, batch, seconds))
-            load_after = os.getloadavg()[0]
+            load_after = load_average()[0]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {
@@ -357,7 +358,7 @@ def bench_loader(
         "cpu_s_per_million_transitions": round(big["cpu_s_per_million"], 3),
         "baseline_cpu_s_per_million_transitions": round(base["cpu_s_per_million"], 3),
         "cpu_s_per_million_transitions_reuse4": round(reused["cpu_s_per_million"], 3),
-        "load_average": [round(load_before, 2), round(load_after, 2)],
+        "load_average": [load_before, load_after],
         "cpus": os.cpu_count(),
         "loader_transitions_per_s_reuse4": round(reused["transitions_per_s"]),
         "bytes_per_transition_reuse4": round(reused["bytes_per_transition"], 1),

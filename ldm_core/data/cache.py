@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Protocol
 
 from ldm_core.data.schema import ShardInfo
-from ldm_core.data.shards import ShardError, check_digest
+from ldm_core.data.shards import ShardError, check_digest, check_sha256
 from ldm_core.storage import LocalStore, ObjectNotFound, Store
 
 DEFAULT_CACHE_GB = 100.0
@@ -188,8 +188,7 @@ class InPlaceShards:
                 size = fh.tell()
         except FileNotFoundError:
             raise ShardError(f"shard {self.store.url(shard.key)} is missing") from None
-        if digest != shard.sha256:
-            check_digest(self.store, shard, path.read_bytes())  # raises ShardError naming the object
+        check_sha256(self.store, shard, digest)
         with self._lock:
             self._checked[shard.key] = path
             self.stats.read_bytes += size

@@ -226,7 +226,11 @@ def write_stream(
 
 def check_digest(store: Store, shard: ShardInfo, data: bytes) -> None:
     """Raise `ShardError` naming the object when `data` does not have the sha256 the manifest lists for it."""
-    digest = hashlib.sha256(data).hexdigest()
+    check_sha256(store, shard, hashlib.sha256(data).hexdigest())
+
+
+def check_sha256(store: Store, shard: ShardInfo, digest: str) -> None:
+    """Raise `ShardError` naming the object when `digest` (hex) is not the sha256 the manifest lists for it."""
     if digest != shard.sha256:
         raise ShardError(f"shard {store.url(shard.key)} is corrupt: sha256 {digest} != manifest {shard.sha256}")
 

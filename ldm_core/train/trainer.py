@@ -198,12 +198,13 @@ class Trainer:
             "fingerprint": self._fingerprint(),
         }
         save_checkpoint(self.store, self.step, state, self.spec.keepCheckpoints)
-        if progress.is_due(self.spec.evaluateEvery, self.step) and progress.snapshots_only():
-            progress.save_snapshot(self.model, self.store, self.step)  # the executor plans its evaluation
-        elif progress.is_due(self.spec.evaluateEvery, self.step):  # evaluated in another process; training goes on
-            self.evaluations.append(
-                progress.launch(progress.resource_json(self.spec, "progress"), self.model, self.store, self.step)
-            )
+        if progress.is_due(self.spec.evaluateEvery, self.step):
+            if progress.snapshots_only():
+                progress.save_snapshot(self.model, self.store, self.step)  # the executor plans its evaluation
+            else:  # evaluated in another process; training goes on
+                self.evaluations.append(
+                    progress.launch(progress.resource_json(self.spec, "progress"), self.model, self.store, self.step)
+                )
 
     # ------------------------------------------------------------------------------------------- steps
     def _lr(self, step: int) -> float:
@@ -301,7 +302,8 @@ class Trainer:
                 raise RuntimeError(
                     f"evaluation during training failed at steps {sorted(failed)}: {next(iter(failed.values()))}"
                 )
-            if (self.evaluations or self.store.list(layout.PROGRESS)) and not progress.snapshots_only():
+            # snapshots only (a cluster): the executor writes the report; no listing of the store for it here
+            if not progress.snapshots_only() and (self.evaluations or self.store.list(layout.PROGRESS)):
                 summary["progress"] = progress.write_progress_report(
                     self.store, posixpath.basename(self.store.uri.rstrip("/"))
                 )
