@@ -66,6 +66,7 @@ class Decision:
     attempt: int = 0
     reason: str = ""
     state: ChildState = "Pending"
+    retry_in_s: float | None = None  # a failed attempt's backoff left before its retry (0.0: due now)
 
 
 def decide(
@@ -86,24 +87,17 @@ def decide(
         return Decision("failed", n, f"failed {n + 1} times; last: {reason}", state=state)
     failed_at = _time(latest)
     now = now or dt.datetime.now(dt.UTC)
-    if failed_at is not None and (now - failed_at).total_seconds() < backoff_s * 2**n:
-        return Decision("wait", n, f"retrying after backoff; last: {reason}", state="Running")
-    return Decision("create", n + 1, reason, state="Running")
+    left = None if failed_at is None else backoff_s * 2**n - (now - failed_at).total_seconds()
+    if left is not None and left > 0:
+        return Decision("wait", n, f"retrying after backoff; last: {reason}", state="Running", retry_in_s=left)
+    return Decision("create", n + 1, reason, state="Running", retry_in_s=None if left is None else 0.0)
 
 
 def retry_due_s(
     attempts: list[dict[str, Any]], max_retries: int, backoff_s: float, now: dt.datetime | None = None
 ) -> float | None:
     """Seconds until `decide` turns a unit's backoff wait into a retry (None when it is not waiting one out)."""
-    if not attempts:
-        return None
-    latest = max(attempts, key=attempt_of)
-    n = attempt_of(latest)
-    failed_at = _time(latest)
-    if child_state(latest) != "Failed" or n >= max_retries or failed_at is None:
-        return None
-    now = now or dt.datetime.now(dt.UTC)
-    return max(0.0, backoff_s * 2**n - (now - failed_at).total_seconds())
+    return decide(attempts, max_retries, backoff_s, now).retry_in_s
 
 
 def set_condition(

@@ -92,6 +92,12 @@ def pod_selector(child: dict[str, Any]) -> str:
     return ",".join(f"{k}={labels[k]}" for k in (LABEL_KIND, LABEL_OWNER, LABEL_UNIT, LABEL_ATTEMPT) if k in labels)
 
 
+def controlled_by(obj: dict[str, Any], uid: str) -> bool:
+    """Whether `obj`'s controller owner reference points at the resource with uid `uid`."""
+    refs = (obj.get("metadata") or {}).get("ownerReferences") or []
+    return any(r.get("uid") == uid and r.get("controller") for r in refs)
+
+
 def owner_reference(owner: dict[str, Any]) -> dict[str, Any]:
     """The controller owner reference pointing at `owner` (a resource body with metadata.uid)."""
     meta = owner["metadata"]

@@ -27,17 +27,10 @@ RunFn = Callable[[str], float | None]
 class Dispatcher:
     """Runs `run(key)` for dirty keys in `workers` threads, one pass per key at a time, coalescing marks."""
 
-    def __init__(
-        self,
-        run: RunFn,
-        workers: int = 4,
-        error_backoff_s: float = 5.0,
-        thread_wrapper: Callable[[Callable[[], None]], Callable[[], None]] | None = None,
-    ) -> None:
+    def __init__(self, run: RunFn, workers: int = 4, error_backoff_s: float = 5.0) -> None:
         self._run = run
         self._workers = workers
         self._error_backoff_s = error_backoff_s
-        self._wrap = thread_wrapper or (lambda fn: fn)
         self._cond = threading.Condition()
         self._queue: deque[str] = deque()  # dirty keys not running, in arrival order
         self._queued: set[str] = set()
@@ -52,10 +45,10 @@ class Dispatcher:
     def start(self) -> None:
         """Start the worker threads (and the timer thread)."""
         for i in range(self._workers):
-            t = threading.Thread(target=self._wrap(self._work), name=f"ldm-pass-{i}", daemon=True)
+            t = threading.Thread(target=self._work, name=f"ldm-pass-{i}", daemon=True)
             t.start()
             self._threads.append(t)
-        t = threading.Thread(target=self._wrap(self._tick), name="ldm-wakeups", daemon=True)
+        t = threading.Thread(target=self._tick, name="ldm-wakeups", daemon=True)
         t.start()
         self._threads.append(t)
 

@@ -16,11 +16,11 @@ import kopf
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.settings import ClusterSettings
+from ldm_core.pipeline.machine import TERMINAL
 from ldm_core.specs import API_GROUP, API_VERSION
 from ldm_operator.kube import FINALIZER
 from ldm_operator.reconcile import Outcome, run_pass, status_of
 
-TERMINAL = ("Succeeded", "Failed")
 SETTINGS = ClusterSettings.from_env()
 INTERVAL_S = SETTINGS.operator_interval
 # A pass makes a handful of API calls, each bounded by api_timeout_s, plus storage reads: past this the

@@ -20,7 +20,7 @@ import kubernetes
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.lifecycle import pod_problem, waiting_unready
-from ldm_core.kube.manifests import LABEL_OWNER_UID, pod_selector
+from ldm_core.kube.manifests import LABEL_OWNER_UID, controlled_by, pod_selector
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
 
@@ -68,6 +68,11 @@ def _batch() -> kubernetes.client.BatchV1Api:
     return kubernetes.client.BatchV1Api(api_client())
 
 
+def _job_dict(job: Any) -> dict[str, Any]:
+    """A batch/v1 Job as the client returns it (a V1Job model, without kind and apiVersion) → its JSON dict."""
+    return {"kind": "Job", "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
+
+
 def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
     """Create `obj` unless it exists; returns (the object as stored, whether this call created it)."""
     kind = obj["kind"]
@@ -77,7 +82,7 @@ def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:
         if kind == "Job":
             # the stubs want a V1Job; the client serialises a dict body as it is (what we render)
             job = _batch().create_namespaced_job(ns, obj, _request_timeout=timeout())  # type: ignore[arg-type]
-            return {"kind": kind, "apiVersion": obj["apiVersion"], **api_client().sanitize_for_serialization(job)}, True
+            return _job_dict(job), True
         group, version, plural = PLURALS[kind]
         created = _objects().create_namespaced_custom_object(
             group, version, ns, plural, obj, _request_timeout=timeout()
@@ -95,16 +100,12 @@ def _label_owner_uid(existing: dict[str, Any], rendered: dict[str, Any]) -> dict
     when its controller owner is the one `rendered` names; returns the child as it is now."""
     uid = (rendered["metadata"].get("labels") or {}).get(LABEL_OWNER_UID)
     meta = existing.get("metadata") or {}
-    if (
-        not uid
-        or (meta.get("labels") or {}).get(LABEL_OWNER_UID)
-        or not any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or [])
-    ):
+    if not uid or (meta.get("labels") or {}).get(LABEL_OWNER_UID) or not controlled_by(existing, uid):
         return existing
     patch = {"metadata": {"labels": {LABEL_OWNER_UID: uid}}}
     if existing["kind"] == "Job":
         job = _batch().patch_namespaced_job(meta["name"], meta["namespace"], patch, _request_timeout=timeout())
-        return {"kind": "Job", "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
+        return _job_dict(job)
     group, version, plural = PLURALS[existing["kind"]]
     return cast(
         dict[str, Any],
@@ -136,7 +137,7 @@ def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
     try:
         if kind == "Job":
             job = _batch().read_namespaced_job(name, namespace, _request_timeout=timeout())
-            return {"kind": kind, "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
+            return _job_dict(job)
         group, version, plural = PLURALS[kind]
         return cast(
             dict[str, Any],
@@ -163,14 +164,7 @@ def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
             group, version, meta["namespace"], plural, label_selector=selector, _request_timeout=timeout()
         )
         items = cast(dict[str, Any], objects).get("items", [])
-    return [
-        o
-        for o in items
-        if any(
-            r.get("uid") == meta["uid"] and r.get("controller")
-            for r in o.get("metadata", {}).get("ownerReferences") or []
-        )
-    ]
+    return [o for o in items if controlled_by(o, meta["uid"])]
 
 
 def post_event(body: dict[str, Any], type_: str, reason: str, message: str) -> None:
@@ -242,6 +236,7 @@ def pod_problems(child: dict[str, Any]) -> tuple[str, str]:
 
 
 _checked: dict[str, tuple[float, tuple[str, str]]] = {}  # child uid → (when its pods were looked at, result)
+STUCK_RECHECK_S = 30.0  # how often `stuck` lists a stuck child's pods again
 _checked_lock = threading.Lock()
 
 
@@ -249,7 +244,7 @@ def stuck(
     children_: list[dict[str, Any]],
     grace_s: float,
     limit: int = 1,
-    recheck_s: float = 30.0,
+    recheck_s: float = STUCK_RECHECK_S,
 ) -> tuple[str, str]:
     """(reason, message) of the first child whose pods cannot make progress, or ("", "").
 

@@ -14,7 +14,7 @@ import sys
 import threading
 from typing import Any, cast
 
-from ldm_core.kube.manifests import LABEL_OWNER_UID
+from ldm_core.kube.manifests import LABEL_OWNER_UID, controlled_by
 
 Body = dict[str, Any]
 
@@ -22,11 +22,8 @@ Body = dict[str, Any]
 def owner_uid(body: Body) -> str:
     """The uid of the LDM resource that owns `body`: its `ldm.dev/owner-uid` label, confirmed by its controller
     owner reference (a label alone could be copied onto a foreign object); "" when it has no such owner."""
-    meta = body.get("metadata") or {}
-    uid = (meta.get("labels") or {}).get(LABEL_OWNER_UID, "")
-    if uid and any(r.get("uid") == uid and r.get("controller") for r in meta.get("ownerReferences") or []):
-        return str(uid)
-    return ""
+    uid = ((body.get("metadata") or {}).get("labels") or {}).get(LABEL_OWNER_UID, "")
+    return str(uid) if uid and controlled_by(body, uid) else ""
 
 
 _CHILD_META = ("name", "namespace", "uid", "labels", "annotations", "creationTimestamp")
@@ -121,20 +118,20 @@ class Registry:
             return list(self._resources.values())
 
     # --- their children ------------------------------------------------------------------------------------
-    def put_child(self, body: Body) -> tuple[str, Body | None]:
-        """Record a child's latest body (`slim`) under its owner; returns (the owner's uid, the body it replaces).
-        A body without an owner (see `owner_uid`) is ignored: ("", None)."""
+    def put_child(self, body: Body) -> tuple[str, bool]:
+        """Record a child's latest body (`slim`) under its owner; returns (the owner's uid, whether what is kept of
+        it changed). A body without an owner (see `owner_uid`) is ignored: ("", False)."""
         owner = owner_uid(body)
         uid = body["metadata"].get("uid", "")
         if not owner or not uid:
-            return "", None
+            return "", False
         body = slim(body)
         with self._lock:
             group = self._children.setdefault((body["kind"], owner), {})
             old = group.get(uid)
             group[uid] = body
             self._child_owner[uid] = (body["kind"], owner)
-        return owner, old
+        return owner, old != body
 
     def drop_child(self, body: Body) -> str:
         """Forget a deleted child; returns its owner's uid ("" when it was not recorded)."""
@@ -153,11 +150,6 @@ class Registry:
         """The children of `kind` owned by the resource with uid `owner` (a snapshot)."""
         with self._lock:
             return list(self._children.get((kind, owner), {}).values())
-
-    def counts(self) -> dict[str, int]:
-        """How many resources and children are indexed (for logs and the bench)."""
-        with self._lock:
-            return {"resources": len(self._resources), "children": len(self._child_owner)}
 
 
 REGISTRY = Registry()

@@ -30,17 +30,16 @@ from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.lifecycle import retry_due_s, timestamp, waiting_unready
 from ldm_core.kube.manifests import LABEL_OWNER_UID
 from ldm_core.kube.settings import ClusterSettings
+from ldm_core.pipeline.machine import TERMINAL
 from ldm_core.specs import API_GROUP, API_VERSION
 from ldm_operator import kube
 from ldm_operator.dispatcher import Dispatcher
 from ldm_operator.planning import UnitStates
 from ldm_operator.reconcile import Outcome, run_pass, status_of
-from ldm_operator.registry import REGISTRY, Body, slim
+from ldm_operator.registry import REGISTRY, Body
 
 log = logging.getLogger("ldm_operator.watch")
-TERMINAL = ("Succeeded", "Failed")
-CHILD_KINDS = {"Job": ("batch", "v1", "jobs"), "PyTorchJob": ("kubeflow.org", "v1", "pytorchjobs")}
-STUCK_RECHECK_S = 30.0  # kube.stuck's own re-check period of a stuck child's pods
+CHILD_KINDS = {kind: kube.PLURALS[kind] for kind in ("Job", "PyTorchJob")}
 
 SETTINGS = ClusterSettings.from_env()
 DISPATCHER: Dispatcher | None = None
@@ -131,19 +130,12 @@ async def on_child(event: kopf.RawEvent, **_: Any) -> None:
     if event["type"] == "DELETED":
         _mark(REGISTRY.drop_child(body))
         return
-    owner, old = REGISTRY.put_child(body)
-    if owner and old != slim(body):  # a re-listed, unchanged child (after a watch reconnect) changes nothing
+    owner, changed = REGISTRY.put_child(body)
+    if owner and changed:  # a re-listed, unchanged child (after a watch reconnect) changes nothing
         _mark(owner)
 
 
 # --- the pass (in the dispatcher's worker threads) ----------------------------------------------------------
-def _index_created(obj: Body) -> None:
-    """A child a pass created (or found existing): indexed now, not only when its watch event comes (which then
-    finds it unchanged and triggers nothing)."""
-    if obj.get("kind") in CHILD_KINDS or obj.get("kind") in KIND_INFO:
-        REGISTRY.put_child(obj)
-
-
 def next_wake_s(
     body: Body, outcome: Outcome, children: list[Body], settings: ClusterSettings, now: dt.datetime | None = None
 ) -> float | None:
@@ -162,7 +154,7 @@ def next_wake_s(
         created = child["metadata"].get("creationTimestamp")
         if created and waiting_unready(child, 0.0, now):  # stuck past the grace period: re-checked; else: at its end
             age = (now - timestamp(created)).total_seconds()
-            wakes.append(STUCK_RECHECK_S if age >= settings.stuck_after_s else settings.stuck_after_s - age + 0.05)
+            wakes.append(kube.STUCK_RECHECK_S if age >= settings.stuck_after_s else settings.stuck_after_s - age + 0.05)
     return min(wakes)
 
 
@@ -181,7 +173,8 @@ def reconcile(uid: str) -> float | None:
     created: list[Body] = []
 
     def index_created(obj: Body, new: bool) -> None:
-        _index_created(obj)
+        # indexed now, not only when its watch event comes (which then finds it unchanged and triggers nothing)
+        REGISTRY.put_child(obj)
         if new:
             created.append(obj)
 

@@ -19,7 +19,7 @@ pytest.importorskip("kopf")
 
 from ldm_core.kube.manifests import LABEL_ATTEMPT, LABEL_OWNER_UID, LABEL_UNIT
 from ldm_core.kube.settings import ClusterSettings
-from ldm_operator import watch
+from ldm_operator import kube, watch
 from ldm_operator.dispatcher import Dispatcher
 from ldm_operator.reconcile import Outcome
 from ldm_operator.registry import Registry
@@ -249,6 +249,6 @@ def test_wake_ups_for_what_only_time_changes():
     assert watch.next_wake_s(body, running, [failed], s, now) == pytest.approx(20.05)  # backoff 30 s, 10 s gone
     pending = job(0, 45, {})
     assert watch.next_wake_s(body, running, [pending], s, now) == pytest.approx(15.05)  # grace runs out
-    assert watch.next_wake_s(body, running, [job(0, 120, {})], s, now) == watch.STUCK_RECHECK_S
+    assert watch.next_wake_s(body, running, [job(0, 120, {})], s, now) == kube.STUCK_RECHECK_S
     pj = _resource("PretrainJob", "pj", "u-pj", {})
     assert watch.next_wake_s(pj, running, [], s, now) == 10.0  # training progress lives in storage
