@@ -31,7 +31,6 @@ import contextlib
 import math
 import multiprocessing as mp
 import os
-import resource
 import shutil
 import tempfile
 import time
@@ -42,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from ldm_core.bench.paired import load_average
+from ldm_core.bench.paired import load_average, peak_rss_mb
 from ldm_core.data.cache import shard_source
 from ldm_core.data.schema import RunManifest, RunStats, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
@@ -149,14 +148,6 @@ def write_bench_dataset(
     return manifests
 
 
-def _peak_rss_mb() -> float:
-    """This process's peak RSS (VmHWM: ru_maxrss would carry the parent's over fork + exec)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # non-Linux: KiB
-
-
 def _windows(
     uri: str,
     endpoint: str | None,
@@ -222,7 +213,7 @@ def _measure_streaming(
         "cpu_s_per_million": cpu / max(n, 1) * 1e6,
         "startup_s": startup,
         "warmup_s": t1 - t0,
-        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_mb": peak_rss_mb(),
         "cache_hit_rate": hits / (hits + misses) if (hits + misses) and cache_dir else None,
         "bytes_per_transition": (w.source.stats.read_bytes - stats0[2]) / max(n, 1),
         "epochs": w.epoch,
@@ -252,7 +243,7 @@ def _measure_in_memory(uri: str, context: int, batch: int, seconds: float) -> di
     return {
         "transitions_per_s": n / (time.perf_counter() - t0),
         "cpu_s_per_million": (time.process_time() - cpu0) / max(n, 1) * 1e6,
-        "peak_rss_mb": _peak_rss_mb(),
+        "peak_rss_mb": peak_rss_mb(),
     }
 
 

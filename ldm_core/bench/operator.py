@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ldm_core.bench.paired import peak_rss_mb
+
 QUICK = {"children": 50, "rate": 5.0, "duration": 6.0}
 PROGRESS = re.compile(r"trials (\d+)/(\d+)")
 
@@ -34,13 +36,6 @@ PROGRESS = re.compile(r"trials (\d+)/(\d+)")
 def _unit_arg(job: dict[str, Any]) -> dict[str, Any]:
     args = job["spec"]["template"]["spec"]["containers"][0]["args"]
     return dict(json.loads(args[args.index("--unit") + 1]))
-
-
-def _peak_rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return round(int(line.split()[1]) / 1024, 1)
-    return 0.0
 
 
 def _percentile(values: list[float], q: float) -> float:
@@ -95,12 +90,6 @@ class _StatusWatch(threading.Thread):
             self.stop.wait(0.05)
 
 
-def _wait(what: str, probe: Any, timeout: float) -> Any:
-    from ldm_core.kube.emulator import wait_for
-
-    return wait_for(what, probe, timeout)
-
-
 def run_design(
     mode: str,
     children: int,
@@ -114,7 +103,7 @@ def run_design(
     """Measure one design (`events` or `poll`) → its figures, and under `catalog` the probe's (key, catalog).
 
     With `catalog` (from an earlier design's run) the store already holds it and no probe Job is made."""
-    from ldm_core.kube.emulator import NS, Cluster, Operator
+    from ldm_core.kube.emulator import NS, Cluster, Operator, wait_for
     from ldm_core.pipeline.units import Unit, run_unit
     from ldm_core.specs import GROUP_VERSION
     from ldm_core.storage import open_store
@@ -138,7 +127,7 @@ def run_design(
     )
     try:
         op.start()
-        _wait("the operator's liveness endpoint", op.alive, 60)
+        wait_for("the operator's liveness endpoint", op.alive, 60)
         t_start = time.monotonic()
         if catalog is not None:
             open_store(store).put_json(catalog["key"], catalog["catalog"])
@@ -167,7 +156,7 @@ def run_design(
 
         probe_jobs = int(catalog is None)  # this run's probe Job: one of the Jobs the operator creates
         if catalog is None:
-            probe = _wait("the probe Job", lambda: [j for j in jobs() if _unit_arg(j)["kind"] == "probe"], 120)[0]
+            probe = wait_for("the probe Job", lambda: [j for j in jobs() if _unit_arg(j)["kind"] == "probe"], 120)[0]
             run_unit(_unit_arg(probe))  # the real probe (one env): the sweep's catalog
             key = _unit_arg(probe)["done_key"]
             catalog = {"key": key, "catalog": open_store(store).get_json(key)}
@@ -179,7 +168,7 @@ def run_design(
         progress(f"[{mode}] catalog in storage; waiting for {children} trial Jobs")
         ramp_timeout = 600 + children * 0.2
         # The pass that creates the trial Jobs writes 'trials 0/N' after them: poll that (a GET), not the Job list.
-        _wait(
+        wait_for(
             "the sweep's status 'trials 0/N'",
             lambda: PROGRESS.search(
                 str((cluster.get(GROUP_VERSION, "CandidateSweep", "bench").get("status") or {}).get("progress", ""))
@@ -218,7 +207,7 @@ def run_design(
                 {"conditions": [{"type": "Complete", "status": "True", "lastTransitionTime": when}], "succeeded": 1},
             )
             finished.append(time.monotonic())
-        _wait(f"the status showing {count} trials done", lambda: watcher.done >= count, 120 + 3 * interval)
+        wait_for(f"the status showing {count} trials done", lambda: watcher.done >= count, 120 + 3 * interval)
         t1 = time.monotonic()
         after = dict(cluster.emulator.counts)
         watcher.stop.set()
@@ -226,7 +215,7 @@ def run_design(
         window_min = (t1 - t0) / 60
         delta = {k: after.get(k, 0) - before.get(k, 0) for k in set(after) | set(before)}
         latencies = [watcher.shown[k + 1] - finished[k] for k in range(count) if k + 1 in watcher.shown]
-        rss = _peak_rss_mb(op.proc.pid) if op.proc else 0.0
+        rss = round(peak_rss_mb(op.proc.pid), 1) if op.proc else 0.0
         return {
             "children": children,
             "completed": count,

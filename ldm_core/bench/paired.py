@@ -16,9 +16,11 @@ measured means: rerun on a quieter machine, or with more pairs).
 from __future__ import annotations
 
 import os
+import resource
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 DEFAULT_PAIRS = 5
 
@@ -26,6 +28,15 @@ DEFAULT_PAIRS = 5
 def load_average() -> list[float]:
     """The 1, 5 and 15 minute load averages (rounded), as /proc/loadavg gives them."""
     return [round(x, 2) for x in os.getloadavg()]
+
+
+def peak_rss_mb(pid: int | None = None) -> float:
+    """The peak RSS in MB (VmHWM) of process `pid`, this one by default (ru_maxrss would carry the parent's over
+    fork + exec)."""
+    for line in Path(f"/proc/{pid or 'self'}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 if pid is None else 0.0  # non-Linux: KiB
 
 
 @dataclass
