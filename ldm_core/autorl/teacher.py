@@ -47,10 +47,14 @@ def save_policy(model: Any, store: Store, run_id: str) -> str:
     return key
 
 
-def _serialized_keys(blob: bytes) -> list[str]:
-    """The entries of an SB3 zip's `data` JSON that SB3 would unpickle."""
+def _zip_data(blob: bytes) -> dict[str, Any]:
+    """The `data` JSON of an SB3 zip (what SB3 writes beside the weights), read as JSON only."""
     with zipfile.ZipFile(io.BytesIO(blob)) as z:
-        data = json.loads(z.read("data").decode())
+        return dict(json.loads(z.read("data").decode()))
+
+
+def _serialized_keys(data: dict[str, Any]) -> list[str]:
+    """The entries of an SB3 zip's `data` JSON that SB3 would unpickle."""
     return [k for k, v in data.items() if isinstance(v, dict) and ":serialized:" in v]
 
 
@@ -84,10 +88,9 @@ def policy_observation_space(observation_space: spaces.Space, learner_wrappers: 
     return VecTransposeImage.transpose_space(cast(spaces.Box, space)) if channel_last(space) else space
 
 
-def _saved_shape(blob: bytes) -> list[int] | None:
+def _saved_shape(data: dict[str, Any]) -> list[int] | None:
     """The observation shape SB3 wrote beside its pickled space in the zip's `data` JSON (None if absent)."""
-    with zipfile.ZipFile(io.BytesIO(blob)) as z:
-        shape = json.loads(z.read("data").decode()).get("observation_space", {}).get("_shape")
+    shape = data.get("observation_space", {}).get("_shape")
     return list(shape) if isinstance(shape, list) else None
 
 
@@ -111,7 +114,8 @@ def load_policy(
     blob = store.get_bytes(run_policy_key(run_id))
     cand = get_candidate(candidate)
     trained_space = policy_observation_space(observation_space, learner_wrappers)
-    saved = _saved_shape(blob)
+    data = _zip_data(blob)
+    saved = _saved_shape(data)
     if saved is not None and trained_space.shape is not None and saved != list(trained_space.shape):
         raise ValueError(
             f"policy of run {run_id}: trained on observations of shape {tuple(saved)}, but the env's "
@@ -120,7 +124,7 @@ def load_policy(
         )
     # every pickled entry of `data` is replaced (by None: the policy is rebuilt from the candidate table below)
     _, params, _ = load_from_zip_file(
-        io.BytesIO(blob), device="cpu", custom_objects={k: None for k in _serialized_keys(blob)}
+        io.BytesIO(blob), device="cpu", custom_objects={k: None for k in _serialized_keys(data)}
     )
     cls = cand.algorithm_class().policy_aliases[policy_class(trained_space)]
     kwargs = dict(cand.kwargs.get("policy_kwargs") or {})

@@ -271,10 +271,7 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
     below = [
         e.key
         for e in result.envs
-        if e.key not in missing
-        and e.diagnosis is not None
-        and e.diagnosis.teacher_return is not None
-        and e.diagnosis.teacher_return <= e.poor
+        if e.diagnosis is not None and e.diagnosis.teacher_return is not None and e.diagnosis.teacher_return <= e.poor
     ]
     if below:
         notes.append(
