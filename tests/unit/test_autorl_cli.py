@@ -2,11 +2,12 @@
 
 import json
 
+from helpers.manifests import run_manifest
 from typer.testing import CliRunner
 
 from ldm_core.autorl.curate import sweep_runs_key
 from ldm_core.cli import app
-from ldm_core.data.schema import RunManifest, RunStats
+from ldm_core.data.schema import RunStats
 from ldm_core.data.shards import manifest_key
 from ldm_core.pipeline.plan import result_key
 from ldm_core.storage import LocalStore
@@ -47,23 +48,14 @@ def test_sweep_show_and_missing(tmp_path):
 def test_dataset_build_and_show(tmp_path):
     store = LocalStore(tmp_path)
     for rid, last, p in (("good", -10.0, 0.001), ("flat", -50.0, 0.4)):
-        m = RunManifest(
-            run_id=rid,
-            library="lib",
+        m = run_manifest(
+            rid,
+            RunStats(episodes=10, first10_mean=-60.0, last10_mean=last, improvement_p=p),
             env_id="Pend",
             candidate="C12",
-            seed=0,
             budget=1,
-            num_envs=1,
-            observation_space={},
-            action_space={},
-            obs_layout={"sizes": [0]},
             action_layout={"sizes": [0]},
             transitions=1234,
-            streams=[],
-            stats=RunStats(episodes=10, first10_mean=-60.0, last10_mean=last, improvement_p=p),
-            episode_returns_key="x",
-            created="now",
         )
         store.put_json(manifest_key(rid), m.model_dump())
     store.put_json(sweep_runs_key("sw"), ["good", "flat"])
@@ -82,23 +74,12 @@ def test_dataset_show_reports_the_final_policy_check_apart_and_sweep_show_the_ve
 
     store = LocalStore(tmp_path)
     for rid, final in (("good", 480.0), ("degenerate", 9.4)):
-        m = RunManifest(
-            run_id=rid,
-            library="lib",
-            env_id="E",
-            candidate="C8",
-            seed=0,
-            budget=100,
-            num_envs=1,
-            observation_space={},
-            action_space={},
+        m = run_manifest(
+            rid,
+            RunStats(episodes=20, first10_mean=20.0, last10_mean=400.0, improvement_p=1e-6),
             obs_layout={},
             action_layout={},
             transitions=10,
-            streams=[],
-            stats=RunStats(episodes=20, first10_mean=20.0, last10_mean=400.0, improvement_p=1e-6),
-            episode_returns_key="x",
-            created="now",
             versions={"stable-baselines3": "2.9.2"},
             final_policy=FinalPolicyEval(rollouts=1, episodes=1, seed=0, returns=[[final]], mean=final),
         )

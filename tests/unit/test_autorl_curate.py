@@ -1,32 +1,17 @@
 """Curation rules: improvement test and the "95% of the best" rule, incl. negative returns."""
 
 import pytest
+from helpers.manifests import run_manifest
 
 from ldm_core.autorl.curate import build_dataset, curate, keep_threshold, load_dataset, sweep_runs_key
-from ldm_core.data.schema import RunManifest, RunStats
+from ldm_core.data.schema import RunStats
 from ldm_core.data.shards import manifest_key
 from ldm_core.storage import LocalStore
 
 
 def manifest(run_id, env, first, last, p, library="lib", transitions=100):
-    return RunManifest(
-        run_id=run_id,
-        library=library,
-        env_id=env,
-        candidate="C8",
-        seed=0,
-        budget=100,
-        num_envs=1,
-        observation_space={},
-        action_space={},
-        obs_layout={"sizes": [0]},
-        action_layout={"sizes": [2]},
-        transitions=transitions,
-        streams=[],
-        stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
-        episode_returns_key="x",
-        created="now",
-    )
+    stats = RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p)
+    return run_manifest(run_id, stats, library=library, env_id=env, transitions=transitions)
 
 
 def verdicts(runs, **kw):

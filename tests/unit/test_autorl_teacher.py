@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from gymnasium import spaces
+from helpers.manifests import run_manifest
 
 from ldm_core.autorl.curate import build_dataset, curate, final_policy_threshold
 from ldm_core.autorl.refrun import ref_run_id
 from ldm_core.autorl.selection import final_policy_rejection, per_env_candidates
-from ldm_core.data.schema import FinalPolicyEval, RunManifest, RunStats
+from ldm_core.data.schema import FinalPolicyEval, RunStats
 from ldm_core.layout import manifest_key, sweep_runs_key
 from ldm_core.pipeline import plan
 from ldm_core.specs import parse_document
@@ -23,25 +24,8 @@ def manifest(run_id, first, last, final, env="cart", p=1e-6, candidate="C8"):
         if final is None
         else FinalPolicyEval(rollouts=1, episodes=2, seed=1000, returns=[[final, final]], mean=final)
     )
-    return RunManifest(
-        run_id=run_id,
-        library="lib",
-        env_id=env,
-        candidate=candidate,
-        seed=0,
-        budget=100,
-        num_envs=1,
-        observation_space={},
-        action_space={},
-        obs_layout={"sizes": [0]},
-        action_layout={"sizes": [2]},
-        transitions=10,
-        streams=[],
-        stats=RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p),
-        episode_returns_key="x",
-        created="now",
-        final_policy=fp,
-    )
+    stats = RunStats(episodes=20, first10_mean=first, last10_mean=last, improvement_p=p)
+    return run_manifest(run_id, stats, env_id=env, candidate=candidate, transitions=10, final_policy=fp)
 
 
 def test_final_policy_threshold_is_relative_to_the_runs_span():

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium import spaces
+from helpers.manifests import run_manifest
 
 from ldm_core.autorl.teacher import TeacherPolicy
 from ldm_core.data.schema import FinalPolicyEval, RunManifest, RunStats
@@ -43,23 +44,16 @@ def teacher():
 
 
 def _manifest(final: FinalPolicyEval | None = None) -> RunManifest:
-    return RunManifest(
-        run_id="r",
+    return run_manifest(
+        "r",
+        RunStats(episodes=10, first10_mean=20.0, last10_mean=200.0),
         library="classic-control",
         env_id="CartPole-v1",
-        candidate="C8",
-        seed=0,
         budget=1,
-        num_envs=1,
-        observation_space={},
         action_space=space_to_json(spaces.Discrete(2)),
         obs_layout={},
         action_layout={},
         transitions=0,
-        streams=[],
-        stats=RunStats(episodes=10, first10_mean=20.0, last10_mean=200.0),
-        episode_returns_key="x",
-        created="now",
         final_policy=final,
     )
 
