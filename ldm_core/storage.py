@@ -259,13 +259,22 @@ class PrefixStore(Store):
         return self.base.delete_if(self.prefix + key, version)
 
 
+def unsupported_store_uri(uri: str) -> str | None:
+    """Why `uri` names no store LDM can open (None when it does: a path, `file://…`, `s3://bucket[/prefix]`)."""
+    parsed = urlparse(uri)
+    if parsed.scheme in ("", "file") or (parsed.scheme == "s3" and parsed.netloc):
+        return None
+    return f"unsupported storage URI {uri!r}: use a path, file://… or s3://bucket/prefix"
+
+
 def open_store(uri: str, *, endpoint: str | None = None, region: str | None = None) -> Store:
     """Open the store a URI names: a path or `file://…` → LocalStore, `s3://bucket/prefix` → S3Store."""
+    problem = unsupported_store_uri(uri)
+    if problem:
+        raise StorageError(problem)
     parsed = urlparse(uri)
     if parsed.scheme in ("", "file"):
         return LocalStore(parsed.path if parsed.scheme == "file" else uri)
-    if parsed.scheme == "s3":
-        from ldm_core.storage_s3 import S3Store
+    from ldm_core.storage_s3 import S3Store
 
-        return S3Store(parsed.netloc, parsed.path.strip("/"), endpoint=endpoint, region=region)
-    raise StorageError(f"unsupported storage URI {uri!r}: use a path, file://… or s3://bucket/prefix")
+    return S3Store(parsed.netloc, parsed.path.strip("/"), endpoint=endpoint, region=region)

@@ -6,7 +6,16 @@ import typer
 from rich.table import Table
 
 from ldm_core.cli.bench import PairsOption, bench_app
-from ldm_core.cli.common import EndpointOption, RegionOption, StoreOption, console, fail, out, print_json_line
+from ldm_core.cli.common import (
+    EndpointOption,
+    RegionOption,
+    StoreOption,
+    console,
+    dns_names,
+    fail,
+    out,
+    print_json_line,
+)
 from ldm_core.cli.output import Column, Format, OutputOption, emit, emit_data, table_of
 
 # `dataset show` reads every shard of a dataset up to this size (checksums); of a larger one only the manifests
@@ -50,7 +59,7 @@ def register(app: typer.Typer) -> None:
 
     @sweep_app.command("show")
     def sweep_show(
-        name: str = typer.Argument(..., help="sweep name"),
+        name: str = typer.Argument(..., help="sweep name", callback=dns_names),
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
@@ -87,9 +96,11 @@ def register(app: typer.Typer) -> None:
 
     @dataset_app.command("build")
     def dataset_build(
-        name: str = typer.Argument(..., help="dataset name"),
-        sweep: list[str] = typer.Option([], "--sweep", help="include the reference runs of this sweep"),
-        run: list[str] = typer.Option([], "--run", help="include this run id"),
+        name: str = typer.Argument(..., help="dataset name", callback=dns_names),
+        sweep: list[str] = typer.Option(
+            [], "--sweep", help="include the reference runs of this sweep", callback=dns_names
+        ),
+        run: list[str] = typer.Option([], "--run", help="include this run id", callback=dns_names),
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
@@ -135,7 +146,7 @@ def register(app: typer.Typer) -> None:
 
     @dataset_app.command("show")
     def dataset_show(
-        name: str = typer.Argument(..., help="dataset name"),
+        name: str = typer.Argument(..., help="dataset name", callback=dns_names),
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
@@ -157,7 +168,7 @@ def register(app: typer.Typer) -> None:
 
     @dataset_app.command("verify")
     def dataset_verify(
-        name: str = typer.Argument(..., help="dataset name"),
+        name: str = typer.Argument(..., help="dataset name", callback=dns_names),
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
@@ -189,7 +200,7 @@ def register(app: typer.Typer) -> None:
 
     @dataset_app.command("export")
     def dataset_export(
-        name: str = typer.Argument(..., help="dataset name"),
+        name: str = typer.Argument(..., help="dataset name", callback=dns_names),
         directory: str = typer.Argument(..., help="directory to write the exported datasets into"),
         fmt: str = typer.Option("minari", "--format", help="export format (minari)"),
         store: StoreOption = "./ldm-store",

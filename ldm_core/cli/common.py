@@ -6,7 +6,7 @@ import json
 import shlex
 import sys
 from dataclasses import dataclass
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from rich.console import Console
@@ -15,6 +15,23 @@ from rich.console import Console
 StoreOption = Annotated[str, typer.Option(help="store URI: a directory, file://… or s3://bucket/prefix")]
 EndpointOption = Annotated[str | None, typer.Option(help="S3 endpoint URL")]
 RegionOption = Annotated[str | None, typer.Option(help="S3 region")]
+
+_Names = TypeVar("_Names", str, list[str], None)
+
+
+def dns_names(param: typer.CallbackParam, value: _Names) -> _Names:
+    """Typer callback of an argument or option whose value becomes part of a storage key (a dataset, sweep or
+    run name): each must be a DNS label, as in a spec, or the command stops with exit status 2 naming it."""
+    from ldm_core.specs.fields import not_a_dns_label
+
+    names: list[str] = [value] if isinstance(value, str) else list(value or [])
+    for name in names:
+        problem = not_a_dns_label(name)
+        if problem:
+            where = param.opts[0] if param.param_type_name == "option" else (param.name or "").upper()
+            fail(f"{where}: {problem}", code=2)
+    return value
+
 
 console = Console(stderr=True)
 out = Console()

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ldm_core.cli.common import console, fail, out
+from ldm_core.cli.common import console, dns_names, fail, out
 
 
 def _print_summary(summary: dict, title: str) -> None:
@@ -115,7 +115,9 @@ def register(app: typer.Typer) -> None:
         episodes: int = typer.Option(10, min=1, help="episodes per rollout"),
         seed: int = typer.Option(1000, help="env seed of the first rollout (rollout r uses seed + r)"),
         max_steps: int = typer.Option(None, "--max-steps", min=1, help="cap on steps per episode"),
-        name: str = typer.Option(None, "--name", help="evaluation name (default: the job / model folder name)"),
+        name: str = typer.Option(
+            None, "--name", help="evaluation name (default: the job / model folder name)", callback=dns_names
+        ),
         device: str = typer.Option("cpu", help="torch device"),
         force: bool = typer.Option(False, "--force", help="re-run even if this evaluation is already stored"),
     ) -> None:
@@ -156,7 +158,9 @@ def register(app: typer.Typer) -> None:
     def report(
         models: list[str] = typer.Argument(..., help="model(s): PretrainJob output, checkpoint folder or name"),
         compare: bool = typer.Option(False, "--compare", help="overlay the threshold curves of several models"),
-        name: str = typer.Option(None, "--name", help="which evaluation of the model (when it has several)"),
+        name: str = typer.Option(
+            None, "--name", help="which evaluation of the model (when it has several)", callback=dns_names
+        ),
         output: str = typer.Option("./ldm-store", "--out", help="with --compare: store for compare/<name>.*"),
         label: str = typer.Option("compare", "--label", help="with --compare: file name of the comparison"),
         as_json: bool = typer.Option(False, "--json", help="print the summary as one JSON line"),

@@ -6,7 +6,7 @@ import typer
 import yaml
 
 from ldm_core.cli.bench import PairsOption, bench_app
-from ldm_core.cli.common import console, fail, out, print_json_line
+from ldm_core.cli.common import console, dns_names, fail, out, print_json_line
 from ldm_core.specs.load import SpecError, parse_document
 
 
@@ -31,7 +31,7 @@ def register(app: typer.Typer) -> None:
             help="URI of the dataset manifest (or its folder); "
             "default: the newest curated dataset of the store ($LDM_STORE or ./ldm-store)",
         ),
-        name: str = typer.Option("ldm", "--name", help="name of the PretrainJob"),
+        name: str = typer.Option("ldm", "--name", help="name of the PretrainJob", callback=dns_names),
         output_uri: str = typer.Option(
             None,
             "--output-uri",

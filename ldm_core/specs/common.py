@@ -8,13 +8,14 @@ from typing import Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ldm_core.specs.fields import DnsLabel, StoreUri
+
 API_GROUP = "ldm.dev"
 API_VERSION = "v1alpha1"
 # The type of every kind's `apiVersion` field (a type checker cannot read a Literal from an f-string).
 GroupVersion = Literal["ldm.dev/v1alpha1"]
 GROUP_VERSION = cast(GroupVersion, f"{API_GROUP}/{API_VERSION}")
 
-DNS_LABEL = r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$"
 _NOT_SLUG = re.compile(r"[^a-z0-9]+")
 
 
@@ -44,7 +45,7 @@ class Metadata(BaseModel):
 
     model_config = ConfigDict(extra="allow")
 
-    name: str = Field(pattern=DNS_LABEL, max_length=63)
+    name: DnsLabel
     namespace: str | None = None
     labels: dict[str, str] = Field(default_factory=dict)
     annotations: dict[str, str] = Field(default_factory=dict)
@@ -78,7 +79,7 @@ class StorageRef(Strict):
     S3 credentials come from the usual AWS variables, or on Kubernetes from the Secret named here.
     """
 
-    uri: str = "./ldm-store"
+    uri: StoreUri = "./ldm-store"
     endpoint: str | None = None
     region: str | None = None
     secretName: str | None = None

@@ -44,16 +44,40 @@ def parse_document(doc: Any, source: str = "<document>") -> Resource:
         return _DOCUMENT.validate_python(doc)
     except ValidationError as exc:  # locations start with the union's tag (the kind): drop it
         lines = [f"{_path(e['loc'][1:] if e['loc'][:1] == (kind,) else e['loc'])}: {e['msg']}" for e in exc.errors()]
-        raise SpecError(f"{source}: invalid {kind}:\n  " + "\n  ".join(lines)) from None
+        sep = " " if len(lines) == 1 else "\n  "  # one error: one line
+        raise SpecError(f"{source}: invalid {kind}:{sep}" + "\n  ".join(lines)) from None
+
+
+def _yaml_documents(path: str | Path) -> list[Any]:
+    """The decoded documents of a YAML file; a file that is not UTF-8 or not YAML is one line naming it (and
+    the line and column of a syntax error)."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SpecError(
+            f"{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}): a spec is a YAML file"
+        ) from None
+    try:
+        return [d for d in yaml.safe_load_all(text) if d is not None]
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""
+        raise SpecError(f"{path}{where}: not valid YAML: {exc.problem or exc.context}") from None
+    except yaml.YAMLError as exc:
+        raise SpecError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
 
 
 def load_documents(path: str | Path) -> list[Resource]:
-    """Load every document of a YAML file (`---` separated) as typed resources."""
-    text = Path(path).read_text()
-    try:
-        docs = [d for d in yaml.safe_load_all(text) if d is not None]
-    except yaml.YAMLError as exc:
-        raise SpecError(f"{path}: not valid YAML: {exc}") from None
+    """Load every document of a YAML file (`---` separated) as typed resources; two documents of one kind and
+    name are an error naming both (one of them would be dropped)."""
+    docs = _yaml_documents(path)
     if not docs:
         raise SpecError(f"{path}: no documents")
-    return [parse_document(d, f"{path}#{i}" if len(docs) > 1 else str(path)) for i, d in enumerate(docs)]
+    sources = [f"{path}#{i}" if len(docs) > 1 else str(path) for i in range(len(docs))]
+    resources = [parse_document(d, src) for d, src in zip(docs, sources, strict=True)]
+    seen: dict[tuple[str, str], str] = {}
+    for r, src in zip(resources, sources, strict=True):
+        first = seen.setdefault((r.kind, r.metadata.name), src)
+        if first != src:
+            raise SpecError(f"{r.kind}/{r.metadata.name} is defined twice: {first} and {src}; give each its own name")
+    return resources

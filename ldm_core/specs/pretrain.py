@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from ldm_core.specs.common import GROUP_VERSION, GroupVersion, Metadata, Scheduling, Status, StorageRef, Strict
+from ldm_core.specs.fields import DnsLabel, StoreUri
 
 # The paper's global batch (l.364): 1024 sequences for every model size except 736M, which used 384 (GPU memory).
 DEFAULT_BATCH = 1024
@@ -26,13 +27,13 @@ class EvaluationSpec(Strict):
 class PretrainJobSpec(Strict):
     """Model, data, optimisation and placement of one pretraining job."""
 
-    dataset: str = Field(description="URI of the dataset manifest written by `ldmctl dataset build`")
-    sweeps: list[str] = Field(
+    dataset: StoreUri = Field(description="URI of the dataset manifest written by `ldmctl dataset build`")
+    sweeps: list[DnsLabel] = Field(
         default_factory=list,
         description="CandidateSweeps whose reference runs are curated into `dataset` "
         "(<storage.uri>/datasets/<name>/manifest.json) once they succeeded; empty: `dataset` must exist",
     )
-    output: str = Field(default="./ldm-store/models/ldm", description="URI for checkpoints and metrics")
+    output: StoreUri = Field(default="./ldm-store/models/ldm", description="URI for checkpoints and metrics")
     preset: Literal["tiny", "32M", "70M", "308M", "736M"] = "308M"
     context: int | None = Field(default=None, ge=2, description="override of the preset's context length")
     actionEncoding: Literal["mu-law", "linear"] = Field(

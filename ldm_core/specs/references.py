@@ -67,10 +67,11 @@ class _Checker:
 
     def library(
         self, resource: Resource, field: str, name: str, storage: StorageRef
-    ) -> tuple[EnvLibrary | None, list[str] | None]:
-        """The library named `name` (None where it cannot be seen here) and the envs of its probe catalog."""
+    ) -> tuple[EnvLibrary | None, dict[str, dict] | None]:
+        """The library named `name` (None where it cannot be seen here) and the records of the envs that passed
+        its probe, by id (None without a probe catalog)."""
         catalog = _local_catalog(storage, name)
-        envs = None if catalog is None else [e["id"] for e in catalog.get("envs", []) if e.get("ok")]
+        envs = None if catalog is None else {e["id"]: e for e in catalog.get("envs", []) if e.get("ok")}
         lib = self.given.get(name) or self.builtin.get(name)
         if lib is None and catalog is not None and "spec" in catalog:
             lib = EnvLibrary.model_validate({"metadata": {"name": name}, "spec": catalog["spec"]})
@@ -85,7 +86,11 @@ class _Checker:
         return lib, envs
 
     def envs(
-        self, resource: Resource, fields: Iterable[tuple[str, str]], lib: EnvLibrary | None, probed: list[str] | None
+        self,
+        resource: Resource,
+        fields: Iterable[tuple[str, str]],
+        lib: EnvLibrary | None,
+        probed: dict[str, dict] | None,
     ) -> None:
         """Check each (field, env id)."""
         for where, env_id in fields:
@@ -111,6 +116,16 @@ class _Checker:
             if cid not in known:
                 self.error(resource, f"{field}[{i}]", f"unknown candidate {cid!r}; known: {', '.join(known)}")
 
+    def acts(self, resource: Resource, cid: str, env: dict | None) -> None:
+        """Check that candidate `cid` can run on a probed env (its catalog record holds the spaces)."""
+        from ldm_core.autorl.candidates import get_candidate, incompatibility
+
+        if env is None or "action_space" not in env or "observation_space" not in env:
+            return
+        reason = incompatibility(get_candidate(cid), env["observation_space"], env["action_space"])
+        if reason:
+            self.error(resource, "spec.candidate", f"{cid} cannot run on {env['id']}: {reason}")
+
     def check(self, r: Resource) -> None:
         if isinstance(r, CandidateSweep):
             s = r.spec
@@ -127,6 +142,7 @@ class _Checker:
             rs = r.spec
             lib, probed = self.library(r, "spec.library", rs.library, rs.storage)
             self.envs(r, [("spec.envId", rs.envId)], lib, probed)
+            self.acts(r, rs.candidate, (probed or {}).get(rs.envId))
         elif isinstance(r, PretrainJob) and r.spec.evaluation is not None:
             for i, ref in enumerate(r.spec.evaluation.envs):
                 name, sep, env_id = ref.partition("/")

@@ -7,18 +7,19 @@ from typing import Literal
 from pydantic import Field
 
 from ldm_core.specs.common import GROUP_VERSION, GroupVersion, Metadata, Scheduling, Status, StorageRef, Strict
+from ldm_core.specs.fields import DnsLabel
 
 
 class RefPolicyRunSpec(Strict):
     """One reference-policy training run."""
 
-    library: str
+    library: DnsLabel
     envId: str
     candidate: str = Field(pattern=r"^C([1-9]|1[0-9])$")
     budget: int = Field(default=3_000_000, ge=1, description="transitions")
     numEnvs: int = Field(default=4, ge=1, le=256)
     seed: int = 0
-    sweep: str | None = Field(default=None, description="the CandidateSweep that planned this run")
+    sweep: DnsLabel | None = Field(default=None, description="the CandidateSweep that planned this run")
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
 

@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import Field
 
 from ldm_core.specs.common import GROUP_VERSION, GroupVersion, Metadata, Scheduling, Status, StorageRef, Strict
+from ldm_core.specs.fields import DnsLabel
 
 
 class Curation(Strict):
@@ -24,7 +25,7 @@ class Curation(Strict):
 class CandidateSweepSpec(Strict):
     """Which library, envs, candidates and budgets a sweep uses."""
 
-    library: str = Field(description="name of the EnvLibrary (built-in catalog or applied)")
+    library: DnsLabel = Field(description="name of the EnvLibrary (built-in catalog or applied)")
     envs: list[str] = Field(default_factory=list, description="sweep envs; empty: picked reproducibly")
     maxEnvs: int = Field(default=5, ge=1, le=50, description="how many envs the sweep trains on")
     candidates: list[str] = Field(
@@ -38,9 +39,8 @@ class CandidateSweepSpec(Strict):
     refBudget: int | None = Field(default=None, ge=1, description="transitions per reference run (default: budget)")
     refEnvs: list[str] = Field(default_factory=list, description="reference-run envs; empty: all library envs")
     maxRefEnvs: int = Field(default=250, ge=1, description="cap on reference-run envs per library")
-    dataset: str | None = Field(
+    dataset: DnsLabel | None = Field(
         default=None,
-        pattern=r"^[a-z0-9]([-a-z0-9]*[a-z0-9])?$",
         description="curated dataset built from the sweep's reference runs (default: the sweep's name)",
     )
     parallelism: int | None = Field(

@@ -56,6 +56,8 @@ spec:
             properties:
               library:
                 description: name of the EnvLibrary (built-in catalog or applied)
+                maxLength: 63
+                pattern: ^[a-z0-9]([-a-z0-9]*[a-z0-9])?$
                 type: string
               envs:
                 description: 'sweep envs; empty: picked reproducibly'
@@ -118,6 +120,7 @@ spec:
                 type: integer
                 default: 250
               dataset:
+                maxLength: 63
                 pattern: ^[a-z0-9]([-a-z0-9]*[a-z0-9])?$
                 type: string
                 nullable: true

@@ -68,6 +68,8 @@ spec:
                   once they succeeded; empty: `dataset` must exist'
                 type: array
                 items:
+                  maxLength: 63
+                  pattern: ^[a-z0-9]([-a-z0-9]*[a-z0-9])?$
                   type: string
               output:
                 description: URI for checkpoints and metrics

@@ -58,6 +58,8 @@ spec:
             type: object
             properties:
               library:
+                maxLength: 63
+                pattern: ^[a-z0-9]([-a-z0-9]*[a-z0-9])?$
                 type: string
               envId:
                 type: string
@@ -78,6 +80,8 @@ spec:
                 type: integer
                 default: 0
               sweep:
+                maxLength: 63
+                pattern: ^[a-z0-9]([-a-z0-9]*[a-z0-9])?$
                 type: string
                 nullable: true
                 description: the CandidateSweep that planned this run
