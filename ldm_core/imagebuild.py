@@ -21,6 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ldm_core.errors import TemporaryError
 from ldm_core.images import (
     ENV_SERVER_DIR,
     ENV_SERVER_FILES,
@@ -50,7 +51,7 @@ LOCAL_ROOTFS = "localhost/ldm-rootfs:bookworm"
 DEBIAN_SUITE = "bookworm"
 
 
-class BuildError(RuntimeError):
+class BuildError(TemporaryError, RuntimeError):
     """An image could not be built (no engine, a failed build step, a bad argument); the message says which."""
 
 

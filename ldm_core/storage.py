@@ -16,8 +16,10 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
+from ldm_core.errors import TemporaryError
 
-class StorageError(RuntimeError):
+
+class StorageError(TemporaryError, RuntimeError):
     """A storage operation failed for good (after retries); the message names the object."""
 
 

@@ -35,10 +35,12 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.stacked_observations import StackedObservations
 
+from ldm_core.errors import PermanentError
+
 LEARNER_WRAPPERS = ("warp-frame", "frame-stack", "clip-reward")
 
 
-class LearnerWrapperError(ValueError):
+class LearnerWrapperError(PermanentError, ValueError):
     """A learner wrapper that does not fit the env (the message names it)."""
 
 

@@ -19,13 +19,14 @@ from ldm_core.autorl.versions import run_versions
 from ldm_core.data.schema import RunManifest, RunStats
 from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_prefix
 from ldm_core.envs.spaces import action_layout, obs_layout
+from ldm_core.errors import PermanentError
 from ldm_core.layout import run_returns_key
 from ldm_core.pipeline.units import ref_run_id
 from ldm_core.specs.refpolicy import RefPolicyRunSpec
 from ldm_core.storage import Store
 
 
-class RunFailed(RuntimeError):
+class RunFailed(PermanentError, RuntimeError):
     """A reference run could not produce a usable result (the message says why)."""
 
 

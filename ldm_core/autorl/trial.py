@@ -21,9 +21,10 @@ from ldm_core.autorl.learner import LearnerVecEnv
 from ldm_core.autorl.ranking import last_fraction
 from ldm_core.autorl.recorder import TransitionRecorder
 from ldm_core.envs.libraries import get_library
+from ldm_core.errors import PermanentError
 
 
-class IncompatibleCandidate(ValueError):
+class IncompatibleCandidate(PermanentError, ValueError):
     """The candidate cannot run on the env's spaces."""
 
 

@@ -45,15 +45,14 @@ def unit_cmd(
     ),
 ) -> None:
     """Run one work unit → its summary as a JSON line; exit status 1 on a transient failure, 2 on a
-    deterministic one (the reason is also recorded at the unit's failure key)."""
-    from ldm_core.pipeline.units import DeterministicError, Unit, exit_code, run_unit
+    permanent one (ldm_core.errors; the reason is also recorded at the unit's failure key)."""
+    from ldm_core.errors import PermanentError, exit_code
+    from ldm_core.pipeline.units import Unit, run_unit
 
     try:
         parsed = Unit.from_json(unit)
         if parsed.kind != kind:
-            raise DeterministicError(
-                f"--unit: `ldmctl internal unit {kind}` runs {kind} units, got a {parsed.kind} unit"
-            )
+            raise PermanentError(f"--unit: `ldmctl internal unit {kind}` runs {kind} units, got a {parsed.kind} unit")
         summary = run_unit(parsed)
     except Exception as exc:
         print(f"{kind} unit failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)

@@ -15,13 +15,14 @@ from ldm_core.data.batch import Batch
 from ldm_core.data.cache import shard_source
 from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows, decoded_bytes
 from ldm_core.data.windows import DatasetError, WindowDataset, WindowSampler, iterate_batches, open_manifest, read_runs
+from ldm_core.errors import PermanentError
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
 
 MB = 2**20
 
 
-class LoaderStateMismatch(ValueError):
+class LoaderStateMismatch(PermanentError, ValueError):
     """A checkpoint's loader state cannot continue this loader (other world size or buffer); names the field."""
 
 

@@ -40,12 +40,13 @@ from ldm_core.data.schema import DatasetManifest, RunManifest, StreamInfo
 from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
 from ldm_core.data.verify import dataset_store_uri
 from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, Layout
+from ldm_core.errors import PermanentError
 from ldm_core.storage import StorageError, Store, open_store
 
 Sampling = Literal["runs", "transitions", "temperature"]
 
 
-class DatasetError(RuntimeError):
+class DatasetError(PermanentError, RuntimeError):
     """The dataset cannot be read (missing or corrupt object, inconsistent manifest); the message names it."""
 
 

@@ -20,17 +20,18 @@ from gymnasium.vector.utils import batch_space
 
 from ldm_core.envs import wire
 from ldm_core.envs.wire import space_from_json
+from ldm_core.errors import PermanentError, TemporaryError
 
 DEFAULT_TIMEOUT_S = float(os.environ.get("LDM_ENV_TIMEOUT", "60"))
 STARTUP_TIMEOUT_S = float(os.environ.get("LDM_ENV_STARTUP_TIMEOUT", "300"))
 
 
-class EnvServerError(RuntimeError):
+class EnvServerError(TemporaryError, RuntimeError):
     """The env server is unreachable: it died, hung past the timeout, or speaks another protocol version."""
 
 
-class RemoteEnvError(RuntimeError):
-    """The env server answered with an error (bad action, unknown env id, the env raised); carries its message."""
+class RemoteEnvError(TemporaryError, RuntimeError):
+    """The env server answered with an error (a bad action, the env raised); carries its message."""
 
     def __init__(self, op: str, error: dict[str, Any]) -> None:
         self.op = op
@@ -38,6 +39,22 @@ class RemoteEnvError(RuntimeError):
         self.remote_message = error.get("message", "")
         self.remote_traceback = error.get("traceback", "")
         super().__init__(f"env server error in {op!r}: {self.remote_type}: {self.remote_message}")
+
+
+class UnknownEnv(PermanentError, RemoteEnvError):
+    """The library registers no env of that id (the server's `UnknownEnvId`, or Gymnasium's own lookup errors)."""
+
+
+# The server's error types (the class names it reports) that are permanent; every other reply is RemoteEnvError.
+_REMOTE_ERRORS: dict[str, type[RemoteEnvError]] = {
+    name: UnknownEnv
+    for name in ("UnknownEnvId", "NameNotFound", "NamespaceNotFound", "VersionNotFound", "DeprecatedEnv")
+}
+
+
+def remote_error(op: str, error: dict[str, Any]) -> RemoteEnvError:
+    """The exception for an error reply of the server to `op` (by the type it reports, ldm_core.errors)."""
+    return _REMOTE_ERRORS.get(str(error.get("type")), RemoteEnvError)(op, error)
 
 
 # ------------------------------------------------------------------------------------------------ connections
@@ -65,7 +82,7 @@ class Connection:
             self.abort()
             raise EnvServerError(f"env server {self.name} is gone ({exc}){self.describe()}") from None
         if reply_op == "error":
-            raise RemoteEnvError(op, reply)
+            raise remote_error(op, reply)
         return reply
 
     def hello(self) -> dict[str, Any]:

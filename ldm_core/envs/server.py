@@ -70,6 +70,10 @@ class EnvCallError(Exception):
         self.index = index
 
 
+class UnknownEnvId(EnvCallError):
+    """An env id the library does not register (the client maps this type to a permanent error)."""
+
+
 def _gym_module(api):
     return importlib.import_module("gymnasium" if api == "gymnasium" else "gym")
 
@@ -96,7 +100,7 @@ def list_env_ids(api="gymnasium", imports=(), ids=(), prefix=None, regex=None, e
     chosen = [i for i in ids if i in registered]
     missing = [i for i in ids if i not in registered]
     if missing:
-        raise EnvCallError("env ids not registered: %s" % ", ".join(missing))
+        raise UnknownEnvId("env ids not registered: %s" % ", ".join(missing))
     pattern = re.compile(regex) if regex else None
     for env_id in sorted(registered):
         if (prefix and env_id.startswith(prefix)) or (pattern and pattern.search(env_id)):
@@ -226,7 +230,7 @@ class Session:
         registry = gym.envs.registry
         known = registry.keys() if hasattr(registry, "keys") else [s.id for s in registry.all()]
         if env_id not in known:
-            raise EnvCallError(
+            raise UnknownEnvId(
                 "unknown env id %r (not registered by %s after importing %s)"
                 % (env_id, gym.__name__, ", ".join(value.get("imports") or []) or "nothing")
             )

@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ldm_core.envs.image_rule import image_shaped
+from ldm_core.errors import PermanentError
 
 MAX_OBS_DIMS = 128
 MAX_ACT_DIMS = 28
@@ -32,7 +33,7 @@ MAX_CATEGORIES = 1024
 IMAGE_SHAPE = (64, 64, 3)
 
 
-class UnsupportedSpace(ValueError):
+class UnsupportedSpace(PermanentError, ValueError):
     """A space the model cannot represent (too many dims, two images, too many categories, …)."""
 
 

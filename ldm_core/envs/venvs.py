@@ -16,12 +16,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from ldm_core.errors import TemporaryError
 from ldm_core.specs import EnvLibrary
 
 PIP_TIMEOUT_S = float(os.environ.get("LDM_PIP_TIMEOUT", "900"))
 
 
-class VenvError(RuntimeError):
+class VenvError(TemporaryError, RuntimeError):
     """The library's virtual environment could not be created (no such Python, or pip failed)."""
 
 

@@ -21,6 +21,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from ldm_core import layout
 from ldm_core.data.schema import DatasetManifest, DatasetRun
 from ldm_core.data.windows import open_manifest
+from ldm_core.errors import PermanentError
 from ldm_core.evaluate.diagnosis import evaluate_with_teachers, load_teachers
 from ldm_core.evaluate.report import write_report
 from ldm_core.evaluate.result import Diagnosis, EnvResult, EvaluationResult, evaluation_key
@@ -31,7 +32,7 @@ from ldm_core.storage import ObjectNotFound, Store, open_store
 MODEL_DIR = layout.MODEL  # where the trainer saves the final model inside a PretrainJob's output
 
 
-class EvaluationError(ValueError):
+class EvaluationError(PermanentError, ValueError):
     """The evaluation cannot start (no model, env without a reference run, …); the message names it."""
 
 

@@ -17,12 +17,13 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+from ldm_core.errors import PermanentError
 from ldm_core.specs import GROUP_VERSION
 
 SCHEMAS = Path(__file__).parent / "schemas"
 
 
-class ManifestError(ValueError):
+class ManifestError(PermanentError, ValueError):
     """A manifest that does not validate; the message names the object and the offending field paths."""
 
 

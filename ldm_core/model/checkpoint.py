@@ -14,6 +14,7 @@ import torch
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
+from ldm_core.errors import PermanentError
 from ldm_core.model.ldm import LDM, LDMConfig
 from ldm_core.storage import ObjectNotFound, Store, open_store
 
@@ -22,7 +23,7 @@ WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(PermanentError, ValueError):
     """A checkpoint directory that cannot be loaded; the message names it."""
 
 

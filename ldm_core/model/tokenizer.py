@@ -29,11 +29,12 @@ from dataclasses import dataclass
 import torch
 
 from ldm_core.envs.spaces import MAX_CATEGORIES
+from ldm_core.errors import PermanentError
 
 ACTION_ENCODINGS = ("mu-law", "linear")
 
 
-class TokenizationError(ValueError):
+class TokenizationError(PermanentError, ValueError):
     """A value the model cannot tokenize (NaN, ±inf, category out of range); the message names the field."""
 
 

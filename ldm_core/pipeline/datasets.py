@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 
 from ldm_core import layout
+from ldm_core.errors import PermanentError
 from ldm_core.specs import StorageRef
 from ldm_core.storage import Store, open_store
 
@@ -34,7 +35,7 @@ def list_datasets(store: Store) -> list[FoundDataset]:
     return sorted(found, key=lambda d: (d.created, d.name))
 
 
-class NoDataset(LookupError):
+class NoDataset(PermanentError, LookupError):
     """The store holds no curated dataset (the message lists where it looked)."""
 
 

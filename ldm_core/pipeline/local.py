@@ -29,8 +29,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from ldm_core import layout, procs
+from ldm_core.errors import EXIT_PERMANENT, exit_code
 from ldm_core.pipeline import machine
-from ldm_core.pipeline.units import EXIT_DETERMINISTIC, Unit, exit_code, run_unit, store_of
+from ldm_core.pipeline.units import Unit, run_unit, store_of
 from ldm_core.specs import EnvLibrary, Resource, SpecError
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun
@@ -289,7 +290,7 @@ class LocalExecutor:
         reason = _failure_reason((unit.args["storage"], unit.failure_key), code)
         a = self.attempts[tag]
         a.count += 1
-        if code == EXIT_DETERMINISTIC or a.count > self.max_retries:
+        if code == EXIT_PERMANENT or a.count > self.max_retries:
             a.exhausted = f"failed {a.count} time(s); last: {reason}"
             console.print(f"[red]failed[/] {owner[0]}/{owner[1]} {unit.kind} {unit.id}: {reason}", highlight=False)
         else:

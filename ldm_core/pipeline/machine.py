@@ -13,9 +13,9 @@ other resources' phases. Actions:
     CreateResource(r)        a child resource (a sweep's RefPolicyRuns)
 
 Failure semantics, the same on both: a deterministic error (invalid spec, unknown candidate or library, an env
-the library lacks, a failure record marked deterministic, a rejection by the API server) → phase Failed with the
-reason, never retried; a transient one is retried by the executor with backoff until its retries are exhausted
-(`UnitState("exhausted")`), then Failed.
+the library lacks, a failure record marked deterministic — a `ldm_core.errors.PermanentError` —, a rejection by
+the API server) → phase Failed with the reason, never retried; a transient one is retried by the executor with
+backoff until its retries are exhausted (`UnitState("exhausted")`), then Failed.
 
 `spec.parallelism` caps the units (trials; then reference runs) of a sweep in flight at once, on both executors;
 without it the executor's default applies (local: one per core; cluster: unlimited).

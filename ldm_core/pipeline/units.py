@@ -10,8 +10,8 @@ so a user library works in every unit, locally (its own venv) and in a pod (its 
 Importing this module is light (standard library, pydantic specs, layout, storage): the operator builds units
 without pyarrow, scipy, gymnasium or torch; each `_run_*` imports what its work needs.
 
-A failure is recorded at the unit's `failure_key` with `deterministic` true when running it again with the same
-arguments cannot succeed (an invalid spec, an incompatible candidate, an env the library lacks, a run that learns
+A failure is recorded at the unit's `failure_key` with `deterministic` true when the error is permanent
+(`ldm_core.errors`: an invalid spec, an incompatible candidate, an env the library lacks, a run that learns
 nothing); the planner then fails the owner with that reason instead of retrying.
 """
 
@@ -25,33 +25,12 @@ from dataclasses import dataclass, field
 from typing import Any, cast
 
 from ldm_core import layout
+from ldm_core.errors import PermanentError, is_permanent
 from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRunSpec, StorageRef
 from ldm_core.specs.common import dns_slug, short_digest
 from ldm_core.storage import Store, open_store
 
 UNIT_KINDS = ("probe", "trial", "rank", "refrun", "curate", "pretrain", "evaluate", "progress")
-EXIT_TRANSIENT = 1
-EXIT_DETERMINISTIC = 2
-
-# Exception classes (by name, so that this module imports none of their heavy modules) whose repetition with the
-# same arguments gives the same error.
-DETERMINISTIC_ERRORS = frozenset(
-    {
-        "SpecError",
-        "ValidationError",
-        "IncompatibleCandidate",
-        "RunFailed",
-        "EvaluationError",
-        "UnknownEnv",
-        "DeterministicError",
-    }
-)
-# Env-server error messages that name a spec problem rather than a passing fault.
-_DETERMINISTIC_MESSAGES = ("not registered", "doesn't exist", "unknown env", "no registered env", "namenotfound")
-
-
-class DeterministicError(RuntimeError):
-    """A unit failed in a way that running it again cannot change (the message says why)."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +62,7 @@ class Unit:
         """Parse a unit document (a dict or its JSON text)."""
         d = json.loads(doc) if isinstance(doc, str) else doc
         if d.get("kind") not in UNIT_KINDS:
-            raise DeterministicError(f"--unit: kind must be one of {', '.join(UNIT_KINDS)}, got {d.get('kind')!r}")
+            raise PermanentError(f"--unit: kind must be one of {', '.join(UNIT_KINDS)}, got {d.get('kind')!r}")
         return cls(
             kind=d["kind"],
             id=d["id"],
@@ -397,7 +376,7 @@ def _env_opener(unit: Unit) -> Callable[[str, str, int], Any]:
 
     def open_env(library: str, env_id: str, seed: int) -> Any:
         if library not in libraries:
-            raise DeterministicError(f"library {library!r} of the dataset was not resolved for the evaluation")
+            raise PermanentError(f"library {library!r} of the dataset was not resolved for the evaluation")
         return make_env(libraries[library], env_id, seed=seed)
 
     return open_env
@@ -499,22 +478,13 @@ def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
     return summary
 
 
-def is_deterministic(exc: BaseException) -> bool:
-    """Whether running again with the same arguments gives the same error (see DETERMINISTIC_ERRORS)."""
-    names = {c.__name__ for c in type(exc).__mro__}
-    if names & DETERMINISTIC_ERRORS:
-        return True
-    text = str(exc).lower()
-    return "EnvServerError" in names and any(m in text for m in _DETERMINISTIC_MESSAGES)
-
-
 def failure_record(unit: Unit, exc: BaseException) -> dict[str, Any]:
     """What is stored about a failed attempt: the error line, whether it is deterministic, the traceback."""
     return {
         "unit": unit.id,
         "kind": unit.kind,
         "error": f"{type(exc).__name__}: {exc}",
-        "deterministic": is_deterministic(exc),
+        "deterministic": is_permanent(exc),
         "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
     }
 
@@ -527,8 +497,3 @@ def record_failure(store: Store, unit: Unit, exc: BaseException) -> None:
         store.put_json(unit.failure_key, failure_record(unit, exc))
     except Exception:
         pass
-
-
-def exit_code(exc: BaseException) -> int:
-    """The exit status of a unit's process after `exc`: 2 when deterministic (not worth a retry), else 1."""
-    return EXIT_DETERMINISTIC if is_deterministic(exc) else EXIT_TRANSIENT

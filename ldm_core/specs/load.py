@@ -8,6 +8,7 @@ from typing import Annotated, Any, get_args
 import yaml
 from pydantic import BaseModel, Field, TypeAdapter, ValidationError
 
+from ldm_core.errors import PermanentError
 from ldm_core.specs.common import GROUP_VERSION
 from ldm_core.specs.envlibrary import EnvLibrary
 from ldm_core.specs.pretrain import PretrainJob
@@ -20,7 +21,7 @@ _DOCUMENT: TypeAdapter[Resource] = TypeAdapter(Annotated[Resource, Field(discrim
 KINDS: dict[str, type[BaseModel]] = {m.model_fields["kind"].default: m for m in get_args(Resource)}
 
 
-class SpecError(ValueError):
+class SpecError(PermanentError, ValueError):
     """An invalid document; the message names the source and every offending field path."""
 
 

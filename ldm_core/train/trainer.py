@@ -28,6 +28,7 @@ from ldm_core import layout
 from ldm_core.data.batch import Batch
 from ldm_core.data.training_data import InMemoryData, LoaderStateMismatch, TrainingData, open_training_data
 from ldm_core.data.windows import WindowDataset
+from ldm_core.errors import PermanentError
 from ldm_core.evaluate import progress
 from ldm_core.evaluate.progress import RunningEvaluation
 from ldm_core.model.ldm import LDM
@@ -45,7 +46,7 @@ SUMMARY_KEY = layout.SUMMARY
 RESUME_FIELDS = ("dataset", "preset", "context", "actionEncoding", "batchSize", "seed", "sampling", "temperature")
 
 
-class ResumeMismatch(RuntimeError):
+class ResumeMismatch(PermanentError, RuntimeError):
     """The output already holds a checkpoint of a different job; the message names the differing fields."""
 
 

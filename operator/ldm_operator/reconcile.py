@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import kubernetes
 
+from ldm_core.errors import PermanentError
 from ldm_core.kube import manifests
 from ldm_core.kube.lifecycle import attempt_of, phase_conditions
 from ldm_core.kube.settings import ClusterSettings
@@ -70,7 +71,7 @@ def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
     return out
 
 
-class Rejected(Exception):
+class Rejected(PermanentError):
     """The API server refused to create a child (4xx other than 409): deterministic."""
 
 

@@ -14,6 +14,7 @@ import pytest
 from ldm_core import layout
 from ldm_core.envs.libraries import builtin_libraries
 from ldm_core.envs.wire.spaces import space_to_json
+from ldm_core.errors import EXIT_PERMANENT
 from ldm_core.pipeline import machine, units
 from ldm_core.specs import SpecError, parse_document
 from ldm_core.storage import LocalStore, open_store
@@ -249,7 +250,7 @@ def test_unit_entrypoint_exit_status_says_deterministic(tmp_path):
         timeout=120,
         cwd=ROOT,
     )
-    assert proc.returncode == units.EXIT_DETERMINISTIC and proc.stdout == ""
+    assert proc.returncode == EXIT_PERMANENT and proc.stdout == ""
     assert "`ldmctl internal unit probe` runs probe units, got a trial unit" in proc.stderr
 
 
