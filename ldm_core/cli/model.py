@@ -1,4 +1,4 @@
-"""CLI commands of the 'model' area: `ldmctl model info`, `ldmctl bench model`, `ldmctl bench inference`."""
+"""CLI commands of the 'model' area: `ldmctl model info|export`, `ldmctl bench model`, `ldmctl bench inference`."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from rich.table import Table
 from ldm_core.cli.bench import PairsOption, bench_app
 from ldm_core.cli.common import console, fail, out, print_json_line
 
-model_app = typer.Typer(help="Inspect LDM model presets.", no_args_is_help=True)
+model_app = typer.Typer(help="Inspect LDM model presets; export a trained model.", no_args_is_help=True)
 
 
 def preset_info(name: str, context: int | None = None) -> dict:
@@ -95,6 +95,37 @@ def register(app: typer.Typer) -> None:
                 f"{f['train'] / 1e9:.3f}",
             )
         out.print(table)
+
+    @model_app.command("export")
+    def export(
+        model: str = typer.Argument(..., help="PretrainJob output / checkpoint folder / model name"),
+        directory: str = typer.Argument(..., help="local folder to write the Hugging Face layout into"),
+        evaluation: list[str] = typer.Option(None, "--evaluation", help="evaluation(s) for the card (default: all)"),
+        push: str = typer.Option(None, "--push", help="also upload the folder to this Hub repo (user/name)"),
+    ) -> None:
+        """Write config.json, model.safetensors and a model card (README.md) into DIRECTORY: what
+        `LDMHub.from_pretrained` (huggingface_hub's PyTorchModelHubMixin) loads; `--push` uploads it."""
+        from ldm_core import layout
+        from ldm_core.evaluate.job import EvaluationError, resolve_model, trained_on
+        from ldm_core.model.hub import HubError, PushFailed, evaluations_of, export_model, push_model
+        from ldm_core.storage import ObjectNotFound, open_store
+
+        try:
+            model_uri, output = resolve_model(model)
+            evaluations = evaluations_of(output, evaluation)
+            dataset = trained_on(output) if output.exists(layout.SUMMARY) else ""
+            name = push or model.rstrip("/").rsplit("/", 1)[-1]
+            dest = export_model(open_store(model_uri), directory, name, dataset, evaluations)
+        except (EvaluationError, HubError, ObjectNotFound) as exc:
+            fail(str(exc), code=2)
+        out.print(f"{model_uri} → {dest} ({len(evaluations)} evaluation(s) in the card)", highlight=False)
+        if push:
+            try:
+                out.print(f"pushed: {push_model(dest, push)}", highlight=False)
+            except HubError as exc:
+                fail(str(exc), code=2)
+            except PushFailed as exc:
+                fail(str(exc))
 
     @bench_app.command("model")
     def bench_model(

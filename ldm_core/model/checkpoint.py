@@ -1,13 +1,17 @@
 """Model checkpoints: one directory (local path, or any `Store`) holding everything needed to rebuild an LDM.
 
-Layout: ``model.safetensors`` (weights, no pickle) and ``config.json`` (``format``, the `LDMConfig` with its
-tokenizer settings, parameter counts). Both are written atomically and ``config.json`` last, so a directory
-with a ``config.json`` is complete. Loading needs only ``ldm_core.model``, not the training code.
+Layout: ``model.safetensors`` (weights, no pickle) and ``config.json`` (the `LDMConfig` fields with its
+tokenizer settings at the top level, beside ``format`` and the parameter counts). That is also the Hugging Face
+layout `huggingface_hub.PyTorchModelHubMixin` loads (`ldm_core.model.hub`), which ignores the extra keys.
+Both are written atomically and ``config.json`` last, so a directory with a ``config.json`` is complete.
+Loading needs only ``ldm_core.model``, not the training code. Format v1 (the config nested under ``config``)
+still loads.
 Training state (optimizer, step, loader position) is the trainer's business and lives beside it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -18,7 +22,8 @@ from ldm_core.errors import PermanentError
 from ldm_core.model.ldm import LDM, LDMConfig
 from ldm_core.storage import ObjectNotFound, Store, open_store
 
-FORMAT = "ldm-model/v1"
+FORMAT = "ldm-model/v2"
+FORMAT_V1 = "ldm-model/v1"  # the LDMConfig nested under "config"
 WEIGHTS = "model.safetensors"
 CONFIG = "config.json"
 
@@ -36,7 +41,7 @@ def save_model(model: LDM, where: str | Path | Store) -> None:
     store = _store(where)
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
     store.put_bytes(WEIGHTS, st_save(state, metadata={"format": FORMAT}))
-    store.put_json(CONFIG, {"format": FORMAT, "config": model.cfg.to_json(), "params": model.param_breakdown()})
+    store.put_json(CONFIG, {"format": FORMAT, **model.cfg.to_json(), "params": model.param_breakdown()})
 
 
 def load_config(where: str | Path | Store) -> LDMConfig:
@@ -46,9 +51,10 @@ def load_config(where: str | Path | Store) -> LDMConfig:
         meta = store.get_json(CONFIG)
     except ObjectNotFound:
         raise CheckpointError(f"no model checkpoint at {store.url(CONFIG)} (missing {CONFIG})") from None
-    if meta.get("format") != FORMAT:
+    if meta.get("format") not in (FORMAT, FORMAT_V1):
         raise CheckpointError(f"{store.url(CONFIG)}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    config = dict(meta["config"])
+    fields = {f.name for f in dataclasses.fields(LDMConfig)}
+    config = {k: v for k, v in (meta["config"] if meta["format"] == FORMAT_V1 else meta).items() if k in fields}
     # saved before the continuous-action code was an option: those models were trained on the linear code
     config["tokenizer"] = {"actions": "linear", **config.get("tokenizer", {})}
     return LDMConfig(**config)

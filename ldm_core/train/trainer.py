@@ -79,11 +79,14 @@ def output_store(spec: PretrainJobSpec) -> Store:
     return open_store(spec.output, endpoint=spec.storage.endpoint, region=spec.storage.region)
 
 
-def save_final_model(model: LDM, store: Store) -> str:
-    """Save with the model area's `save_model` under `model/` of the store; returns the model's URI."""
+def save_final_model(model: LDM, store: Store, dataset: str) -> str:
+    """Save with the model area's `save_model` under `model/` of the store, with its Hugging Face model card
+    (trained on `dataset`); returns the model's URI."""
     from ldm_core.model.checkpoint import save_model
+    from ldm_core.model.hub import write_model_card
 
     save_model(model, store.sub(MODEL_PREFIX))
+    write_model_card(store.sub(MODEL_PREFIX), store.uri.rstrip("/").rsplit("/", 1)[-1], dataset)
     return store.url(MODEL_PREFIX)
 
 
@@ -308,7 +311,7 @@ class Trainer:
                 summary["progress"] = progress.write_progress_report(
                     self.store, posixpath.basename(self.store.uri.rstrip("/"))
                 )
-            summary["model"] = save_final_model(self.model, self.store)
+            summary["model"] = save_final_model(self.model, self.store, self.spec.dataset)
             summary["metrics"] = self.store.url("metrics.jsonl")
             self.metrics.close()  # type: ignore[union-attr]
             self.store.put_json(SUMMARY_KEY, summary)

@@ -158,10 +158,12 @@ def test_masked_argmax_keeps_continuous_dims_inside_their_bin_range() -> None:
 
 
 def test_checkpoints_saved_before_the_action_code_option_load_as_linear(model: LDM, tmp_path) -> None:
+    """Format v1 (the config nested under "config", from before the action-code option) still loads."""
     save_model(model, tmp_path / "old")
     meta = open_store(str(tmp_path / "old")).get_json("config.json")
-    del meta["config"]["tokenizer"]["actions"]
-    open_store(str(tmp_path / "old")).put_json("config.json", meta)
+    config = {k: v for k, v in meta.items() if k not in ("format", "params")}
+    del config["tokenizer"]["actions"]
+    open_store(str(tmp_path / "old")).put_json("config.json", {"format": "ldm-model/v1", "config": config})
     assert load_model(tmp_path / "old").cfg.tokenizer.actions == "linear"
 
 
@@ -227,7 +229,7 @@ def test_checkpoint_round_trip(model: LDM, mixed_batch, tmp_path) -> None:
     torch.testing.assert_close(loaded(mixed_batch), model(mixed_batch), rtol=0, atol=0)
     store = open_store(str(tmp_path / "store")).sub("models/m1")
     save_model(model, store)
-    assert store.get_json("config.json")["config"]["tokenizer"] == {
+    assert store.get_json("config.json")["tokenizer"] == {
         "mu": 100.0,
         "M": 256.0,
         "n_bins": 1024,
