@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from ldm_core.envs.image_rule import image_shaped
+from ldm_core.transition import image_shaped
 
 if TYPE_CHECKING:  # no SB3 at run time here (see above)
     from stable_baselines3.common.base_class import BaseAlgorithm

@@ -37,7 +37,8 @@ from stable_baselines3.common.vec_env.util import dict_to_obs, obs_space_info
 
 from ldm_core.autorl.learner import LearnerView
 from ldm_core.data.shards import StreamArrays
-from ldm_core.envs.spaces import IMAGE_SHAPE, action_layout, flatten_action, flatten_obs, obs_layout
+from ldm_core.envs.spaces import action_layout, flatten_action, flatten_obs, obs_layout
+from ldm_core.transition import IMAGE_SHAPE
 
 DEFAULT_CHUNK_STEPS = 1024
 DEFAULT_SPILL_BYTES = 1 << 30

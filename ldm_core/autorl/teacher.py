@@ -7,7 +7,7 @@
   class alias and policy kwargs). The space it is rebuilt on is the one SB3 built it on (`policy_observation_space`:
   the learner view, images channel-first), checked against the shape SB3 writes in clear beside the pickled space.
   The policy only predicts, so optimiser state and schedules are not needed.
-* `TeacherPolicy`: the `ldm_core.model.policy.Policy` interface (`reset` / `act`) over SB3 models, one per env,
+* `TeacherPolicy`: the `ldm_core.evaluate.policy.Policy` interface (`reset` / `act`) over SB3 models, one per env,
   acting with ``predict(obs, deterministic=True)`` on the raw observation — exactly the call that relabels
   (`ldm_core.autorl.relabel`); for a library with learner wrappers, on the learner's view of it
   (`ldm_core.autorl.learner.SlotViews`), as relabelling does. So `ldm_core.evaluate.rollout.run_rollouts` runs

@@ -2,7 +2,7 @@
 
 * baseline: one env step by recomputing the full forward over the ``context`` transitions in context (embed
   every token, run the backbone, decode the last token) — what a policy without a cache pays per step;
-* cached: one env step as `ldm_core.model.policy.Policy` takes it — embed the new transition, run the backbone
+* cached: one env step as `ldm_core.evaluate.policy.Policy` takes it — embed the new transition, run the backbone
   on that one token against the KV cache (`StepView`), decode it — with the cache holding ``context - steps``
   prefilled transitions, so every timed step attends over ~``context`` transitions;
 * ``kv_speedup_<context>`` = baseline latency ÷ cached latency (batch 1): the median of interleaved paired

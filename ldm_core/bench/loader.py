@@ -47,10 +47,10 @@ from ldm_core.data.schema import RunManifest, RunStats, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
 from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
-from ldm_core.envs.spaces import IMAGE_SHAPE, Layout
 from ldm_core.layout import dataset_key, manifest_key, run_prefix, run_returns_key, shard_key
 from ldm_core.storage import Store, open_store
 from ldm_core.train.sample_data import write_dataset_manifest
+from ldm_core.transition import IMAGE_SHAPE, Layout
 
 GB = 2**30
 RUNS = 16

@@ -25,9 +25,9 @@ import torch
 
 from ldm_core.bench.paired import DEFAULT_PAIRS, paired_rounds
 from ldm_core.data.batch import Batch
-from ldm_core.envs.spaces import MAX_ACT_DIMS, MAX_OBS_DIMS
 from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
+from ldm_core.transition import MAX_ACT_DIMS, MAX_OBS_DIMS
 
 CPU_GOAL = 0.35
 GPU_GOAL = 0.40

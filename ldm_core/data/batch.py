@@ -11,7 +11,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ldm_core.envs.spaces import MAX_ACT_DIMS, MAX_OBS_DIMS
+from ldm_core.transition import MAX_ACT_DIMS, MAX_OBS_DIMS
 
 
 @dataclass

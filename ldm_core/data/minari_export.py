@@ -28,8 +28,9 @@ from gymnasium import spaces
 
 from ldm_core.data.schema import DatasetManifest, RunManifest
 from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
-from ldm_core.envs.spaces import IMAGE_SHAPE, unflatten_action
+from ldm_core.envs.spaces import unflatten_action
 from ldm_core.storage import Store
+from ldm_core.transition import IMAGE_SHAPE
 
 
 @dataclass

@@ -25,7 +25,7 @@ from ldm_core.data.manifests import (  # noqa: F401
     StreamInfo,
     _Model,
 )
-from ldm_core.envs.spaces import IMAGE_SHAPE
+from ldm_core.transition import IMAGE_SHAPE
 
 IMAGE_BYTES = IMAGE_SHAPE[0] * IMAGE_SHAPE[1] * IMAGE_SHAPE[2]
 

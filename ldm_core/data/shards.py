@@ -25,9 +25,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ldm_core.data.schema import FORMAT_VERSION, RunManifest, ShardInfo, StreamInfo, shard_schema, vector_type
-from ldm_core.envs.spaces import IMAGE_SHAPE
 from ldm_core.layout import manifest_key, run_prefix, shard_key  # noqa: F401  (re-exported)
 from ldm_core.storage import ObjectNotFound, StorageError, Store
+from ldm_core.transition import IMAGE_SHAPE
 
 DEFAULT_ROWS_PER_SHARD = 65_536
 COMPRESSION = "zstd"

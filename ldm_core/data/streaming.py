@@ -60,8 +60,8 @@ from ldm_core.data.windows import (
     assemble_windows,
     stream_weights,
 )
-from ldm_core.envs.spaces import IMAGE_SHAPE
 from ldm_core.storage import StorageError
+from ldm_core.transition import IMAGE_SHAPE
 
 VECTOR_COLUMNS = ("t", "episode", "obs", "action", "ref_action", "reward", "terminated", "truncated")
 _EMPTY_EPOCHS = 64  # consecutive epochs without a unit for a rank before giving up

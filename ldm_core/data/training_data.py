@@ -148,7 +148,11 @@ def open_training_data(
     budget = int(spec.loaderBufferMB * MB)
     if not force_streaming and sum(decoded_bytes(m) for m in manifests) <= budget:
         return InMemoryData(
-            WindowDataset.load(manifest, context, endpoint=endpoint, region=region), spec, micro, rank, world
+            WindowDataset.load(manifest, context, endpoint=endpoint, region=region, runs_read=(manifests, runs)),
+            spec,
+            micro,
+            rank,
+            world,
         )
     catalog = Catalog(manifests, runs, context, spec.sampling, spec.temperature)
     source = shard_source(store, spec.cacheDir, spec.cacheGB)

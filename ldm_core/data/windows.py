@@ -39,9 +39,9 @@ from ldm_core.data.batch import Batch
 from ldm_core.data.schema import DatasetManifest, RunManifest, StreamInfo
 from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
 from ldm_core.data.verify import dataset_store_uri
-from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, Layout
 from ldm_core.errors import PermanentError
 from ldm_core.storage import StorageError, Store, open_store
+from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, Layout
 
 Sampling = Literal["runs", "transitions", "temperature"]
 
@@ -318,12 +318,14 @@ class WindowDataset:
         endpoint: str | None = None,
         region: str | None = None,
         threads: int = 8,
+        runs_read: tuple[list[RunManifest], list[RunLayout]] | None = None,
     ) -> WindowDataset:
-        """Read and decode every stream of the dataset's included runs (errors name the object)."""
+        """Read and decode every stream of the dataset's included runs (errors name the object); `runs_read`:
+        what `read_runs` returned for this manifest, when the caller has it (its run manifests are not read again)."""
         if isinstance(manifest, str):
             manifest = open_manifest(manifest, endpoint=endpoint, region=region)
         store = open_store(manifest.store, endpoint=endpoint, region=region)
-        manifests, runs = read_runs(manifest, store)
+        manifests, runs = runs_read if runs_read is not None else read_runs(manifest, store)
         jobs = [(i, rm, s) for i, rm in enumerate(manifests) for s in rm.streams if s.transitions > 0]
 
         def read(job: tuple[int, RunManifest, StreamInfo]) -> StreamArrays:

@@ -13,52 +13,23 @@ Rule (documented in docs/dataset-format.md):
   - ``Text``, ``Graph`` and MiniGrid ``MissionSpace`` members are dropped.
 * Action → up to ``MAX_ACT_DIMS`` dims by the same rule (no images); continuous dims keep their Box bounds.
 
-A layout lists per dim its size (0 continuous, n>0 categorical) and, for continuous action dims, bounds.
+A layout lists per dim its size (0 continuous, n>0 categorical) and, for continuous action dims, bounds. The
+limits, the image rule and `Layout` are the transition contract (`ldm_core.transition`, standard library only).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-from ldm_core.envs.image_rule import image_shaped
 from ldm_core.errors import PermanentError
-
-MAX_OBS_DIMS = 128
-MAX_ACT_DIMS = 28
-MAX_CATEGORIES = 1024
-IMAGE_SHAPE = (64, 64, 3)
+from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_CATEGORIES, MAX_OBS_DIMS, Layout, image_shaped
 
 
 class UnsupportedSpace(PermanentError, ValueError):
     """A space the model cannot represent (too many dims, two images, too many categories, …)."""
-
-
-@dataclass
-class Layout:
-    """Per-dim description of a flattened space."""
-
-    sizes: list[int] = field(default_factory=list)
-    low: list[float] = field(default_factory=list)
-    high: list[float] = field(default_factory=list)
-    image: bool = False
-
-    @property
-    def dims(self) -> int:
-        """Number of scalar dims."""
-        return len(self.sizes)
-
-    def to_json(self) -> dict[str, Any]:
-        """JSON-able form (stored in manifests)."""
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, obj: dict[str, Any]) -> Layout:
-        """Inverse of `to_json`."""
-        return cls(**obj)
 
 
 def _is_image(space: spaces.Space) -> bool:

@@ -76,8 +76,8 @@ def evaluate_model(
         result = EvaluationResult.model_validate(store.get_json(key))
         write_report(store, result)
         return result
+    from ldm_core.evaluate.policy import Policy
     from ldm_core.model.checkpoint import load_model
-    from ldm_core.model.policy import Policy
 
     dataset = open_manifest(dataset_uri)
     envs = select_envs(dataset, spec.envs)

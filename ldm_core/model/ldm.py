@@ -4,8 +4,8 @@ Data flow for a `Batch` of B windows × T steps (see ldm_core/data/batch.py):
 
 1. **Transition token.** Token t stacks obs dims (≤128) of step t with the previous step's action dims (≤28),
    reward and termination/truncation flags (a learned "no previous" row where ``first``), plus the CNN
-   embedding of the step's 64x64x3 image when the env has one (images are resized at recording time by
-   ``ldm_core.envs.spaces.flatten_obs``, so shards, batches and deployment all carry 64x64x3 uint8). The paper
+   embedding of the step's 64x64x3 image when the env has one (the transition contract, ``ldm_core.transition``:
+   images are resized at recording time, so shards, batches and deployment all carry 64x64x3 uint8). The paper
    maps the stack of per-dim embeddings to the token with a linear layer. Because each per-dim embedding is a
    table lookup, ``W · concat_d(E_d[v_d])`` equals ``Σ_d F[d, v_d]`` with ``F[d] = W_d · E_d`` — so the model
    stores the *fused* tables F directly (one row per (position, value)) and computes the token with one
@@ -43,9 +43,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ldm_core.data.batch import Batch
-from ldm_core.envs.spaces import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_CATEGORIES, MAX_OBS_DIMS
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.tokenizer import TokenizerConfig
+from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_CATEGORIES, MAX_OBS_DIMS
 
 STACK = MAX_OBS_DIMS + MAX_ACT_DIMS + 2  # indices per transition: obs dims, prev action dims, reward, flags
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ldm_core.envs.spaces import MAX_CATEGORIES
 from ldm_core.errors import PermanentError
+from ldm_core.transition import MAX_CATEGORIES
 
 ACTION_ENCODINGS = ("mu-law", "linear")
 

@@ -16,18 +16,11 @@ import numpy as np
 
 from ldm_core.data.schema import DatasetManifest, DatasetRun, RunManifest, RunStats, StreamInfo
 from ldm_core.data.shards import StreamArrays, manifest_key, write_stream
-from ldm_core.envs.spaces import (
-    IMAGE_SHAPE,
-    Layout,
-    action_layout,
-    flatten_action,
-    flatten_obs,
-    obs_layout,
-    unflatten_action,
-)
+from ldm_core.envs.spaces import action_layout, flatten_action, flatten_obs, obs_layout, unflatten_action
 from ldm_core.envs.wire import space_to_json
 from ldm_core.layout import dataset_key, run_returns_key
 from ldm_core.storage import Store
+from ldm_core.transition import IMAGE_SHAPE, Layout
 
 DEFAULT_ENVS = ("CartPole-v1", "Pendulum-v1", "FrozenLake-v1")
 

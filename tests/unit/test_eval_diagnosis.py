@@ -21,10 +21,10 @@ from ldm_core.evaluate.diagnosis import (
     evaluate_with_teachers,
     hint,
 )
+from ldm_core.evaluate.policy import Policy
 from ldm_core.evaluate.result import Diagnosis, EnvResult
 from ldm_core.evaluate.rollout import run_rollouts
 from ldm_core.model.ldm import LDM
-from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
 
 KEY = "classic-control/CartPole-v1"

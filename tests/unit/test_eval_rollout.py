@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
+from ldm_core.evaluate.policy import Policy
 from ldm_core.evaluate.rollout import run_rollouts
 from ldm_core.model.ldm import LDM
-from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
 
 ENVS = [("classic-control", "CartPole-v1"), ("classic-control", "Pendulum-v1"), ("toy-text", "FrozenLake-v1")]

@@ -8,11 +8,11 @@ import pytest
 import torch
 from test_model_rollouts import ENVS, make_batch, rollout
 
-from ldm_core.envs.spaces import MAX_ACT_DIMS
 from ldm_core.model.checkpoint import CheckpointError, load_model, save_model
 from ldm_core.model.ldm import LDM, STACK, masked_argmax
 from ldm_core.model.presets import PRESETS, get_preset
 from ldm_core.storage import open_store
+from ldm_core.transition import MAX_ACT_DIMS
 
 
 @pytest.fixture(scope="module")

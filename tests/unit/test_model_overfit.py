@@ -7,9 +7,9 @@ import torch
 from test_model_rollouts import make_batch, rollout
 
 from ldm_core.envs.spaces import flatten_action
+from ldm_core.evaluate.policy import Policy
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.ldm import LDM
-from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
 
 NAMES = ["CartPole-v1", "Pendulum-v1", "FrozenLake-v1", "MultiDiscreteEcho", "MiniGrid-Dict-Image"]

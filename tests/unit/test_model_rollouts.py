@@ -17,15 +17,8 @@ import torch
 from gymnasium import spaces
 
 from ldm_core.data.batch import Batch
-from ldm_core.envs.spaces import (
-    IMAGE_SHAPE,
-    MAX_ACT_DIMS,
-    MAX_OBS_DIMS,
-    action_layout,
-    flatten_action,
-    flatten_obs,
-    obs_layout,
-)
+from ldm_core.envs.spaces import action_layout, flatten_action, flatten_obs, obs_layout
+from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS
 
 
 class MultiDiscreteEcho(gym.Env):

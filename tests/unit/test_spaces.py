@@ -7,7 +7,6 @@ import pytest
 from gymnasium import spaces
 
 from ldm_core.envs.spaces import (
-    IMAGE_SHAPE,
     UnsupportedSpace,
     action_layout,
     flatten_action,
@@ -16,6 +15,7 @@ from ldm_core.envs.spaces import (
     resize_image,
     unflatten_action,
 )
+from ldm_core.transition import IMAGE_SHAPE
 
 
 def test_dict_with_image_vector_and_discrete() -> None:

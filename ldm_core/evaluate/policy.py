@@ -40,6 +40,7 @@ from ldm_core.data.batch import Batch
 from ldm_core.envs import spaces as sp
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.ldm import LDM, KVCache, PrefillView, StepView, masked_argmax
+from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS
 
 
 class Policy:
@@ -64,10 +65,10 @@ class Policy:
         self.specs = list(env_specs)
         self.obs_dims = [layout.dims for layout in obs_l]
         self.act_dims = [layout.dims for layout in act_l]
-        self.obs_sizes = torch.full((n, sp.MAX_OBS_DIMS), -1, dtype=torch.long)
-        self.act_sizes = torch.full((n, sp.MAX_ACT_DIMS), -1, dtype=torch.long)
-        self.act_low = torch.zeros(n, sp.MAX_ACT_DIMS)
-        self.act_high = torch.zeros(n, sp.MAX_ACT_DIMS)
+        self.obs_sizes = torch.full((n, MAX_OBS_DIMS), -1, dtype=torch.long)
+        self.act_sizes = torch.full((n, MAX_ACT_DIMS), -1, dtype=torch.long)
+        self.act_low = torch.zeros(n, MAX_ACT_DIMS)
+        self.act_high = torch.zeros(n, MAX_ACT_DIMS)
         for i, (ol, al) in enumerate(zip(obs_l, act_l)):
             self.obs_sizes[i, : ol.dims] = torch.tensor(ol.sizes, dtype=torch.long)
             self.act_sizes[i, : al.dims] = torch.tensor(al.sizes, dtype=torch.long)
@@ -128,9 +129,9 @@ class Policy:
     def _step_batch(self, rows: list[int], obs, prev_action, prev_reward, prev_terminated, prev_truncated) -> Batch:
         n = len(rows)
         first = torch.tensor([int(self.length[i]) == 0 for i in rows])
-        obs_t = torch.zeros(n, 1, sp.MAX_OBS_DIMS)
-        act_t = torch.zeros(n, 1, sp.MAX_ACT_DIMS)
-        image = torch.zeros(n, 1, *sp.IMAGE_SHAPE, dtype=torch.uint8) if bool(self.has_image[rows].any()) else None
+        obs_t = torch.zeros(n, 1, MAX_OBS_DIMS)
+        act_t = torch.zeros(n, 1, MAX_ACT_DIMS)
+        image = torch.zeros(n, 1, *IMAGE_SHAPE, dtype=torch.uint8) if bool(self.has_image[rows].any()) else None
         reward = torch.zeros(n, 1)
         term = torch.zeros(n, 1, dtype=torch.bool)
         trunc = torch.zeros(n, 1, dtype=torch.bool)
@@ -160,7 +161,7 @@ class Policy:
             act_sizes=self.act_sizes[rows],
             act_low=self.act_low[rows],
             act_high=self.act_high[rows],
-            target=torch.zeros(n, 1, sp.MAX_ACT_DIMS),
+            target=torch.zeros(n, 1, MAX_ACT_DIMS),
             valid=torch.ones(n, 1, dtype=torch.bool),
             env_index=torch.tensor(rows),
         )

@@ -8,8 +8,8 @@ import pytest
 import torch
 from test_model_rollouts import ENVS, Rollout, make_batch, rollout
 
+from ldm_core.evaluate.policy import Policy
 from ldm_core.model.ldm import LDM
-from ldm_core.model.policy import Policy
 from ldm_core.model.presets import get_preset
 
 CONTEXT, SLIDE = 10, 3
