@@ -43,7 +43,7 @@ import numpy as np
 
 from ldm_core.bench.paired import load_average, peak_rss_mb
 from ldm_core.data.cache import shard_source
-from ldm_core.data.schema import RunManifest, RunStats, ShardInfo, StreamInfo
+from ldm_core.data.schema import FORMAT_VERSION, RunManifest, RunStats, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
 from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
@@ -85,8 +85,10 @@ def write_bench_dataset(
     image: bool = False,
     distinct: bool = True,
     name: str = "bench",
+    version: int = FORMAT_VERSION,
 ) -> list[RunManifest]:
-    """About `target_bytes` of shards over `runs` × `streams` streams (a dataset manifest named `name`).
+    """About `target_bytes` of shards in shard format `version` over `runs` × `streams` streams (a dataset
+    manifest named `name`); the values depend on the run index only, so two formats hold the same transitions.
 
     `distinct`: every shard encoded on its own (its own `t` column, bytes and checksum); otherwise each run's
     first shard is encoded and its bytes copied to the run's other shard keys (same checksum: a content-addressed
@@ -102,7 +104,7 @@ def write_bench_dataset(
     for r in range(runs):
         run_id = f"{name}-{r}"
         tmpl = _template(rows_per_shard, obs_dims, ACT_DIMS, image, seed=r)
-        first = StreamWriter(store, run_id, 0, obs_dims, ACT_DIMS, rows_per_shard)
+        first = StreamWriter(store, run_id, 0, obs_dims, ACT_DIMS, rows_per_shard, version)
         first.append(tmpl)
         head = first.close().shards[0]
         data = store.get_bytes(head.key)
@@ -111,7 +113,7 @@ def write_bench_dataset(
         infos = []
         for k in range(streams):
             if distinct:
-                writer = StreamWriter(store, run_id, k, obs_dims, ACT_DIMS, rows_per_shard)
+                writer = StreamWriter(store, run_id, k, obs_dims, ACT_DIMS, rows_per_shard, version)
                 for _ in range(shards_per_stream):
                     writer.append(tmpl)  # the writer numbers `t` on: every shard's bytes differ
                 infos.append(writer.close())
@@ -141,6 +143,7 @@ def write_bench_dataset(
             stats=RunStats(episodes=sum(s.episodes for s in infos), first10_mean=0.0, last10_mean=1.0),
             episode_returns_key=run_returns_key(run_id),
             created=now,
+            format_version=version,
         )
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)

@@ -202,28 +202,42 @@ def register(app: typer.Typer) -> None:
     def dataset_export(
         name: str = typer.Argument(..., help="dataset name", callback=dns_names),
         directory: str = typer.Argument(..., help="directory to write the exported datasets into"),
-        fmt: str = typer.Option("minari", "--format", help="export format (minari)"),
+        fmt: str = typer.Option("minari", "--format", help="export format: minari | hf"),
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
     ) -> None:
-        """Export each included run of a dataset as a Minari dataset (`minari.load_dataset` reads it with
-        MINARI_DATASETS_PATH=DIRECTORY)."""
+        """Export the included runs of a dataset: `minari` — one Minari dataset per run (`minari.load_dataset`
+        reads it with MINARI_DATASETS_PATH=DIRECTORY); `hf` — Parquet files with float-list columns and a dataset
+        card (`datasets.load_dataset("parquet", data_files=…)`, one config per env)."""
         from ldm_core.autorl.curate import load_dataset
-        from ldm_core.data.minari_export import export_minari
         from ldm_core.storage import ObjectNotFound
 
-        if fmt != "minari":
-            fail(f"--format: unknown export format {fmt!r} (known: minari)")
+        exports = {"minari": ("minari", "minari"), "hf": ("datasets", "hf")}
+        if fmt not in exports:
+            fail(f"--format: unknown export format {fmt!r} (known: {', '.join(exports)})")
         st = _store(store, endpoint, region)
         try:
             ds = load_dataset(st, name)
         except ObjectNotFound as exc:
             fail(str(exc))
+        package, extra = exports[fmt]
         try:
-            import minari  # noqa: F401
+            __import__(package)
         except ImportError:
-            fail("the Minari export needs the minari package: pip install 'ldm[minari]'")
+            fail(f"the {fmt} export needs the {package} package: pip install 'ldm[{extra}]'")
+        if fmt == "hf":
+            from ldm_core.data.hf_export import export_hf
+
+            for env in export_hf(st, ds, directory):
+                out.print(
+                    f"{env.config}: {env.runs} run(s), {env.transitions:,} transitions in {env.files} file(s)",
+                    highlight=False,
+                )
+            out.print(f"dataset card: {directory.rstrip('/')}/README.md", highlight=False)
+            return
+        from ldm_core.data.minari_export import export_minari
+
         for run in export_minari(st, ds, directory):
             out.print(f"{run.dataset_id}: {run.episodes} episodes, {run.steps} steps → {run.path}", highlight=False)
 

@@ -129,9 +129,32 @@ def register(app: typer.Typer) -> None:
         quick: bool = typer.Option(False, "--quick", help="small windows and shards, 1 s per figure (tests)"),
         seconds: float = typer.Option(5.0, help="measuring time per figure"),
         workdir: str = typer.Option(None, "--workdir", help="where the temporary data goes (default: $TMPDIR)"),
+        formats: bool = typer.Option(
+            False,
+            "--formats",
+            help="instead: the loader on the same data with vector columns as fixed_size_list<float32> vs "
+            "fixed_size_binary, paired (--dataset-gb default 1)",
+        ),
+        pairs: PairsOption = 5,
     ) -> None:
         """Streaming loader on a dataset much larger than its buffer vs the in-memory loader; final line JSON."""
         from ldm_core.bench.loader import bench_loader
+
+        if formats:
+            from ldm_core.bench.loader_formats import bench_formats
+
+            print_json_line(
+                bench_formats(
+                    dataset_gb=dataset_gb or (0.02 if quick else 1.0),
+                    pairs=pairs,
+                    seconds=1.0 if quick else seconds,
+                    buffer_mb=4 if quick else 256,
+                    quick=quick,
+                    workdir=workdir,
+                    log=lambda m: console.print(m, highlight=False),
+                )
+            )
+            return
 
         with console.status("measuring the window loader"):
             print_json_line(

@@ -19,6 +19,7 @@ from typing import Any
 
 from huggingface_hub import EvalResult, ModelCard, ModelCardData, PyTorchModelHubMixin
 
+from ldm_core.errors import PermanentError, TemporaryError
 from ldm_core.model.checkpoint import CONFIG, WEIGHTS
 from ldm_core.model.ldm import LDM, LDMConfig
 from ldm_core.storage import Store, open_store
@@ -35,11 +36,11 @@ class LDMHub(LDM, PyTorchModelHubMixin, library_name=LIBRARY, tags=TAGS):  # typ
         super().__init__(config)
 
 
-class HubError(ValueError):
+class HubError(PermanentError, ValueError):
     """An export or push that cannot be done; the message names what is missing."""
 
 
-class PushFailed(RuntimeError):
+class PushFailed(TemporaryError, RuntimeError):
     """The Hub refused an upload or could not be reached; the message is the client's error in one line."""
 
 

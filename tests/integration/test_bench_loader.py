@@ -40,3 +40,15 @@ def test_bench_loader_quick_prints_every_key_and_cleans_up(tmp_path: Path) -> No
     assert out["loader_transitions_per_s"] > 0 and out["peak_rss_mb"] > 0 and out["bytes_per_transition"] > 0
     assert out["cpu_s_per_million_transitions"] > 0 and len(out["load_average"]) == 2
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.slow  # ~50 s: four child processes each import torch
+def test_bench_loader_formats_quick_pairs_both_layouts_and_cleans_up(tmp_path: Path) -> None:
+    args = ["bench", "loader", "--formats", "--quick", "--pairs", "1", "--workdir", str(tmp_path)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout.strip().splitlines()[-1])
+    assert out["list_vs_binary_paired"]["pairs"] == 1 and out["decision"] in ("format 3", "export --format hf")
+    assert out["list_transitions_per_s"] > 0 and out["binary_transitions_per_s"] > 0
+    assert out["dataset_gb"]["list"] > 0 and out["decode_ms_list_vs_binary_paired"]["median"] > 0
+    assert list(tmp_path.iterdir()) == []

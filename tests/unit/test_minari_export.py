@@ -8,28 +8,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.exports import exported_rollouts
 from typer.testing import CliRunner
 
 from ldm_core.autorl.curate import load_dataset
 from ldm_core.cli import app
 from ldm_core.data.shards import load_manifest, read_stream, stream_schema, to_arrays
 from ldm_core.storage import LocalStore
-from ldm_core.train.sample_data import write_rollout_dataset
 
 minari = pytest.importorskip("minari")
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[LocalStore, Path]:
-    root = tmp_path_factory.mktemp("store")
-    store = LocalStore(root)
-    write_rollout_dataset(store, envs=("CartPole-v1", "Pendulum-v1"), streams=2, steps=300, name="mini")
-    out_dir = tmp_path_factory.mktemp("minari")
-    result = CliRunner().invoke(
-        app, ["dataset", "export", "mini", str(out_dir), "--format", "minari", "--store", str(root)]
-    )
-    assert result.exit_code == 0, result.output
-    return store, out_dir
+    return exported_rollouts(tmp_path_factory, "minari")
 
 
 def _load(out_dir: Path, dataset_id: str):
