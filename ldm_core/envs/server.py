@@ -11,10 +11,11 @@ Usage: ``server.py --fd N`` (serve one connection on an inherited socket) or ``s
 ``--fd``): the frames go through shared memory, the socket only rings (wire.SharedChannel). ``--spin-us N``: after
 each reply, poll for the next request for up to N µs before blocking (docs/env-protocol.md, "Waiting for a
 reply"). Limits against a hostile or broken peer (docs/env-protocol.md, "Limits"): ``--max-frame-mb``, and for TCP
-``--frame-timeout-s``, ``--idle-timeout-s``, ``--max-connections``. No request, however malformed, ends the
-server: it gets an error reply, and only a frame that loses the stream (over the limit, incomplete) closes its
-connection. Its options are parsed with the standard library's argparse, not the Typer app of ``ldmctl``
-(``ldm_core.cli``): neither Typer nor any other dependency of ldm_core is installed where the server runs.
+``--frame-timeout-s``, ``--idle-timeout-s``, ``--max-connections``, ``--step-timeout-s``. No request, however
+malformed, ends the server: it gets an error reply, and only a frame that loses the stream (over the limit,
+incomplete) closes its connection. Its options are parsed with the standard library's argparse, not the Typer app
+of ``ldmctl`` (``ldm_core.cli``): neither Typer nor any other dependency of ldm_core is installed where the server
+runs.
 
 Stopping: SIGTERM or SIGINT closes every hosted env and exits with status 0 within a few seconds, also where the
 server is PID 1 of its container (the env-library image's ENTRYPOINT), which Linux sends no signal it has no
@@ -54,9 +55,13 @@ OPS = ("hello", "list", "make", "reset", "step", "render", "close")
 FRAME_TIMEOUT_ENV = "LDM_ENV_FRAME_TIMEOUT"  # s a TCP request may take to arrive once begun
 IDLE_TIMEOUT_ENV = "LDM_ENV_IDLE_TIMEOUT"  # s a TCP connection may wait for its next request
 MAX_CONNECTIONS_ENV = "LDM_ENV_MAX_CONNECTIONS"  # TCP connections served at once
+STEP_TIMEOUT_ENV = "LDM_ENV_STEP_TIMEOUT"  # s a TCP reset/step/render may run before its env is ended
 DEFAULT_FRAME_TIMEOUT_S = 30.0
 DEFAULT_IDLE_TIMEOUT_S = 600.0
 DEFAULT_MAX_CONNECTIONS = 16
+DEFAULT_STEP_TIMEOUT_S = 300.0
+TIMED_OPS = ("reset", "step", "render")  # 'make' may import a library for minutes: no deadline
+WATCH_TICK_S = 0.25  # how often the TCP server checks its connections' deadlines
 STOP_SIGNALS = ("SIGTERM", "SIGINT")
 STOP_EXIT_CODE = 0  # a stop that was asked for and done (envs closed): a success, whichever signal asked
 STOP_GRACE_S = 3.0  # s a stopping TCP server gives its connections to close their envs
@@ -444,13 +449,18 @@ def _brief(value):
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def serve_connection(framed, defaults=None):
+def serve_connection(framed, defaults=None, slot=None):
     """Answer requests on one framed connection until 'close' or the peer goes away.
 
     A malformed request gets an error reply and the next one is served; a frame that loses the stream (over the
     limit, incomplete, a vanished peer) ends this connection only, with an error reply where the peer listens.
+    `slot` (TCP): the connection's `_Slot`, told when a request begins and when its reply is sent; once the
+    server has ended the connection (a request past its deadline, an idle connection giving way) nothing more is
+    sent on it.
     """
     session = Session(defaults)
+    if slot is not None:
+        slot.session = session
     try:
         while True:
             try:
@@ -462,8 +472,11 @@ def serve_connection(framed, defaults=None):
                 if not _send_quietly(framed, "error", _protocol_error(str(exc))):
                     return
                 continue
+            if slot is not None and not slot.begin(op):
+                return
             reply_op, reply = session.handle(op, value)
-            if not _reply(framed, reply_op, reply) or op == "close":
+            sent = _reply(framed, reply_op, reply) if slot is None else slot.reply(framed, reply_op, reply)
+            if not sent or op == "close":
                 return
     finally:
         session._close_envs()
@@ -526,22 +539,118 @@ def _signal_name(signum):
         return "signal %s" % signum
 
 
+class _Slot:
+    """One TCP connection and the slot it holds: what it is doing since when, so that the accepting thread can end
+    a request that outlives its deadline and make an idle connection give way to a newcomer.
+
+    Its lock orders the serving thread's replies and the server's ending of the connection: once ended, the
+    serving thread sends nothing more, and the slot is freed exactly once."""
+
+    def __init__(self, framed, slots):
+        self.framed = framed
+        self.session = None
+        self.worker = None
+        self.op = None  # the request being served, None while idle
+        self.since = time.monotonic()  # when that request began, or when the last reply went out
+        self._slots = slots
+        self._lock = threading.Lock()
+        self._ended = False
+        self._freed = False
+
+    def begin(self, op):
+        """A request arrived; False when the server has ended the connection meanwhile."""
+        with self._lock:
+            self.op, self.since = op, time.monotonic()
+            return not self._ended
+
+    def reply(self, framed, op, value):
+        """Send a request's reply unless the server ended the connection → whether it went out."""
+        with self._lock:
+            if self._ended:
+                return False
+            self.op = None
+            sent = _reply(framed, op, value)
+            self.since = time.monotonic()
+            return sent
+
+    def end(self, error, idle_only=False):
+        """End the connection with `error` as its last reply (only if idle, with `idle_only`) and free its slot;
+        its serving thread finds its socket shut and closes its envs. Whether this call ended it."""
+        with self._lock:
+            if self._ended or (idle_only and self.op is not None):
+                return False
+            self._ended = True
+            _send_quietly(self.framed, "error", error)
+        try:
+            self.framed.sock.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        self.free()
+        return True
+
+    def free(self):
+        """Give the slot back (once)."""
+        with self._lock:
+            freed, self._freed = self._freed, True
+        if not freed:
+            self._slots.release()
+
+
 class _Connections:
-    """The TCP connections being served (framed socket → its worker thread), so that a stop can end them."""
+    """The TCP connections being served (their `_Slot`s), so that a stop can end them all, a request past its
+    deadline can be ended and an idle connection can give way to a newcomer."""
 
     def __init__(self):
         self._lock = threading.Lock()
-        self._open = {}
+        self._open = []
 
-    def add(self, framed, worker):
+    def add(self, slot):
         """Track a connection before its worker starts."""
         with self._lock:
-            self._open[framed] = worker
+            self._open.append(slot)
 
-    def discard(self, framed):
-        """Forget a connection whose worker is done."""
+    def discard(self, slot):
+        """Forget a connection whose worker is done (or that the server ended)."""
         with self._lock:
-            self._open.pop(framed, None)
+            if slot in self._open:
+                self._open.remove(slot)
+
+    def end_overdue(self, step_timeout):
+        """End each connection whose reset/step/render has run longer than `step_timeout` s, and close its envs
+        (on a thread of their own: a hung env's close may hang too) → how many."""
+        now = time.monotonic()
+        with self._lock:
+            overdue = [s for s in self._open if s.op in TIMED_OPS and now - s.since > step_timeout]
+        ended = 0
+        for slot in overdue:
+            op = slot.op
+            message = (
+                "%r ran longer than the server's --step-timeout-s of %.1f s: its env was closed and this connection "
+                "ended; reconnect and make the env again" % (op, step_timeout)
+            )
+            if slot.end({"type": "StepTimeout", "traceback": "", "message": message}):
+                self.discard(slot)
+                ended += 1
+                if slot.session is not None:
+                    closer = threading.Thread(target=slot.session._close_envs)
+                    closer.daemon = True
+                    closer.start()
+                sys.stderr.write("ldm env server: %s\n" % message)
+        return ended
+
+    def evict_idle(self, max_connections):
+        """End the connection idle the longest, to free a slot for a newcomer → whether one was ended."""
+        with self._lock:
+            idle = sorted((s for s in self._open if s.op is None), key=lambda s: s.since)
+        for slot in idle:
+            message = (
+                "closed to serve a new connection: the env server serves at most --max-connections %d and this "
+                "one was idle the longest (%.1f s)" % (max_connections, time.monotonic() - slot.since)
+            )
+            if slot.end({"type": "ConnectionEvicted", "traceback": "", "message": message}, idle_only=True):
+                self.discard(slot)
+                return True
+        return False
 
     def stop(self, grace):
         """End every connection and wait up to `grace` seconds for their workers → how many there were.
@@ -549,28 +658,30 @@ class _Connections:
         A socket shut down ends its worker's wait for the next request (or its reply to the current one); the
         worker then closes its envs itself, so no env is closed while another thread steps it."""
         with self._lock:
-            serving = list(self._open.items())
-        for framed, _ in serving:
+            serving = list(self._open)
+        for slot in serving:
             try:
-                framed.sock.shutdown(socket.SHUT_RDWR)
+                slot.framed.sock.shutdown(socket.SHUT_RDWR)
             except OSError:
                 pass
         deadline = time.monotonic() + grace
-        for _, worker in serving:
-            if worker.is_alive():
-                worker.join(max(0.0, deadline - time.monotonic()))
+        for slot in serving:
+            if slot.worker.is_alive():
+                slot.worker.join(max(0.0, deadline - time.monotonic()))
         return len(serving)
 
 
 class TcpLimits:
-    """What a TCP connection may take: its largest frame (bytes), how long a frame may take to arrive once begun
-    and how long the connection may wait for its next one (seconds), and how many connections are served at once."""
+    """What a TCP connection may take: its largest frame (bytes), how long a frame may take to arrive once begun,
+    how long the connection may wait for its next one and how long a reset/step/render may run (seconds), and how
+    many connections are served at once."""
 
-    def __init__(self, max_frame, frame_timeout, idle_timeout, max_connections):
+    def __init__(self, max_frame, frame_timeout, idle_timeout, max_connections, step_timeout=DEFAULT_STEP_TIMEOUT_S):
         self.max_frame = max_frame
         self.frame_timeout = frame_timeout
         self.idle_timeout = max(idle_timeout, frame_timeout)
         self.max_connections = max_connections
+        self.step_timeout = step_timeout
 
 
 def _tcp_server(address, defaults, spin, limits):
@@ -596,52 +707,62 @@ def _tcp_server(address, defaults, spin, limits):
 
 
 def _accept_forever(listener, defaults, spin, limits, slots, connections):
-    """Accept connections and serve each on a thread of its own, at most `limits.max_connections` at once."""
+    """Accept connections and serve each on a thread of its own, at most `limits.max_connections` at once: when
+    all are taken, the one idle the longest gives way, and a newcomer finding every one busy gets ServerBusy.
+    Between connections, every WATCH_TICK_S, end the requests past `limits.step_timeout`."""
+    listener.settimeout(WATCH_TICK_S)
     while True:
+        connections.end_overdue(limits.step_timeout)
         try:
             conn, _ = listener.accept()
+        except socket.timeout:
+            continue
         except OSError as exc:  # out of file descriptors, a connection reset before it was accepted, ...
             sys.stderr.write("ldm env server: accept failed: %s\n" % exc)
             time.sleep(0.05)
             continue
         try:
+            conn.settimeout(None)
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             framed = wire.FramedSocket(conn, limits.frame_timeout, spin, limits.max_frame, limits.idle_timeout)
             wire.set_send_timeout(conn, limits.frame_timeout)  # a peer that stops reading its replies
         except OSError:
             conn.close()
             continue
-        if not slots.acquire(blocking=False):
+        if not slots.acquire(blocking=False) and not (
+            connections.evict_idle(limits.max_connections) and slots.acquire(blocking=False)
+        ):
             _send_quietly(
                 framed,
                 "error",
                 {
                     "type": "ServerBusy",
                     "traceback": "",
-                    "message": "the env server already serves %d connections (--max-connections)"
+                    "message": "the env server already serves %d connections (--max-connections), none of them idle"
                     % limits.max_connections,
                 },
             )
             framed.close()
             continue
-        worker = threading.Thread(target=_serve_slot, args=(framed, defaults, slots, connections))
-        worker.daemon = True
-        connections.add(framed, worker)
+        slot = _Slot(framed, slots)
+        slot.worker = threading.Thread(target=_serve_slot, args=(slot, defaults, connections))
+        slot.worker.daemon = True
+        connections.add(slot)
         try:
-            worker.start()
+            slot.worker.start()
         except RuntimeError as exc:  # the system refuses another thread
-            connections.discard(framed)
-            slots.release()
+            connections.discard(slot)
+            slot.free()
             _send_quietly(framed, "error", {"type": "ServerBusy", "traceback": "", "message": str(exc)})
             framed.close()
 
 
-def _serve_slot(framed, defaults, slots, connections):
+def _serve_slot(slot, defaults, connections):
     try:
-        serve_connection(framed, defaults)
+        serve_connection(slot.framed, defaults, slot)
     finally:
-        connections.discard(framed)
-        slots.release()
+        connections.discard(slot)
+        slot.free()
 
 
 def _spin_from_env():
@@ -725,6 +846,14 @@ def main(argv=None):
         help="TCP: connections served at once; one more gets a ServerBusy error (default: $%s, "
         "else %s)" % (MAX_CONNECTIONS_ENV, DEFAULT_MAX_CONNECTIONS),
     )
+    parser.add_argument(
+        "--step-timeout-s",
+        type=_positive(float),
+        default=_number_from_env(STEP_TIMEOUT_ENV, DEFAULT_STEP_TIMEOUT_S),
+        help="TCP: seconds a reset, step or render may run; a longer one closes its env, frees its connection's "
+        "slot and is answered with a StepTimeout error (default: $%s, else %s)"
+        % (STEP_TIMEOUT_ENV, DEFAULT_STEP_TIMEOUT_S),
+    )
     args = parser.parse_args(argv)
     install_stop_handlers()
     try:
@@ -753,7 +882,7 @@ def _serve(parser, args):
             args.listen,
             defaults,
             spin,
-            TcpLimits(max_frame, args.frame_timeout_s, args.idle_timeout_s, args.max_connections),
+            TcpLimits(max_frame, args.frame_timeout_s, args.idle_timeout_s, args.max_connections, args.step_timeout_s),
         )
     else:
         parser.error("one of --fd or --listen is required")

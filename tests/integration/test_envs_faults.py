@@ -175,3 +175,53 @@ def test_library_that_fails_to_install_is_reported_and_others_still_work(tmp_pat
     assert not list((tmp_path / "venvs").glob("broken-*[!k]"))  # no half-built venv left to be reused
     good = probe_library(get_library("classic-control"), str(tmp_path / "store"), max_envs=1, progress=False)
     assert good["error"] is None and good["ok"] == 1
+
+
+def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty, start_tcp_server):
+    """Issue 28 item 3: two hung steps held both slots of a `--max-connections 2` TCP server forever. A request
+    that outlives `--step-timeout-s` is answered with an error, its env is closed and its slot is free again;
+    while both slots are busy (nobody idle to give way) a newcomer gets ServerBusy."""
+    import socket
+    import subprocess
+
+    from ldm_core.envs import wire
+    from ldm_core.envs.launch import SERVER_FILE
+
+    address, proc = start_tcp_server(
+        [sys.executable, str(SERVER_FILE), "--imports", "ldm_faulty_envs", "--max-connections", "2"]
+        + ["--step-timeout-s", "3"],
+        stderr=subprocess.DEVNULL,
+    )
+    host, _, port = address[len("tcp://") :].rpartition(":")
+
+    def connect() -> wire.FramedSocket:
+        return wire.FramedSocket(socket.create_connection((host, int(port)), timeout=5), timeout=20)
+
+    def call(framed: wire.FramedSocket, op: str, value=None):
+        framed.send(op, value)
+        return framed.recv()
+
+    time.sleep(0.3)  # the readiness probe's connection has been served and released
+    hung = [connect() for _ in range(2)]
+    for framed in hung:
+        assert call(framed, "make", {"env_id": "Faulty-v0"})[0] == "ok"
+        assert call(framed, "reset", {"seed": 0})[0] == "ok"
+    start = time.monotonic()
+    for framed in hung:
+        framed.send("step", 3)  # sleeps for 120 s
+    time.sleep(1.0)  # both steps are running (a request not yet read counts as idle)
+    busy = connect()
+    op, error = busy.recv()
+    assert op == "error" and error["type"] == "ServerBusy", error
+    for framed in hung:
+        op, error = framed.recv()
+        assert op == "error" and error["type"] == "StepTimeout", error
+        assert "'step' ran longer than the server's --step-timeout-s of 3.0 s" in error["message"]
+        with pytest.raises(wire.ConnectionLost):
+            framed.recv()
+    assert time.monotonic() - start < 10
+    fresh = connect()
+    assert call(fresh, "make", {"env_id": "Faulty-v0"})[0] == "ok"
+    assert call(fresh, "reset", {"seed": 0})[0] == "ok"
+    assert call(fresh, "step", 0)[0] == "ok"
+    assert proc.poll() is None

@@ -96,27 +96,31 @@ def test_headers_claiming_huge_frames_take_no_memory_and_do_not_stop_the_server(
 
 
 def test_idle_connections_are_closed_and_their_slots_reused(start_tcp_server):
-    """At most --max-connections at once (one more is refused by name, not left hanging); an idle connection is
-    closed after --idle-timeout-s, which frees its slot."""
+    """At most --max-connections at once: a newcomer takes the slot of the connection idle the longest (issue 28
+    item 4: 16 idle connections locked every later client out until the 600 s idle timeout), which is told why;
+    an idle connection is closed after --idle-timeout-s, which frees its slot. (A newcomer when every slot is busy
+    gets ServerBusy: test_envs_faults.py::test_a_hung_step_past_the_servers_deadline_frees_its_slot.)"""
     address, proc = start_tcp_server(
-        [sys.executable, str(SERVER_FILE), "--max-connections", "3", "--idle-timeout-s", "2", "--frame-timeout-s", "1"],
+        [sys.executable, str(SERVER_FILE), "--max-connections", "3", "--idle-timeout-s", "4", "--frame-timeout-s", "1"],
         stderr=subprocess.DEVNULL,
     )
     time.sleep(0.3)  # the readiness probe's connection has been served and released
     held = [_connect(address) for _ in range(3)]
-    for framed in held:  # each is being served (a slot taken)
+    for framed in held:  # each is being served (a slot taken), the first idle the longest
         framed.send("hello")
         assert framed.recv()[0] == "ok"
-    extra = _connect(address)
-    error = _closed_after_error(extra)
-    assert error["type"] == "ServerBusy" and "already serves 3 connections" in error["message"]
-    held[0].close()
-    time.sleep(0.3)
-    assert _hello(address)["protocol"] == wire.PROTOCOL_VERSION  # the freed slot serves a newcomer
+        time.sleep(0.1)
+    assert _hello(address)["protocol"] == wire.PROTOCOL_VERSION  # served: the oldest idle gave way
+    error = _closed_after_error(held[0])
+    assert error["type"] == "ConnectionEvicted", error
+    assert "idle the longest" in error["message"] and "--max-connections 3" in error["message"]
+    for framed in held[1:]:  # the others are still served
+        framed.send("hello")
+        assert framed.recv()[0] == "ok"
     start = time.monotonic()
     for framed in held[1:]:
-        assert "idle for 2.0s" in _closed_after_error(framed)["message"]
-    assert time.monotonic() - start < 6
+        assert "idle for 4.0s" in _closed_after_error(framed)["message"]
+    assert time.monotonic() - start < 8
     assert _hello(address)["protocol"] == wire.PROTOCOL_VERSION and proc.poll() is None
 
 
