@@ -37,7 +37,7 @@ from stable_baselines3.common.vec_env.util import dict_to_obs, obs_space_info
 
 from ldm_core.autorl.learner import LearnerView
 from ldm_core.data.shards import StreamArrays
-from ldm_core.envs.spaces import action_layout, flatten_action, flatten_obs, obs_layout
+from ldm_core.envs.spaces import ObservationMismatch, action_layout, flatten_action, flatten_obs, obs_layout
 from ldm_core.transition import IMAGE_SHAPE
 
 DEFAULT_CHUNK_STEPS = 1024
@@ -112,8 +112,10 @@ class TransitionRecorder(VecEnvWrapper):
         chunk_steps: int = DEFAULT_CHUNK_STEPS,
         spill_bytes: int = DEFAULT_SPILL_BYTES,
         learner_wrappers: Sequence[Any] = (),
+        name: str = "env",
     ) -> None:
         super().__init__(venv)
+        self.name = name  # `library/env_id`, for errors
         # the learner's view, for relabelling (the live one is `LearnerVecEnv` above this recorder)
         self.learner_view = (
             LearnerView(learner_wrappers, venv.observation_space, venv.num_envs) if learner_wrappers else None
@@ -146,6 +148,7 @@ class TransitionRecorder(VecEnvWrapper):
     def reset(self) -> Any:
         """Reset every sub-env; episodes cut short are marked truncated at their last transition."""
         obs = self.venv.reset()
+        self._check_obs(obs, "reset")
         for i in np.flatnonzero(~self._last_dones):
             if self.keep:
                 self._cuts.append((self._steps - 1, int(i)))
@@ -166,6 +169,7 @@ class TransitionRecorder(VecEnvWrapper):
         """Step, record the transition of every sub-env, forward the result unchanged."""
         # the hot path: a handful of numpy row copies per vector step, Python work only for finished episodes
         obs, rewards, dones, infos = self.venv.step_wait()
+        self._check_obs(obs, "step")
         self._steps += 1
         self._ep_return += rewards
         keep = self.keep
@@ -309,6 +313,19 @@ class TransitionRecorder(VecEnvWrapper):
             truncated=np.zeros((c, n), bool),  # set only where an episode hits its time limit
             episode=np.empty((c, n), np.int32),
         )
+
+    def _check_obs(self, obs: Any, where: str) -> None:
+        """Raise ObservationMismatch naming the env and the key when a batch of observations has not the declared
+        shapes (the store, or the learner's buffer, would fail with a bare numpy broadcast error naming nothing)."""
+        arrays = {None: obs} if self._single else obs if isinstance(obs, dict) else dict(enumerate(obs))
+        for k in self._keys:
+            got, expected = np.shape(arrays.get(k)), (self.num_envs, *self._obs_shapes[k])
+            if got != expected:
+                key = "" if k is None else f" key {k!r}:"
+                raise ObservationMismatch(
+                    f"env {self.name}: {where} returned observations its declared observation space does not hold:"
+                    f"{key} shape {got} for {self.num_envs} sub-env(s), expected {expected}"
+                )
 
     def _store_obs(self, obs: Any) -> None:
         chunk = self._chunk

@@ -55,7 +55,9 @@ def train(
         if reason:
             raise IncompatibleCandidate(f"{candidate_id} on {library_name(library)}/{env_id}: {reason}")
         wrappers = get_library(library).spec.learnerWrappers
-        recorder = TransitionRecorder(venv, keep=keep, learner_wrappers=wrappers)
+        recorder = TransitionRecorder(
+            venv, keep=keep, learner_wrappers=wrappers, name=f"{library_name(library)}/{env_id}"
+        )
         env = LearnerVecEnv(recorder, wrappers) if wrappers else recorder  # the view the algorithm trains on
         reason = incompatibility(candidate, env.observation_space, env.action_space) if wrappers else None
         if reason:

@@ -1,5 +1,6 @@
-"""Probe a library: enumerate its envs through its own server, run Gymnasium's `check_env` on each through the
-remote client, record spaces, modality and model layouts, and write the catalog JSON to storage.
+"""Probe a library: enumerate its envs through its own server, check what `reset` and a few steps of each return
+against its spaces and run Gymnasium's `check_env` on it through the remote client, record spaces, modality and
+model layouts, and write the catalog JSON to storage.
 
 The catalog lives at ``catalogs/<library>.json`` in the library's store (``spec.storage.uri``, a local directory
 by default). A library that cannot even start (its venv fails to install, its server dies) gets a catalog with
@@ -13,6 +14,7 @@ import time
 import warnings
 from typing import Any
 
+import numpy as np
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
 from rich.console import Console
@@ -21,12 +23,21 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from ldm_core.envs import wire
 from ldm_core.envs.launch import list_request, make_env, open_connection
 from ldm_core.envs.libraries import get_library
-from ldm_core.envs.spaces import UnsupportedSpace, action_layout, is_image_space, leaf_spaces, obs_layout
+from ldm_core.envs.spaces import (
+    ObservationMismatch,
+    UnsupportedSpace,
+    action_layout,
+    is_image_space,
+    leaf_spaces,
+    obs_layout,
+    obs_mismatch,
+)
 from ldm_core.layout import catalog_key
 from ldm_core.specs import EnvLibrary
 from ldm_core.storage import Store, open_store
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
+PROBE_STEPS = 5  # random steps whose returns are checked against the spaces (beyond check_env's own)
 
 
 def modality(space: spaces.Space) -> str:
@@ -65,6 +76,9 @@ def check_one(library: str | EnvLibrary, env_id: str, isolation: str | None = No
         record["error"] = f"{type(exc).__name__}: {exc}"
         return record
     try:
+        problem = returns_mismatch(env)
+        if problem:  # check_env only warns about a step's observation (and trips over a NaN naming nothing)
+            raise ObservationMismatch(problem)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             check_env(env, skip_render_check=True)
@@ -77,6 +91,26 @@ def check_one(library: str | EnvLibrary, env_id: str, isolation: str | None = No
         env.close()
         record["seconds"] = round(time.perf_counter() - start, 2)
     return record
+
+
+def returns_mismatch(env: Any) -> str | None:
+    """Why what `reset` and PROBE_STEPS random steps of `env` return does not fit its observation space, or a
+    step's reward is not a finite number (`ldm_core.envs.spaces.obs_mismatch` names the offending key); None when
+    all fits. Seeded, so a probe is reproducible."""
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    problem = obs_mismatch(env.observation_space, obs, "reset: obs")
+    for i in range(1, PROBE_STEPS + 1):
+        if problem:
+            return problem
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        problem = obs_mismatch(env.observation_space, obs, f"step {i}: obs")
+        if not problem and not np.isfinite(np.asarray(reward, dtype=np.float64)).all():
+            problem = f"step {i}: reward {reward!r} is not a finite number"
+        if not problem and (terminated or truncated):
+            obs, _ = env.reset()
+            problem = obs_mismatch(env.observation_space, obs, f"reset after step {i}: obs")
+    return problem
 
 
 def time_limit_source(remote_spec: dict[str, Any]) -> str | None:

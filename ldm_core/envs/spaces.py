@@ -32,6 +32,69 @@ class UnsupportedSpace(PermanentError, ValueError):
     """A space the model cannot represent (too many dims, two images, too many categories, …)."""
 
 
+class ObservationMismatch(PermanentError, ValueError):
+    """An env returned an observation its declared observation space does not hold (a deterministic fault of the
+    env: running it again fails the same way)."""
+
+
+def obs_mismatch(space: spaces.Space, obs: Any, where: str = "obs") -> str | None:
+    """Why one observation does not fit `space`, naming the offending part (`obs['vel']`, `obs[2]`): a shape, a
+    dtype of another kind (float for an integer space), a NaN or an infinity beyond a finite bound, a value
+    outside a Discrete / MultiDiscrete / MultiBinary space; None when it fits. A Box value beyond its bounds is
+    not a mismatch (many envs exceed their nominal bounds; the layout does not depend on them)."""
+    if isinstance(space, spaces.Dict):
+        if not isinstance(obs, dict):
+            return f"{where}: a {type(obs).__name__}, the space is a Dict"
+        missing = [key for key in space.spaces if key not in obs]
+        if missing:
+            return f"{where}[{missing[0]!r}]: missing"
+        problems = (obs_mismatch(sub, obs[key], f"{where}[{key!r}]") for key, sub in space.spaces.items())
+        return next((p for p in problems if p), None)
+    if isinstance(space, spaces.Tuple):
+        if not isinstance(obs, (tuple, list)) or len(obs) != len(space.spaces):
+            return f"{where}: not a sequence of {len(space.spaces)}, the space is a Tuple of {len(space.spaces)}"
+        problems = (obs_mismatch(sub, obs[i], f"{where}[{i}]") for i, sub in enumerate(space.spaces))
+        return next((p for p in problems if p), None)
+    if not isinstance(space, spaces.Box):
+        return None if _is_dropped(space) or space.contains(obs) else f"{where}: {obs!r} is not in {space}"
+    arr = np.asarray(obs)
+    if arr.shape != space.shape:
+        return f"{where}: shape {arr.shape}, the space's is {space.shape}"
+    if not np.can_cast(arr.dtype, space.dtype, "same_kind"):
+        return f"{where}: dtype {arr.dtype}, the space's is {space.dtype}"
+    if arr.dtype.kind == "f":
+        if np.isnan(arr).any():
+            return f"{where}: NaN at {np.argwhere(np.isnan(arr))[0].tolist()}"
+        beyond = (np.isposinf(arr) & np.isfinite(space.high)) | (np.isneginf(arr) & np.isfinite(space.low))
+        if beyond.any():
+            return f"{where}: infinity at {np.argwhere(beyond)[0].tolist()} beyond a finite bound"
+    return None
+
+
+@dataclass
+class Layout:
+    """Per-dim description of a flattened space."""
+
+    sizes: list[int] = field(default_factory=list)
+    low: list[float] = field(default_factory=list)
+    high: list[float] = field(default_factory=list)
+    image: bool = False
+
+    @property
+    def dims(self) -> int:
+        """Number of scalar dims."""
+        return len(self.sizes)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-able form (stored in manifests)."""
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> Layout:
+        """Inverse of `to_json`."""
+        return cls(**obj)
+
+
 def _is_image(space: spaces.Space) -> bool:
     if not isinstance(space, spaces.Box) or space.dtype != np.uint8:
         return False

@@ -6,6 +6,7 @@ subprocess (through PYTHONPATH), like any third-party library.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sys
@@ -225,3 +226,89 @@ def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty, start_tcp_
     assert call(fresh, "reset", {"seed": 0})[0] == "ok"
     assert call(fresh, "step", 0)[0] == "ok"
     assert proc.poll() is None
+
+
+LIARS = textwrap.dedent('''
+    import gymnasium as gym
+    import numpy as np
+
+    class Liar(gym.Env):
+        """Declares one observation space and returns another: `lie` says how (a shape, a Dict key, a NaN)."""
+        action_space = gym.spaces.Discrete(2)
+
+        def __init__(self, lie):
+            self.lie = lie
+            box = gym.spaces.Box(-1.0, 1.0, (1, 4), np.float32)
+            pair = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+            self.observation_space = gym.spaces.Dict({"pos": pair, "vel": pair}) if lie == "key" else box
+
+        def _obs(self, stepped):  # reset tells the truth (Gymnasium's check_env asserts that), step lies
+            if self.lie == "key":
+                return {"pos": np.zeros(2, np.float32), "vel": np.zeros(3 if stepped else 2, np.float32)}
+            if self.lie == "shape" and stepped:
+                return np.zeros((7, 3), np.float32)
+            obs = np.zeros((1, 4), np.float32)
+            obs[0, 2] = np.nan if stepped else 0.0
+            return obs
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            return self._obs(False), {}
+
+        def step(self, action):
+            return self._obs(True), 0.0, False, False, {}
+
+    for lie in ("shape", "key", "nan"):
+        gym.register("Liar-%s-v0" % lie.capitalize(), entry_point=Liar, kwargs={"lie": lie}, max_episode_steps=20)
+''')
+
+
+@pytest.fixture()
+def liars(tmp_path, monkeypatch):
+    """An EnvLibrary (as a YAML file) of envs whose observations do not match their declared spaces."""
+    (tmp_path / "ldm_liar_envs.py").write_text(LIARS)
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    path = tmp_path / "liars.yaml"
+    path.write_text(
+        "apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: liars}\n"
+        "spec: {imports: [ldm_liar_envs], envIds: [Liar-Shape-v0, Liar-Key-v0, Liar-Nan-v0]}\n"
+    )
+    return path
+
+
+@pytest.mark.parametrize(
+    "env_id, names",
+    [
+        ("Liar-Shape-v0", ["step", "shape (7, 3)", "(1, 4)"]),
+        ("Liar-Key-v0", ["step", "['vel']", "shape (3,)", "(2,)"]),
+        ("Liar-Nan-v0", ["step", "NaN"]),
+    ],
+)
+def test_the_probe_rejects_observations_that_do_not_match_the_space(liars, env_id, names):
+    """Issue 28 item 5: an env whose step returns (7, 3) for a (1, 4) space passed `ldmctl env check` (usable: true:
+    Gymnasium's check_env only warns about a step's observation)."""
+    from typer.testing import CliRunner
+
+    from ldm_core.cli import app
+
+    result = CliRunner().invoke(app, ["env", "check", str(liars), env_id])
+    record = json.loads(result.stdout.strip().splitlines()[-1])
+    assert result.exit_code == 1 and not record["ok"] and "usable" not in record, record
+    assert record["error"].startswith("ObservationMismatch: "), record
+    for name in names:
+        assert name in record["error"], record
+
+
+@pytest.mark.parametrize("env_id, key", [("Liar-Shape-v0", None), ("Liar-Key-v0", "vel")])
+def test_a_run_on_an_env_whose_observations_do_not_match_names_the_env_and_key(liars, env_id, key):
+    """Issue 28 item 5: the reference run died with `could not broadcast (7,3) into shape (1,4)`, naming nothing."""
+    from ldm_core.autorl.trial import train
+    from ldm_core.envs.spaces import ObservationMismatch
+    from ldm_core.specs import load_documents
+
+    (library,) = load_documents(liars)
+    with pytest.raises(ObservationMismatch) as caught:
+        train("C1", library, env_id, 64, 1, 0, keep=True)
+    message = str(caught.value)
+    assert f"liars/{env_id}" in message and "step" in message, message
+    assert (f"key {key!r}" in message) if key else ("(1, 7, 3)" in message and "(1, 1, 4)" in message), message
