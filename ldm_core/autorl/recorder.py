@@ -317,7 +317,7 @@ class TransitionRecorder(VecEnvWrapper):
     def _check_obs(self, obs: Any, where: str) -> None:
         """Raise ObservationMismatch naming the env and the key when a batch of observations has not the declared
         shapes (the store, or the learner's buffer, would fail with a bare numpy broadcast error naming nothing)."""
-        arrays = {None: obs} if self._single else obs if isinstance(obs, dict) else dict(enumerate(obs))
+        arrays: dict[Any, Any] = {None: obs} if self._single else obs if isinstance(obs, dict) else dict(enumerate(obs))
         for k in self._keys:
             got, expected = np.shape(arrays.get(k)), (self.num_envs, *self._obs_shapes[k])
             if got != expected:

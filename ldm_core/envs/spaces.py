@@ -71,30 +71,6 @@ def obs_mismatch(space: spaces.Space, obs: Any, where: str = "obs") -> str | Non
     return None
 
 
-@dataclass
-class Layout:
-    """Per-dim description of a flattened space."""
-
-    sizes: list[int] = field(default_factory=list)
-    low: list[float] = field(default_factory=list)
-    high: list[float] = field(default_factory=list)
-    image: bool = False
-
-    @property
-    def dims(self) -> int:
-        """Number of scalar dims."""
-        return len(self.sizes)
-
-    def to_json(self) -> dict[str, Any]:
-        """JSON-able form (stored in manifests)."""
-        return asdict(self)
-
-    @classmethod
-    def from_json(cls, obj: dict[str, Any]) -> Layout:
-        """Inverse of `to_json`."""
-        return cls(**obj)
-
-
 def _is_image(space: spaces.Space) -> bool:
     if not isinstance(space, spaces.Box) or space.dtype != np.uint8:
         return False
