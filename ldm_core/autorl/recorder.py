@@ -319,7 +319,8 @@ class TransitionRecorder(VecEnvWrapper):
         shapes (the store, or the learner's buffer, would fail with a bare numpy broadcast error naming nothing)."""
         arrays: dict[Any, Any] = {None: obs} if self._single else obs if isinstance(obs, dict) else dict(enumerate(obs))
         for k in self._keys:
-            got, expected = np.shape(arrays.get(k)), (self.num_envs, *self._obs_shapes[k])
+            got = np.shape(arrays[k]) if k in arrays else ()
+            expected = (self.num_envs, *self._obs_shapes[k])
             if got != expected:
                 key = "" if k is None else f" key {k!r}:"
                 raise ObservationMismatch(
