@@ -21,7 +21,7 @@ app.add_typer(bench_app, name="bench")
 
 # Modules of ldm_core.cli that each define `register(app)`; one module per area of the system (`internal`: the
 # hidden entry points of containers and worker processes).
-AREAS = ("apply", "envs", "images", "autorl", "model", "train", "evaluate", "kube", "internal")
+AREAS = ("apply", "envs", "images", "autorl", "policy", "model", "train", "evaluate", "kube", "internal")
 
 for _area in AREAS:
     importlib.import_module(f"ldm_core.cli.{_area}").register(app)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from enum import StrEnum
+
 import typer
 from rich.table import Table
 
@@ -63,9 +65,12 @@ def register(app: typer.Typer) -> None:
         store: StoreOption = "./ldm-store",
         endpoint: EndpointOption = None,
         region: RegionOption = None,
-        output: OutputOption = Format.table,
+        output: SweepFormat = typer.Option(
+            SweepFormat.table, "-o", "--output", help="table, wide, json, yaml, or zoo (rl-zoo3 hyperparameters)"
+        ),
     ) -> None:
-        """Show a sweep's trial table, pairwise matrix, ranking and selection."""
+        """Show a sweep's trial table, pairwise matrix, ranking and selection (`-o zoo`: the selected candidates
+        as rl-zoo3 hyperparameter YAML)."""
         from ldm_core.pipeline.plan import result_key
         from ldm_core.storage import ObjectNotFound
 
@@ -74,7 +79,10 @@ def register(app: typer.Typer) -> None:
             result = st.get_json(result_key(name))
         except ObjectNotFound:
             fail(f"sweep {name!r} has no result at {st.url(result_key(name))}")
-        if emit_data(result, output):
+        if output == SweepFormat.zoo:
+            print(_zoo_yaml(st, name, result), end="")
+            return
+        if emit_data(result, Format(output.value)):
             return
         trials = Table("trial", "env", "candidate", "seed", "episodes", "score", title=f"sweep {name} — trials")
         for t in result["trials"]:
@@ -277,6 +285,30 @@ def register(app: typer.Typer) -> None:
         print_json_line(
             run(library, env_id, candidate, budget, pairs=pairs, log=lambda m: console.print(m, highlight=False))
         )
+
+
+class SweepFormat(StrEnum):
+    """`sweep show`'s output formats: the list/show formats and rl-zoo3's hyperparameter YAML."""
+
+    table = "table"
+    wide = "wide"
+    json = "json"
+    yaml = "yaml"
+    zoo = "zoo"
+
+
+def _zoo_yaml(st, sweep: str, result: dict) -> str:
+    """The selected candidates of a sweep as rl-zoo3 hyperparameter YAML (`ldm_core.autorl.zoo`)."""
+    from ldm_core.autorl.zoo import zoo_hyperparams
+    from ldm_core.data.shards import load_manifest
+    from ldm_core.layout import catalog_key, manifest_key, sweep_runs_key, trial_key
+
+    selected = set(result["selection"])
+    trials = [st.get_json(trial_key(sweep, t["id"])) for t in result["trials"] if t["candidate"] in selected]
+    run_ids = st.get_json(sweep_runs_key(sweep)) if st.exists(sweep_runs_key(sweep)) else []
+    runs = [load_manifest(st, rid) for rid in run_ids if st.exists(manifest_key(rid))]
+    catalog = st.get_json(catalog_key(result["library"])) if st.exists(catalog_key(result["library"])) else None
+    return zoo_hyperparams(result, trials, runs, catalog)
 
 
 def _load_dataset_or_fail(store, name: str):
