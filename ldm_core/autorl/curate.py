@@ -38,11 +38,16 @@ from ldm_core.autorl.final_policy import (  # noqa: F401  (rule 3, re-exported)
 )
 from ldm_core.data.schema import FORMAT_VERSION, DatasetManifest, DatasetRun, RunManifest
 from ldm_core.data.shards import convert_run, load_manifest
+from ldm_core.errors import PermanentError
 from ldm_core.layout import RUNS, dataset_key, manifest_key, run_id_of_manifest, sweep_runs_key
 from ldm_core.storage import Store
 
 DEFAULT_ALPHA = 0.05
 DEFAULT_TOLERANCE = 0.05
+
+
+class CurationError(PermanentError, ValueError):
+    """A dataset cannot be curated from what was asked (a sweep that planned no reference runs)."""
 
 
 def keep_threshold(best: float, poor: float, tolerance: float = DEFAULT_TOLERANCE) -> float:
@@ -105,7 +110,7 @@ def _run_ids(store: Store, sweeps: Sequence[str], run_ids: Sequence[str]) -> lis
     ids = list(run_ids)
     for sweep in sweeps:
         if not store.exists(sweep_runs_key(sweep)):
-            raise ValueError(
+            raise CurationError(
                 f"sweep {sweep!r} has planned no reference runs ({store.url(sweep_runs_key(sweep))} "
                 "is missing): run the sweep first"
             )

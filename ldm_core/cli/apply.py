@@ -11,6 +11,7 @@ from typing import Any
 import typer
 
 from ldm_core.cli.common import console, fail, out
+from ldm_core.errors import EXIT_TEMPORARY
 from ldm_core.specs import Resource, SpecError, load_documents
 from ldm_core.specs.references import check_references
 
@@ -77,7 +78,7 @@ def _cluster(fn: Callable[..., Any], *args: Any) -> Any:
     try:
         return fn(*args)
     except (SpecError, ValueError, RuntimeError) as exc:
-        fail(str(exc))
+        fail(exc)
 
 
 def register(app: typer.Typer) -> None:
@@ -115,7 +116,7 @@ def register(app: typer.Typer) -> None:
             resources = load_documents(file)
             check_references(resources, local=not on_cluster)
         except SpecError as exc:
-            fail(str(exc))
+            fail(exc)
         if on_cluster:
             submit(
                 resources, dry_run=dry_run, output=output, children=children, values=values, observe_store=observe_store
@@ -134,5 +135,6 @@ def register(app: typer.Typer) -> None:
                 "not succeeded: "
                 + "; ".join(
                     f"{k}: {summary[k]['phase']} ({summary[k]['reason']}) {summary[k]['message']}" for k in failed
-                )
+                ),
+                EXIT_TEMPORARY,  # a run that did not succeed (applying again resumes it), not a bad command line
             )

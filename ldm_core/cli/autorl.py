@@ -19,6 +19,7 @@ from ldm_core.cli.common import (
     print_json_line,
 )
 from ldm_core.cli.output import Column, Format, OutputOption, emit, emit_data, table_of
+from ldm_core.errors import EXIT_TEMPORARY
 
 # `dataset show` reads every shard of a dataset up to this size (checksums); of a larger one only the manifests
 # and that each shard exists (`dataset verify` reads everything).
@@ -78,7 +79,7 @@ def register(app: typer.Typer) -> None:
         try:
             result = st.get_json(result_key(name))
         except ObjectNotFound:
-            fail(f"sweep {name!r} has no result at {st.url(result_key(name))}")
+            fail(f"sweep {name!r} has no result at {st.url(result_key(name))}", EXIT_TEMPORARY)
         if output == SweepFormat.zoo:
             print(_zoo_yaml(st, name, result), end="")
             return
@@ -147,7 +148,7 @@ def register(app: typer.Typer) -> None:
                 convert=convert,
             )
         except (ValueError, StorageError) as exc:
-            fail(str(exc))
+            fail(exc)
         if ds.rules["converted"]:
             console.print(f"converted {len(ds.rules['converted'])} run(s) to shard format {FORMAT_VERSION}")
         _show_dataset(ds)
@@ -228,7 +229,7 @@ def register(app: typer.Typer) -> None:
         try:
             ds = load_dataset(st, name)
         except ObjectNotFound as exc:
-            fail(str(exc))
+            fail(exc)
         package, extra = exports[fmt]
         try:
             __import__(package)
@@ -320,7 +321,7 @@ def _load_dataset_or_fail(store, name: str):
     try:
         return load_dataset(store, name)
     except StorageError as exc:
-        fail(str(exc))
+        fail(exc)
     except ValueError as exc:
         fail(f"dataset manifest {store.url(dataset_key(name))} is invalid: {str(exc).splitlines()[0]}")
 
@@ -331,7 +332,7 @@ def _report_problems(report, hint: str) -> None:
         return
     for problem in report.problems:
         console.print(f"[bold red]bad:[/] {problem.url}: {problem.reason}", highlight=False, soft_wrap=True)
-    fail(f"dataset {report.dataset}: {len(report.problems)} bad object(s){hint}")
+    fail(f"dataset {report.dataset}: {len(report.problems)} bad object(s){hint}", EXIT_TEMPORARY)
 
 
 def _show_dataset(ds) -> None:

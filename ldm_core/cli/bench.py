@@ -35,7 +35,7 @@ def bench_operator_cmd(
     except ImportError as exc:
         from ldm_core.cli.common import fail
 
-        fail(str(exc))
+        fail(exc)
     from ldm_core.cli.common import console, print_json_line
 
     if quick:

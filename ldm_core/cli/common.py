@@ -11,6 +11,8 @@ from typing import Annotated, Any, NoReturn, TypeVar
 import typer
 from rich.console import Console
 
+from ldm_core.errors import EXIT_PERMANENT, exit_code
+
 # Options shared by every command that reads or writes the store.
 StoreOption = Annotated[str, typer.Option(help="store URI: a directory, file://… or s3://bucket/prefix")]
 EndpointOption = Annotated[str | None, typer.Option(help="S3 endpoint URL")]
@@ -29,7 +31,7 @@ def dns_names(param: typer.CallbackParam, value: _Names) -> _Names:
         problem = not_a_dns_label(name)
         if problem:
             where = param.opts[0] if param.param_type_name == "option" else (param.name or "").upper()
-            fail(f"{where}: {problem}", code=2)
+            fail(f"{where}: {problem}")
     return value
 
 
@@ -37,9 +39,13 @@ console = Console(stderr=True)
 out = Console()
 
 
-def fail(message: str, code: int = 1) -> NoReturn:
-    """Print a clear error and exit non-zero."""
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)  # URIs stay whole
+def fail(error: str | BaseException, code: int | None = None) -> NoReturn:
+    """Print one `error:` line and exit: with `code`, else the status the error model gives an exception
+    (`ldm_core.errors`: 2 when running again gives the same error, 1 when it may pass), else 2 for a message of
+    the CLI's own (about the command line it was given)."""
+    if code is None:
+        code = exit_code(error) if isinstance(error, BaseException) else EXIT_PERMANENT
+    console.print(f"[bold red]error:[/] {error}", highlight=False, soft_wrap=True)  # URIs stay whole
     raise typer.Exit(code)
 
 
@@ -100,4 +106,4 @@ def run_cli(app: typer.Typer, argv: list[str] | None = None) -> int:
         console.print(f"[bold red]error:[/] {type(exc).__name__}: {exc}", highlight=False, soft_wrap=True)
         if not settings.debug:
             console.print("(run with --debug for the traceback)", style="dim", highlight=False)
-        return 1
+        return exit_code(exc)

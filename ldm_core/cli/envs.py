@@ -56,8 +56,8 @@ def probe_cmd(
 
     try:
         lib = get_library(name)
-    except (KeyError, ValueError) as exc:
-        fail(str(exc))
+    except ValueError as exc:
+        fail(exc)
     summary = summarize(probe_library(lib, store, max_envs, isolation))
     if summary["error"]:
         console.print(f"[bold red]library {lib.metadata.name} failed:[/] {summary['error']}", highlight=False)
@@ -86,8 +86,8 @@ def check_cmd(
 
     try:
         lib = get_library(library)
-    except (KeyError, ValueError) as exc:
-        fail(str(exc))
+    except ValueError as exc:
+        fail(exc)
     record = check_one(lib, env_id, isolation)
     if record["ok"]:
         console.print(

@@ -38,14 +38,14 @@ def _progress_report(models: list[str], compare: bool, output: str, label: str, 
     try:
         jobs = [(m, resolve_model(m)[1]) for m in models]
     except EvaluationError as exc:
-        fail(str(exc))
+        fail(exc)
     if compare:
         if len(jobs) < 2:
             fail("--compare needs at least two models")
         try:
             files = progress.compare_progress(open_store(output), jobs, name=label)
         except ValueError as exc:
-            fail(str(exc))
+            fail(exc)
         points = {m: progress.training_progress(s) for m, s in jobs}
     else:
         if len(jobs) != 1:
@@ -77,7 +77,7 @@ def _load_evaluation(model: str, name: str | None):
     try:
         _, store = resolve_model(model)
     except EvaluationError as exc:
-        fail(str(exc))
+        fail(exc)
     names = sorted(k.split("/")[1] for k in store.list(f"{EVAL_PREFIX}/") if k.endswith("/evaluation.json"))
     if name is None:
         if len(names) != 1:
@@ -150,7 +150,7 @@ def register(app: typer.Typer) -> None:
                 result = evaluate_model(model_uri, dataset, spec, store, eval_name, device=device, force=force)
                 summary = report_summary(store, result)
         except (EvaluationError, SpecError, ValueError) as exc:
-            fail(str(exc))
+            fail(exc)
         _print_summary(summary, f"evaluation {summary['name']}")
         out.print(f"report: {summary['report']}\nhtml:   {summary['html']}", highlight=False)
 
@@ -228,7 +228,7 @@ def register(app: typer.Typer) -> None:
         try:
             resources = qs.load_pipeline(str(file)) if file else qs.build_resources(store, full=full)
         except SpecError as exc:
-            fail(str(exc))
+            fail(exc)
         if export is not None:
             export.write_text(qs.to_yaml(resources))
             console.print(f"wrote {export}")

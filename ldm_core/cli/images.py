@@ -29,8 +29,8 @@ def _libraries(names: list[str], files: list[Path], all_builtin: bool) -> list:
     chosen = list(builtin_libraries().values()) if all_builtin else []
     try:
         chosen += [get_library(n) for n in names] + [get_library(str(f)) for f in files]
-    except (KeyError, ValueError) as exc:
-        fail(str(exc))
+    except ValueError as exc:
+        fail(exc)
     if not chosen:
         fail("name a library (built-in name or EnvLibrary YAML), pass -f LIB.yaml, or --all")
     return chosen
@@ -81,7 +81,7 @@ def library_build_cmd(
         engine = detect_engine(builder)
         base_image = _resolve_base(base, engine)
     except BuildError as exc:
-        fail(str(exc))
+        fail(exc)
     built, failed = {}, {}
     for lib in libraries:
         name = lib.metadata.name
@@ -156,7 +156,7 @@ def image_build_cmd(
                 if key != "base":
                     push_image(engine, ref, log=_log)
     except (BuildError, KeyError) as exc:
-        fail(str(exc))
+        fail(exc)
     print_json_line(refs)
 
 

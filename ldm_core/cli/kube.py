@@ -11,6 +11,7 @@ import typer
 from rich.table import Table
 
 from ldm_core.cli.common import console, fail, out
+from ldm_core.errors import EXIT_TEMPORARY
 
 
 def _age(created: str | None) -> str:
@@ -48,9 +49,9 @@ def _cluster_call(fn: Any, *args: Any, **kwargs: Any) -> Any:
     try:
         return fn(*args, **kwargs)
     except ValueError as exc:
-        fail(str(exc))
+        fail(exc)
     except Exception as exc:
-        fail(f"cluster: {getattr(exc, 'reason', '')} {getattr(exc, 'body', '') or exc}".strip())
+        fail(f"cluster: {getattr(exc, 'reason', '')} {getattr(exc, 'body', '') or exc}".strip(), EXIT_TEMPORARY)
 
 
 def register(app: typer.Typer) -> None:

@@ -125,7 +125,7 @@ def register(app: typer.Typer) -> None:
             except HubError as exc:
                 fail(str(exc), code=2)
             except PushFailed as exc:
-                fail(str(exc))
+                fail(exc)
 
     @bench_app.command("model")
     def bench_model(

@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
             try:
                 newest, found = newest_dataset(configured_store())
             except NoDataset as exc:
-                fail(str(exc))
+                fail(exc)
             dataset = newest.uri
             console.print(
                 f"dataset: {newest.name} ({dataset}), the newest of {len(found)} in the store: "
@@ -100,7 +100,7 @@ def register(app: typer.Typer) -> None:
         try:
             resource = parse_document(doc, source="ldmctl pretrain")
         except SpecError as exc:
-            fail(str(exc))
+            fail(exc)
         if local:
             if dry_run:
                 out.print(

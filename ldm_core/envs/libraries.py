@@ -43,4 +43,4 @@ def get_library(name: str | EnvLibrary) -> EnvLibrary:
         if len(docs) != 1:
             raise SpecError(f"{path}: expected exactly one EnvLibrary document, found {len(docs)}")
         return docs[0]
-    raise KeyError(f"unknown env library {name!r}; built-in: {', '.join(libs)} (or pass an EnvLibrary YAML path)")
+    raise SpecError(f"unknown env library {name!r}; built-in: {', '.join(libs)} (or pass an EnvLibrary YAML path)")

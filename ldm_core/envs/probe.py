@@ -32,6 +32,7 @@ from ldm_core.envs.spaces import (
     obs_layout,
     obs_mismatch,
 )
+from ldm_core.errors import PermanentError, TemporaryError, is_permanent
 from ldm_core.layout import catalog_key
 from ldm_core.specs import EnvLibrary
 from ldm_core.storage import Store, open_store
@@ -173,6 +174,7 @@ def probe_library(
             conn.close()
     except Exception as exc:  # install failure, server death, bad selection: reported in the catalog
         catalog["error"] = f"{type(exc).__name__}: {exc}"
+        catalog["error_permanent"] = is_permanent(exc)  # the same selection fails the same way (ldm_core.errors)
         ids = []
     with Progress(
         TextColumn(f"[bold]probe {name}[/]"),
@@ -198,6 +200,23 @@ def probe_library(
     store.put_json(catalog_key(name), catalog)
     catalog["catalog_url"] = store.url(catalog_key(name))
     return catalog
+
+
+class ProbeFailed(TemporaryError, RuntimeError):
+    """A library did not start (its venv failed to install, its server died): probing again may pass."""
+
+
+class ProbeRefused(PermanentError, RuntimeError):
+    """A library's server refused its env selection for good (an env id it does not register, a malformed one)."""
+
+
+def raise_for_error(catalog: dict[str, Any]) -> None:
+    """Raise the error of a catalog whose library failed (ProbeRefused when probing again fails the same way)."""
+    if catalog["error"]:
+        name = catalog["library"]
+        if catalog.get("error_permanent"):
+            raise ProbeRefused(f"library {name} refused its env selection: {catalog['error']}")
+        raise ProbeFailed(f"library {name} failed to start: {catalog['error']}")
 
 
 def summarize(catalog: dict[str, Any]) -> dict[str, Any]:

@@ -283,14 +283,13 @@ def _library(doc: Mapping[str, Any]) -> EnvLibrary:
 
 
 def _run_probe(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.envs.probe import probe_library, summarize
+    from ldm_core.envs.probe import probe_library, raise_for_error, summarize
 
     catalog = probe_library(_library(unit.args["library"]), progress=False, store=store)
-    summary = summarize(catalog)
-    if catalog["error"]:  # the library did not start (e.g. its venv failed to install): retried
+    if catalog["error"]:  # retried when the library did not start (its venv failed to install), not when refused
         store.delete(unit.done_key)
-        raise RuntimeError(f"library {catalog['library']} failed to start: {catalog['error']}")
-    return summary
+        raise_for_error(catalog)
+    return summarize(catalog)
 
 
 def _run_trial(unit: Unit, store: Store) -> dict[str, Any]:

@@ -312,3 +312,23 @@ def test_a_run_on_an_env_whose_observations_do_not_match_names_the_env_and_key(l
     message = str(caught.value)
     assert f"liars/{env_id}" in message and "step" in message, message
     assert (f"key {key!r}" in message) if key else ("(1, 7, 3)" in message and "(1, 1, 4)" in message), message
+
+
+@pytest.mark.parametrize("env_id", ["NoSuchEnv-v0", "not an id!"])
+def test_a_probe_that_fails_deterministically_is_not_retried(tmp_path, capsys, env_id):
+    """Issue 28 item 8: a library naming an env id gymnasium does not know (or a malformed one) was probed three
+    times; the server's refusal is permanent (ldm_core.errors), so the probe fails once and says why."""
+    from ldm_core.cli import app
+    from ldm_core.cli.common import run_cli
+
+    spec = tmp_path / "lib.yaml"
+    spec.write_text(
+        "apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: wrong-ids}\n"
+        f"spec: {{envIds: [CartPole-v1, {json.dumps(env_id)}], storage: {{uri: {tmp_path / 'store'}}}}}\n"
+    )
+    code = run_cli(app, ["apply", "-f", str(spec), "--local"])
+    err = " ".join(capsys.readouterr().err.split())
+    assert code != 0 and "retrying" not in err, err
+    assert f"env ids not registered: {env_id}" in err, err
+    failure = json.loads((tmp_path / "store" / "catalogs" / "wrong-ids.failed.json").read_text())
+    assert failure["deterministic"] is True and env_id in failure["error"], failure

@@ -66,7 +66,7 @@ def test_dataset_build_and_show(tmp_path):
     shown = json.loads(res.stdout.strip().splitlines()[-1])
     assert [r["run_id"] for r in shown["runs"] if r["included"]] == ["good"]
     res = runner.invoke(app, ["dataset", "build", "x", "--sweep", "none", "--store", str(tmp_path)])
-    assert res.exit_code == 1
+    assert res.exit_code == 2  # a sweep that planned no runs: permanent (ldm_core.errors)
 
 
 def test_dataset_show_reports_the_final_policy_check_apart_and_sweep_show_the_versions(tmp_path):

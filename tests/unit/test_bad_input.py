@@ -151,3 +151,21 @@ def test_random_bytes_name_the_file(tmp_path, capsys):
     code, errors = ldmctl(capsys, "apply", "-f", str(spec), "--local", "--dry-run")
     assert code != 0 and len(errors) == 1
     assert errors[0].startswith(f"error: {spec}: not UTF-8 text") and "UnicodeDecodeError" not in errors[0]
+
+
+def test_every_deterministic_error_exits_2_and_a_passing_one_1(tmp_path, capsys):
+    """Item 6: spec errors exited 1 (only Typer's own option errors 2), though the docs promise 2 for bad input.
+    The exit status follows the error model (ldm_core.errors): permanent 2, temporary 1."""
+    store = tmp_path / "store"
+    spec = tmp_path / "s.yaml"
+    spec.write_text(SWEEP.format(name="x", budget=-1, store=store))
+    assert ldmctl(capsys, "apply", "-f", str(spec), "--local", "--dry-run")[0] == 2  # a field out of range
+    spec.write_text(SWEEP.format(name="x", budget=100, store=store).replace("[C1]", "[C42]"))
+    assert ldmctl(capsys, "apply", "-f", str(spec), "--local", "--dry-run")[0] == 2  # an unknown reference
+    code, errors = ldmctl(capsys, "library", "probe", "no-such-library", "--store", str(store))
+    assert code == 2 and errors == [errors[0]] and errors[0].startswith("error: unknown env library 'no-such-library'")
+    assert ldmctl(capsys, "evaluate", str(tmp_path / "no-model"))[0] == 2  # nothing there to evaluate
+    assert ldmctl(capsys, "dataset", "build", "d", "--sweep", "never-run", "--store", str(store))[0] == 2
+    assert ldmctl(capsys, "candidates", "list", "-o", "yaml")[0] == 0
+    assert ldmctl(capsys, "apply", "-f", str(tmp_path / "missing.yaml"))[0] == 2  # Typer's own
+    assert not store.exists()

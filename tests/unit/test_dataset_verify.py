@@ -67,7 +67,7 @@ def test_corrupt_dataset_manifest_is_one_error_line(tmp_path):
     store = make(tmp_path)
     store.put_bytes("datasets/ds/manifest.json", b'{"name": 3}')
     code, out = cli("dataset", "show", "ds", "--store", store.uri)
-    assert code == 1 and f"error: dataset manifest {store.url('datasets/ds/manifest.json')} is invalid" in out
+    assert code == 2 and f"error: dataset manifest {store.url('datasets/ds/manifest.json')} is invalid" in out
 
 
 def test_a_moved_store_reads_itself(tmp_path):

@@ -112,4 +112,4 @@ def test_cli_prints_reference_and_containerfile() -> None:
     printed = runner.invoke(app, ["library", "build", "toy-text", "--print"])
     assert printed.exit_code == 0 and "gymnasium[toy-text]" in printed.output
     bad = runner.invoke(app, ["library", "build", "no-such-library", "--print"])
-    assert bad.exit_code == 1 and "unknown env library" in bad.output
+    assert bad.exit_code == 2 and "unknown env library" in bad.output

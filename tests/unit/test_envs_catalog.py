@@ -8,7 +8,7 @@ import pytest
 from ldm_core.envs import server
 from ldm_core.envs.launch import enumerate_envs, resolve_isolation
 from ldm_core.envs.libraries import get_library, list_libraries
-from ldm_core.specs import EnvLibrary
+from ldm_core.specs import EnvLibrary, SpecError
 
 BUILTIN = ["atari", "box2d", "classic-control", "highway", "legacy-gym26", "minigrid", "mujoco", "toy-text"]
 
@@ -29,7 +29,7 @@ def test_library_from_a_yaml_path_and_unknown_names(tmp_path):
     lib = get_library(str(path))
     assert lib.metadata.name == "mine" and get_library(lib) is lib
     assert enumerate_envs(lib) == ["CartPole-v0", "CartPole-v1"]
-    with pytest.raises(KeyError, match="unknown env library 'nope'"):
+    with pytest.raises(SpecError, match="unknown env library 'nope'"):
         get_library("nope")
 
 

@@ -178,6 +178,6 @@ def test_dry_run_fails_on_unknown_references(tmp_path: Path) -> None:
         )
     )
     res = CliRunner().invoke(app, ["apply", "-f", str(path), "--local", "--dry-run"])
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "error: CandidateSweep/demo: spec.candidates[0]: unknown candidate 'C42'" in " ".join(res.output.split())
     assert "Traceback" not in res.output
