@@ -11,10 +11,12 @@ evaluations live in its output store (`spec.output`, by default `<store>/models/
     sweeps/<sweep>/failed/<trial>.json              why the last attempt of a trial failed
     sweeps/<sweep>/result.json                      trial table, pairwise matrix, ranking, selection
     sweeps/<sweep>/refruns.json                     the reference-run ids the sweep planned
+    sweeps/<sweep>/tensorboard/<trial>/…            SB3's TensorBoard logs of a trial (spec.tensorboard)
     runs/<run>/stream-<k>/shard-<i>.parquet         transitions of one (run, sub-env) stream (`.v<N>.parquet`:
                                                     rewritten in shard format N by `dataset build --convert`)
     runs/<run>/episode_returns.json                 the run's training episode returns
     runs/<run>/policy.zip                           the run's final SB3 policy (the teacher that relabels)
+    runs/<run>/tensorboard/…                        SB3's TensorBoard logs of the run (spec.tensorboard)
     runs/<run>/manifest.json                        RunManifest (written last: the run is done iff it exists)
     runs/<run>/failed.json                          why the last attempt of a run failed
     datasets/<dataset>/manifest.json                DatasetManifest of a curated dataset
@@ -44,6 +46,7 @@ RUNS = "runs/"
 DATASETS = "datasets/"
 MODELS = "models/"
 FAILED = "failed.json"
+TENSORBOARD = "tensorboard/"  # TensorBoard event files (SB3's for trials and reference runs, the trainer's)
 
 CHECKPOINTS = "checkpoints/"
 CHECKPOINT_LATEST = CHECKPOINTS + "latest.json"
@@ -93,6 +96,11 @@ def sweep_rank_failure_key(sweep: str) -> str:
     return f"{sweep_prefix(sweep)}rank-failed.json"
 
 
+def trial_tensorboard_prefix(sweep: str, trial_id: str) -> str:
+    """SB3's TensorBoard logs of a trial (with `spec.tensorboard`)."""
+    return f"{sweep_prefix(sweep)}{TENSORBOARD}{trial_id}/"
+
+
 def sweep_runs_key(sweep: str) -> str:
     """The list of reference-run ids a sweep planned."""
     return f"{sweep_prefix(sweep)}refruns.json"
@@ -124,6 +132,11 @@ def run_returns_key(run_id: str) -> str:
 def run_policy_key(run_id: str) -> str:
     """The run's final SB3 policy (SB3's zip format; loaded without unpickling, `ldm_core.autorl.teacher`)."""
     return f"{run_prefix(run_id)}policy.zip"
+
+
+def run_tensorboard_prefix(run_id: str) -> str:
+    """SB3's TensorBoard logs of a reference run (with `spec.tensorboard`)."""
+    return f"{run_prefix(run_id)}{TENSORBOARD}"
 
 
 def run_failure_key(run_id: str) -> str:

@@ -13,6 +13,7 @@ spec:
   refBudget: 3000000
   refEnvs: []
   maxRefEnvs: 250
+  tensorboard: true
   storage:
     uri: ./ldm-store
 ---
@@ -31,6 +32,7 @@ spec:
   refBudget: 3000000
   refEnvs: []
   maxRefEnvs: 250
+  tensorboard: true
   storage:
     uri: ./ldm-store
 ---
@@ -49,6 +51,7 @@ spec:
   refBudget: 3000000
   refEnvs: []
   maxRefEnvs: 250
+  tensorboard: true
   storage:
     uri: ./ldm-store
 ---
@@ -67,6 +70,7 @@ spec:
   refBudget: 3000000
   refEnvs: []
   maxRefEnvs: 250
+  tensorboard: true
   storage:
     uri: ./ldm-store
 ---

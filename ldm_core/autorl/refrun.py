@@ -20,7 +20,7 @@ from ldm_core.data.schema import RunManifest, RunStats
 from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_prefix
 from ldm_core.envs.spaces import action_layout, obs_layout
 from ldm_core.errors import PermanentError
-from ldm_core.layout import run_returns_key
+from ldm_core.layout import run_returns_key, run_tensorboard_prefix
 from ldm_core.pipeline.units import ref_run_id
 from ldm_core.specs.refpolicy import RefPolicyRunSpec
 from ldm_core.storage import Store
@@ -74,8 +74,16 @@ def run_reference(
     # (`units.run_unit` runs every unit under one, ldm_core.leases), so nobody else is writing this prefix
     for key in store.list(run_prefix(run_id)):
         store.delete(key)
+    tb = store.sub(run_tensorboard_prefix(run_id)) if spec.tensorboard else None
     model, recorder = train(
-        spec.candidate, library or spec.library, spec.envId, spec.budget, spec.numEnvs, spec.seed, keep=True
+        spec.candidate,
+        library or spec.library,
+        spec.envId,
+        spec.budget,
+        spec.numEnvs,
+        spec.seed,
+        keep=True,
+        tensorboard_to=tb,
     )
     try:
         stats = run_stats(

@@ -20,8 +20,10 @@ from ldm_core.autorl.candidates import get_candidate, incompatibility, policy_cl
 from ldm_core.autorl.learner import LearnerVecEnv
 from ldm_core.autorl.ranking import last_fraction
 from ldm_core.autorl.recorder import TransitionRecorder
+from ldm_core.autorl.tblogs import sb3_tensorboard
 from ldm_core.envs.libraries import get_library
 from ldm_core.errors import PermanentError
+from ldm_core.storage import Store
 
 
 class IncompatibleCandidate(PermanentError, ValueError):
@@ -41,10 +43,18 @@ def library_name(library: Any) -> str:
 
 
 def train(
-    candidate_id: str, library: Any, env_id: str, budget: int, num_envs: int, seed: int, *, keep: bool = False
+    candidate_id: str,
+    library: Any,
+    env_id: str,
+    budget: int,
+    num_envs: int,
+    seed: int,
+    *,
+    keep: bool = False,
+    tensorboard_to: Store | None = None,
 ) -> tuple[Any, TransitionRecorder]:
     """Train `candidate_id` on `env_id` of `library` (a name or a resolved `EnvLibrary`) → (the SB3 model,
-    its recorder)."""
+    its recorder); `tensorboard_to`: where SB3's TensorBoard logs go (`ldm_core.autorl.tblogs`)."""
     from ldm_core.envs.launch import make_sb3_vec_env
 
     limit_torch_threads()
@@ -62,10 +72,11 @@ def train(
         reason = incompatibility(candidate, env.observation_space, env.action_space) if wrappers else None
         if reason:
             raise IncompatibleCandidate(f"{candidate_id} on {library_name(library)}/{env_id} (learner view): {reason}")
-        model = candidate.algorithm_class()(
-            policy_class(env.observation_space), env, seed=seed, device="cpu", verbose=0, **candidate.kwargs
-        )
-        model.learn(total_timesteps=budget)
+        with sb3_tensorboard(tensorboard_to) as tb:
+            model = candidate.algorithm_class()(
+                policy_class(env.observation_space), env, seed=seed, device="cpu", verbose=0, **tb, **candidate.kwargs
+            )
+            model.learn(total_timesteps=budget)
     except BaseException:
         venv.close()
         raise
@@ -95,11 +106,18 @@ class TrialResult:
 
 
 def run_trial(
-    trial_id: str, library: Any, env_id: str, candidate: str, seed: int, budget: int, num_envs: int
+    trial_id: str,
+    library: Any,
+    env_id: str,
+    candidate: str,
+    seed: int,
+    budget: int,
+    num_envs: int,
+    tensorboard_to: Store | None = None,
 ) -> TrialResult:
-    """Train the candidate (recording returns only) and score it."""
+    """Train the candidate (recording returns only; SB3's TensorBoard logs to `tensorboard_to`) and score it."""
     start = time.perf_counter()
-    _, recorder = train(candidate, library, env_id, budget, num_envs, seed, keep=False)
+    _, recorder = train(candidate, library, env_id, budget, num_envs, seed, keep=False, tensorboard_to=tensorboard_to)
     recorder.close()
     returns = recorder.episode_returns
     last = last_fraction(returns)

@@ -111,11 +111,35 @@ def register(app: typer.Typer) -> None:
         namespace: str = typer.Option(None, "-n", "--namespace"),
         container: str = typer.Option("", "-c", "--container", help="trainer | env-server | pytorch"),
         tail: int = typer.Option(200, "--tail"),
+        store: str = typer.Option(
+            None, "--store", help="a local run's store: only where its TensorBoard logs are (no cluster needed)"
+        ),
     ) -> None:
-        """Logs of the work-unit pods of a resource."""
+        """Logs of the work-unit pods of a resource, then where its SB3 TensorBoard logs are (a sweep's trials and
+        reference runs, a reference run's; written with `spec.tensorboard`)."""
+        from ldm_core.autorl.tblogs import tensorboard_links
         from ldm_core.kube import client
+        from ldm_core.storage import StorageError, open_store
 
-        print(_cluster_call(client.unit_logs, kind, name, namespace, container, tail) or "(no pods yet)")
+        if store is None:
+            print(_cluster_call(client.unit_logs, kind, name, namespace, container, tail) or "(no pods yet)")
+        try:
+            resolved = client._kind_of(kind)
+            if store is None:
+                (item,) = _cluster_call(client.list_resources, kind, name, namespace)
+                storage = item.get("spec", {}).get("storage") or {}
+                st = open_store(storage.get("uri", "./ldm-store"), endpoint=storage.get("endpoint"))
+            else:
+                st = open_store(store)
+            links = tensorboard_links(st, resolved, name)
+        except ValueError as exc:
+            fail(str(exc), code=2)
+        except StorageError as exc:
+            fail(f"TensorBoard logs: {exc}")
+        for url in links:
+            out.print(f"TensorBoard: {url}", highlight=False, soft_wrap=True)
+        if store is not None and not links:
+            out.print(f"{kind}/{name}: no TensorBoard logs in {st.url('')} (spec.tensorboard: true writes them)")
 
     @app.command()
     def delete(

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
+from ldm_core.autorl.tblogs import training_logs
 from ldm_core.evaluate.result import EnvResult, EvaluationResult, report_prefix
 from ldm_core.evaluate.scores import HEADLINE_PCT, THRESHOLDS_PCT, Summary, summarize
 from ldm_core.layout import compare_key
@@ -331,9 +332,14 @@ def _headline(summary: Summary, teacher: Summary) -> list[str]:
 
 
 def render_markdown(
-    result: EvaluationResult, summary: Summary, png_name: str = "threshold.png", teacher: Summary | None = None
+    result: EvaluationResult,
+    summary: Summary,
+    png_name: str = "threshold.png",
+    teacher: Summary | None = None,
+    logs: Sequence[str] = (),
 ) -> str:
-    """The report as Markdown (`png_name`: where the curve image is; the HTML page passes it inlined)."""
+    """The report as Markdown (`png_name`: where the curve image is; the HTML page passes it inlined; `logs`: the
+    TensorBoard logs behind it, `ldm_core.autorl.tblogs.training_logs`)."""
     teacher = teacher or summarize(result.teacher_scores)
     diagnosis = diagnosis_table(result)
     parts = [
@@ -349,6 +355,7 @@ def render_markdown(
         "## Per environment",
         env_table(result).markdown(),
         *(["## Diagnosis: model vs teacher", DIAGNOSIS_RULE, diagnosis.markdown()] if diagnosis.rows else []),
+        *(["## Training logs (TensorBoard)", "\n".join(f"- {link}" for link in logs)] if logs else []),
         "## Notes",
         "\n".join(f"- {n}" for n in _notes(result, summary)),
     ]
@@ -362,12 +369,14 @@ _CSS = (
 )
 
 
-def render_html(result: EvaluationResult, summary: Summary, png: bytes, teacher: Summary | None = None) -> str:
+def render_html(
+    result: EvaluationResult, summary: Summary, png: bytes, teacher: Summary | None = None, logs: Sequence[str] = ()
+) -> str:
     """The report as one self-contained HTML page: the Markdown report (PNG inlined) converted by `markdown`."""
     import markdown
 
     img = "data:image/png;base64," + base64.b64encode(png).decode()
-    body = markdown.markdown(render_markdown(result, summary, img, teacher), extensions=["tables"])
+    body = markdown.markdown(render_markdown(result, summary, img, teacher, logs), extensions=["tables"])
     return (
         f"<!doctype html><html><head><meta charset='utf-8'><title>LDM report — {html.escape(result.name)}"
         f"</title><style>{_CSS}</style></head><body>{body}</body></html>"
@@ -384,12 +393,13 @@ def write_report(store: Store, result: EvaluationResult) -> dict[str, str]:
         f"{summary.counts[100]}/{summary.scored} ≥ 100%",
     )
     prefix = report_prefix(result.name)
+    logs = training_logs(store, sorted({e.anchor_run for e in result.envs if e.anchor_run}), result.dataset)
     files: dict[str, bytes] = {
         "threshold.png": png,
         "threshold.csv": curves_csv({result.name: summary.curve}).encode(),
         "scores.csv": scores_csv(result).encode(),
-        "report.md": render_markdown(result, summary, teacher=teacher).encode(),
-        "report.html": render_html(result, summary, png, teacher).encode(),
+        "report.md": render_markdown(result, summary, teacher=teacher, logs=logs).encode(),
+        "report.html": render_html(result, summary, png, teacher, logs).encode(),
     }
     for name, data in files.items():
         store.put_bytes(prefix + name, data)

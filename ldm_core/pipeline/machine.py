@@ -275,7 +275,7 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
 
     trials = plan.plan_trials(sweep, spaces)
     unit_list = U.trial_units(
-        name, library, [(t.env_id, t.candidate, t.seed, t.budget, t.num_envs) for t in trials], s.storage
+        name, library, [(t.env_id, t.candidate, t.seed, t.budget, t.num_envs) for t in trials], s.storage, s.tensorboard
     )
     t = tally(unit_list, store, obs)
     if not t.settled:

@@ -170,6 +170,7 @@ def plan_ref_runs(
                 numEnvs=s.numEnvs,
                 seed=seed,
                 sweep=sweep.metadata.name,
+                tensorboard=s.tensorboard,
                 storage=s.storage,
                 scheduling=s.scheduling,
             )

@@ -115,9 +115,10 @@ def build_resources(
 
     `full` switches to the paper's settings on the suite's libraries: 5 sweep envs picked per library, reference
     runs on every env of the library (cap 250), 3M transitions per trial and reference run, every compatible
-    candidate, top-3, the 308M preset with batch 1024.
+    candidate, top-3, the 308M preset with batch 1024, SB3's TensorBoard logs of every trial and reference run.
     """
     storage = StorageRef(uri=store_uri)
+    paper_logs: dict[str, Any] = {"tensorboard": True} if full else {}  # the paper preset keeps SB3's training logs
     out: list[Resource] = []
     for lib in suite:
         spec = CandidateSweepSpec(
@@ -132,6 +133,7 @@ def build_resources(
             refEnvs=[] if full else list(lib.ref_envs),
             maxRefEnvs=250,
             storage=storage,
+            **paper_logs,
         )
         out.append(CandidateSweep(metadata=Metadata(name=f"{name}-{lib.library}"), spec=spec))
     pretrain = FULL_PRETRAIN if full else QUICK_PRETRAIN

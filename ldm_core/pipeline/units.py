@@ -138,10 +138,15 @@ def trial_unit(
 
 
 def trial_units(
-    sweep: str, library: EnvLibrary, trials: Sequence[tuple[str, str, int, int, int]], storage: StorageRef
+    sweep: str,
+    library: EnvLibrary,
+    trials: Sequence[tuple[str, str, int, int, int]],
+    storage: StorageRef,
+    tensorboard: bool = False,
 ) -> list[Unit]:
-    """The trials (env id, candidate, seed, budget, sub-envs) of a sweep as units. Their library and storage
-    documents are built once and shared: a sweep of 10,000 trials is planned on every pass."""
+    """The trials (env id, candidate, seed, budget, sub-envs) of a sweep as units (`tensorboard`: each writes
+    SB3's TensorBoard logs). Their library and storage documents are built once and shared: a sweep of 10,000
+    trials is planned on every pass."""
     lib, store = library_doc(library), _storage_doc(storage)
     out = []
     for env_id, candidate, seed, budget, num_envs in trials:
@@ -155,6 +160,7 @@ def trial_units(
             "budget": budget,
             "num_envs": num_envs,
             "storage": store,
+            **({"tensorboard": True} if tensorboard else {}),
         }
         out.append(Unit("trial", tid, args, layout.trial_key(sweep, tid), layout.trial_failure_key(sweep, tid)))
     return out
@@ -304,6 +310,9 @@ def _run_trial(unit: Unit, store: Store) -> dict[str, Any]:
         int(a["seed"]),
         int(a["budget"]),
         int(a["num_envs"]),
+        tensorboard_to=store.sub(layout.trial_tensorboard_prefix(a["sweep"], unit.id))
+        if a.get("tensorboard")
+        else None,
     )
     store.put_json(unit.done_key, result.to_json())
     return {"trial": unit.id, "score": result.score, "result": store.url(unit.done_key)}

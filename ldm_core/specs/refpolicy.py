@@ -20,6 +20,9 @@ class RefPolicyRunSpec(Strict):
     numEnvs: int = Field(default=4, ge=1, le=256)
     seed: int = 0
     sweep: DnsLabel | None = Field(default=None, description="the CandidateSweep that planned this run")
+    tensorboard: bool = Field(
+        default=False, description="write SB3's TensorBoard logs (tensorboard_log) to runs/<run>/tensorboard/"
+    )
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
 

@@ -47,6 +47,11 @@ class CandidateSweepSpec(Strict):
         default=None, ge=1, description="work units running at once (local default: one per core)"
     )
     curation: Curation = Field(default_factory=Curation)
+    tensorboard: bool = Field(
+        default=False,
+        description="write SB3's TensorBoard logs (tensorboard_log) of every trial and reference run to the store "
+        "beside its results (sweeps/<sweep>/tensorboard/<trial>/, runs/<run>/tensorboard/)",
+    )
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
 

@@ -16,11 +16,11 @@ from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-from ldm_core.layout import METRICS
+from ldm_core.layout import METRICS, TENSORBOARD
 from ldm_core.storage import LocalStore, ObjectNotFound, Store
 
 METRICS_KEY = METRICS
-TENSORBOARD_PREFIX = "tensorboard/"
+TENSORBOARD_PREFIX = TENSORBOARD
 
 
 class MetricsLogger:

@@ -7,39 +7,18 @@ import json
 
 import pytest
 import torch
+from helpers.evaluations import cartpole_evaluation
 from huggingface_hub import ModelCard, PyTorchModelHubMixin
 from test_model_rollouts import make_batch, rollout
 from typer.testing import CliRunner
 
 from ldm_core.cli import app
-from ldm_core.evaluate.result import EnvResult, EvaluationResult, evaluation_key
+from ldm_core.evaluate.result import evaluation_key
 from ldm_core.model.checkpoint import load_model, save_model
 from ldm_core.model.hub import LDMHub, write_model_card
 from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
 from ldm_core.storage import open_store
-
-
-def _evaluation() -> EvaluationResult:
-    env = EnvResult(
-        library="classic-control",
-        env_id="CartPole-v1",
-        episode_returns=[[480.0, 500.0], [490.0, 470.0]],
-        poor=20.0,
-        reference=460.0,
-        anchor_run="r1",
-        anchor_candidate="C8",
-    )
-    return EvaluationResult(
-        name="main",
-        model="job/model",
-        dataset="store/datasets/d/manifest.json",
-        rollouts=2,
-        episodes=2,
-        seed=1000,
-        envs=[env],
-        created="2026-01-01T00:00:00",
-    )
 
 
 @pytest.fixture()
@@ -52,7 +31,8 @@ def job(tmp_path):
     save_model(model, out.sub("model"))
     write_model_card(out.sub("model"), "job", "store/datasets/d/manifest.json")
     out.put_json("summary.json", {"dataset": "store/datasets/d/manifest.json", "step": 1})
-    out.put_json(evaluation_key("main"), _evaluation().model_dump(mode="json"))
+    evaluation = cartpole_evaluation("main", "store/datasets/d/manifest.json", [[480.0, 500.0], [490.0, 470.0]])
+    out.put_json(evaluation_key("main"), evaluation.model_dump(mode="json"))
     return tmp_path / "job", model
 
 

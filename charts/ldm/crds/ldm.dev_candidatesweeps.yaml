@@ -145,6 +145,11 @@ spec:
                     minimum: 0.0
                     type: number
                     default: 0.25
+              tensorboard:
+                description: write SB3's TensorBoard logs (tensorboard_log) of every trial and reference run to the store
+                  beside its results (sweeps/<sweep>/tensorboard/<trial>/, runs/<run>/tensorboard/)
+                type: boolean
+                default: false
               storage:
                 description: "Where results live: a local directory (`file://\u2026` or a plain path) or `s3://bucket/prefix`.\n\
                   \nS3 credentials come from the usual AWS variables, or on Kubernetes from the Secret named here."

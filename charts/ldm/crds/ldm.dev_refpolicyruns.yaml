@@ -85,6 +85,10 @@ spec:
                 type: string
                 nullable: true
                 description: the CandidateSweep that planned this run
+              tensorboard:
+                description: write SB3's TensorBoard logs (tensorboard_log) to runs/<run>/tensorboard/
+                type: boolean
+                default: false
               storage:
                 description: "Where results live: a local directory (`file://\u2026` or a plain path) or `s3://bucket/prefix`.\n\
                   \nS3 credentials come from the usual AWS variables, or on Kubernetes from the Secret named here."
