@@ -135,7 +135,7 @@ def register(app: typer.Typer) -> None:
         except ValueError as exc:
             fail(str(exc), code=2)
         except StorageError as exc:
-            fail(f"TensorBoard logs: {exc}")
+            fail(f"TensorBoard logs: {exc}", EXIT_TEMPORARY)
         for url in links:
             out.print(f"TensorBoard: {url}", highlight=False, soft_wrap=True)
         if store is not None and not links:
