@@ -88,3 +88,15 @@ def moto_s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[[str]
             os.environ.pop(k, None)
         else:
             os.environ[k] = v
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Any) -> Iterator[Any]:
+    """A real 64 KiB tmpfs (needs root and mount rights; skipped elsewhere)."""
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
+    yield mnt
+    subprocess.run(["umount", str(mnt)], check=True)

@@ -23,7 +23,8 @@ import time
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from multiprocessing.connection import Connection
+from typing import Any, NoReturn
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -36,7 +37,7 @@ from ldm_core.specs import EnvLibrary, Resource, SpecError
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun
 from ldm_core.specs.sweep import CandidateSweep
-from ldm_core.storage import ObjectNotFound, Store
+from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 console = Console(stderr=True)
 
@@ -51,8 +52,23 @@ def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> Non
 
 
 # --- the process pool -------------------------------------------------------------------------------------
+def _end_worker(exc: BaseException, report: Connection) -> NoReturn:
+    """End a worker on `exc`: its error line goes to the parent through `report` first (a store that cannot take
+    the failure record, a full disk, must not hide the first error), then it exits with its class's status."""
+    if isinstance(exc, Exception):
+        try:
+            report.send(f"{type(exc).__name__}: {exc}")
+        except (OSError, ValueError):
+            pass
+    raise SystemExit(exit_code(exc)) from exc
+
+
 def _child(
-    target: Callable[..., None], args: tuple, failure: tuple[dict[str, Any], str] | None, cpus: set[int] | None
+    target: Callable[..., None],
+    args: tuple,
+    failure: tuple[dict[str, Any], str] | None,
+    report: Connection,
+    cpus: set[int] | None,
 ) -> None:
     procs.worker_setup()  # dies with its parent, SIGTERM runs cleanup (ldm_core.procs)
     if cpus is not None:
@@ -61,11 +77,14 @@ def _child(
         target(*args)
     except BaseException as exc:
         if failure is not None:
-            record_failure(*failure, exc)
-        raise SystemExit(exit_code(exc)) from exc
+            try:
+                record_failure(*failure, exc)
+            except Exception:  # best effort: the parent hears the first error through `report`
+                pass
+        _end_worker(exc, report)
 
 
-def _unit_child(unit: dict[str, Any], cpus: set[int] | None) -> None:
+def _unit_child(unit: dict[str, Any], report: Connection, cpus: set[int] | None) -> None:
     """A worker running one unit (`run_unit` records its own failure)."""
     procs.worker_setup()  # dies with its parent, SIGTERM releases the unit's lease (ldm_core.procs)
     if cpus is not None:
@@ -73,7 +92,7 @@ def _unit_child(unit: dict[str, Any], cpus: set[int] | None) -> None:
     try:
         run_unit(unit)
     except BaseException as exc:
-        raise SystemExit(exit_code(exc)) from exc
+        _end_worker(exc, report)
 
 
 @dataclass
@@ -106,31 +125,39 @@ class Pool:
         self.width = max(width, 1)
         self.ctx = mp.get_context("spawn")
         self.shares = cpu_shares(self.width)
-        self.running: dict[Any, tuple[Any, int]] = {}  # process → (tag, slot)
+        self.running: dict[Any, tuple[Any, int, Connection]] = {}  # process → (tag, slot, its error line's pipe)
 
     def free(self) -> bool:
         """Whether a slot is free."""
         return len(self.running) < self.width
 
     def spawn(self, tag: Any, target: Callable[..., None], args: tuple) -> None:
-        """Start `target(*args, cpus)` in a new process on a free slot."""
-        slot = min(set(range(self.width)) - {s for _, s in self.running.values()})
+        """Start `target(*args, report, cpus)` in a new process on a free slot (`report`: where it sends its error
+        line, `_end_worker`)."""
+        slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
+        reader, report = self.ctx.Pipe(duplex=False)
         proc = self.ctx.Process(
             target=target,
-            args=(*args, self.shares[slot] if self.shares else None),
+            args=(*args, report, self.shares[slot] if self.shares else None),
             daemon=False,
             name=procs.describe(tag),
         )
         proc.start()
-        self.running[proc] = (tag, slot)
+        report.close()
+        self.running[proc] = (tag, slot, reader)
 
-    def finished(self) -> list[tuple[Any, int | None]]:
-        """(tag, exit code) of every process that ended since the last call."""
+    def finished(self) -> list[tuple[Any, int | None, str | None]]:
+        """(tag, exit code, the error line it reported or None) of every process that ended since the last call."""
         out = []
         for proc in [p for p in self.running if not p.is_alive()]:
             proc.join()
-            tag, _ = self.running.pop(proc)
-            out.append((tag, proc.exitcode))
+            tag, _, reader = self.running.pop(proc)
+            try:
+                reported = reader.recv() if reader.poll() else None
+            except (EOFError, OSError):
+                reported = None
+            reader.close()
+            out.append((tag, proc.exitcode, reported))
         return out
 
 
@@ -153,17 +180,21 @@ def run_jobs(jobs: Sequence[Job], parallelism: int | None, title: str) -> dict[s
             while queue and pool.free():
                 job = queue.pop(0)
                 pool.spawn(job, _child, (job.target, job.args, job.failure))
-            for job, code in pool.finished():
+            for job, code, reported in pool.finished():
                 if code != 0:
-                    failed[job.label] = _failure_reason(job.failure, code)
+                    failed[job.label] = _failure_reason(job.failure, code, reported)
                     console.print(f"[red]failed[/] {job.label}: {failed[job.label]}", highlight=False)
                 progress.update(task, advance=1, description=job.label)
             time.sleep(0.05)
     return failed
 
 
-def _failure_reason(failure: tuple[dict[str, Any], str] | None, exitcode: int | None) -> str:
-    """The recorded reason of a failed worker; a worker that died without one gets it recorded now."""
+def _failure_reason(failure: tuple[dict[str, Any], str] | None, exitcode: int | None, reported: str | None) -> str:
+    """Why a worker failed: the error line it reported (its first error, also where the store could not take
+    the failure record), else the one recorded; a worker that died without a word gets that recorded now (best
+    effort: a store that cannot take it must not hide why the worker died)."""
+    if reported:
+        return reported
     died = f"worker process died (exit code {exitcode})"
     if failure is None:
         return died
@@ -172,8 +203,14 @@ def _failure_reason(failure: tuple[dict[str, Any], str] | None, exitcode: int | 
     try:
         return store.get_json(key)["error"]
     except ObjectNotFound:
+        pass
+    except StorageError as exc:
+        return f"{died}; its failure record is unreadable: {exc}"
+    try:
         store.put_json(key, {"error": died})
-        return died
+    except StorageError:
+        pass
+    return died
 
 
 # --- the executor -----------------------------------------------------------------------------------------
@@ -282,12 +319,12 @@ class LocalExecutor:
                     moved = True
         return moved
 
-    def _finish(self, owner: tuple[str, str], unit: Unit, code: int | None) -> None:
+    def _finish(self, owner: tuple[str, str], unit: Unit, code: int | None, reported: str | None) -> None:
         tag = (owner, unit.id)
         self.in_flight.discard(tag)
         if code == 0:
             return
-        reason = _failure_reason((unit.args["storage"], unit.failure_key), code)
+        reason = _failure_reason((unit.args["storage"], unit.failure_key), code, reported)
         a = self.attempts[tag]
         a.count += 1
         if code == EXIT_PERMANENT or a.count > self.max_retries:
@@ -331,8 +368,8 @@ class LocalExecutor:
                 while self.queue and self.pool.free():
                     owner, unit = self.queue.pop(0)
                     self.pool.spawn((owner, unit), _unit_child, (unit.to_json(),))
-                for (owner, unit), code in self.pool.finished():
-                    self._finish(owner, unit, code)
+                for (owner, unit), code, reported in self.pool.finished():
+                    self._finish(owner, unit, code, reported)
                     moved = True
                 waiting = any(a.retry_at > time.monotonic() and not a.exhausted for a in self.attempts.values())
                 if not moved and not self.pool.running and not self.queue and not waiting:

@@ -43,18 +43,6 @@ def test_objects_get_the_umask_mode(tmp_path):
     assert stat.S_IMODE((tmp_path / "a" / "c").stat().st_mode) == 0o666 & ~old
 
 
-@pytest.fixture
-def tiny_disk(tmp_path):
-    """A real 64 KiB tmpfs (needs root and mount rights; skipped elsewhere)."""
-    mnt = tmp_path / "tiny"
-    mnt.mkdir()
-    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True)
-    if res.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {res.stderr.decode().strip()}")
-    yield mnt
-    subprocess.run(["umount", str(mnt)], check=True)
-
-
 def test_full_disk_names_the_key_and_leaves_nothing(tiny_disk):
     store = LocalStore(tiny_disk)
     store.put_bytes("runs/r/small.json", b"{}")
