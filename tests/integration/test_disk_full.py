@@ -6,8 +6,7 @@ from __future__ import annotations
 import errno
 import os
 
-from ldm_core.cli import app
-from ldm_core.cli.common import run_cli
+from helpers.specs import apply_library
 
 
 def fill(disk) -> None:
@@ -27,13 +26,7 @@ def test_a_full_disk_reports_the_write_that_failed(tiny_disk, tmp_path, capsys, 
     store = tiny_disk / "store"
     store.mkdir()
     fill(tiny_disk)
-    spec = tmp_path / "lib.yaml"
-    spec.write_text(
-        "apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: cc}\n"
-        f"spec: {{envIds: [CartPole-v1], storage: {{uri: {store}}}}}\n"
-    )
-    code = run_cli(app, ["apply", "-f", str(spec), "--local"])
-    err = " ".join(capsys.readouterr().err.split())
+    code, err = apply_library(tmp_path / "lib.yaml", capsys, "cc", ["CartPole-v1"], store)
     errors = [line for line in err.split("error: ")[1:]]
     assert code == 1 and len(errors) == 1, err
     first = f"cannot write {store}/leases/catalogs/cc.json.lease.json"  # the probe's first write: its lease

@@ -318,16 +318,9 @@ def test_a_run_on_an_env_whose_observations_do_not_match_names_the_env_and_key(l
 def test_a_probe_that_fails_deterministically_is_not_retried(tmp_path, capsys, env_id):
     """Issue 28 item 8: a library naming an env id gymnasium does not know (or a malformed one) was probed three
     times; the server's refusal is permanent (ldm_core.errors), so the probe fails once and says why."""
-    from ldm_core.cli import app
-    from ldm_core.cli.common import run_cli
+    from helpers.specs import apply_library
 
-    spec = tmp_path / "lib.yaml"
-    spec.write_text(
-        "apiVersion: ldm.dev/v1alpha1\nkind: EnvLibrary\nmetadata: {name: wrong-ids}\n"
-        f"spec: {{envIds: [CartPole-v1, {json.dumps(env_id)}], storage: {{uri: {tmp_path / 'store'}}}}}\n"
-    )
-    code = run_cli(app, ["apply", "-f", str(spec), "--local"])
-    err = " ".join(capsys.readouterr().err.split())
+    code, err = apply_library(tmp_path / "lib.yaml", capsys, "wrong-ids", ["CartPole-v1", env_id], tmp_path / "store")
     assert code != 0 and "retrying" not in err, err
     assert f"env ids not registered: {env_id}" in err, err
     failure = json.loads((tmp_path / "store" / "catalogs" / "wrong-ids.failed.json").read_text())
