@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ldm_core import layout
-from ldm_core.data.schema import DatasetManifest, RunManifest
+from ldm_core.data.schema import DatasetManifest, DatasetRun, RunManifest
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 
@@ -93,6 +93,22 @@ def _check_shard(data: bytes, rows: int, sha256: str, schema, report: Verificati
         report.problems.append(Problem(url, f"columns missing: {', '.join(missing)}"))
 
 
+def run_manifest_problems(entry: DatasetRun, run: RunManifest) -> list[str]:
+    """What does not add up between a dataset's entry for a run and the run's manifest: the run it holds, its
+    transitions against its streams' and the dataset's, each stream's shard rows against its transitions (what
+    `verify` and the trainer check before reading a shard)."""
+    problems = []
+    if run.run_id != entry.run_id:
+        problems.append(f"holds run {run.run_id!r}, the dataset lists {entry.run_id!r}")
+    total = sum(s.transitions for s in run.streams)
+    if total != run.transitions or entry.transitions != run.transitions:
+        problems.append(f"transitions: manifest {run.transitions}, streams {total}, dataset {entry.transitions}")
+    for stream in run.streams:
+        if sum(s.rows for s in stream.shards) != stream.transitions:
+            problems.append(f"stream {stream.index}: shard rows do not add up to its {stream.transitions} transitions")
+    return problems
+
+
 def verify_dataset(
     store: Store,
     name: str,
@@ -128,22 +144,10 @@ def verify_dataset(
             continue
         if on_object is not None:
             on_object(url)
-        if run.run_id != entry.run_id:
-            report.problems.append(Problem(url, f"holds run {run.run_id!r}, the dataset lists {entry.run_id!r}"))
-        total = sum(s.transitions for s in run.streams)
-        if total != run.transitions or (entry.transitions != run.transitions):
-            report.problems.append(
-                Problem(url, f"transitions: manifest {run.transitions}, streams {total}, dataset {entry.transitions}")
-            )
+        report.problems += [Problem(url, reason) for reason in run_manifest_problems(entry, run)]
         schema = stream_schema(run)
         present = None if deep else set(store.list(layout.run_prefix(run.run_id)))
         for stream in run.streams:
-            if sum(s.rows for s in stream.shards) != stream.transitions:
-                report.problems.append(
-                    Problem(
-                        url, f"stream {stream.index}: shard rows do not add up to its {stream.transitions} transitions"
-                    )
-                )
             for shard in stream.shards:
                 report.shards += 1
                 shard_url = store.url(shard.key)

@@ -38,7 +38,7 @@ import torch
 from ldm_core.data.batch import Batch
 from ldm_core.data.schema import DatasetManifest, RunManifest, StreamInfo
 from ldm_core.data.shards import StreamArrays, read_stream, stream_schema, to_arrays
-from ldm_core.data.verify import dataset_store_uri
+from ldm_core.data.verify import dataset_store_uri, run_manifest_problems
 from ldm_core.errors import PermanentError
 from ldm_core.storage import StorageError, Store, open_store
 from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS, Layout
@@ -105,15 +105,22 @@ def open_manifest(uri: str, *, endpoint: str | None = None, region: str | None =
 
 
 def read_runs(manifest: DatasetManifest, store: Store) -> tuple[list[RunManifest], list[RunLayout]]:
-    """The run manifests of a dataset's included runs and their padded layouts (errors name the object)."""
+    """The run manifests of a dataset's included runs and their padded layouts; errors name the object, also a
+    run manifest that does not add up (`ldm_core.data.verify.run_manifest_problems`, as `dataset verify`)."""
     manifests: list[RunManifest] = []
     for entry in manifest.included:
         try:
-            manifests.append(RunManifest.model_validate(store.get_json(entry.manifest_key)))
+            run = RunManifest.model_validate(store.get_json(entry.manifest_key))
         except StorageError as exc:
             raise DatasetError(f"run {entry.run_id}: {exc}") from exc
         except ValueError as exc:
             raise DatasetError(f"run manifest {store.url(entry.manifest_key)} is invalid: {exc}") from exc
+        problems = run_manifest_problems(entry, run)
+        if problems:
+            raise DatasetError(
+                f"{store.url(entry.manifest_key)}: {'; '.join(problems)} (ldmctl dataset verify names every bad object)"
+            )
+        manifests.append(run)
     env_names = sorted({f"{rm.library}/{rm.env_id}" for rm in manifests})
     return manifests, [run_layout(rm, env_names.index(f"{rm.library}/{rm.env_id}")) for rm in manifests]
 

@@ -7,6 +7,7 @@ import shutil
 from typer.testing import CliRunner
 
 from ldm_core.cli import app
+from ldm_core.cli.common import run_cli
 from ldm_core.data.schema import RunManifest
 from ldm_core.data.verify import dataset_store_uri, verify_dataset
 from ldm_core.data.windows import WindowDataset, open_manifest
@@ -86,3 +87,23 @@ def test_dataset_store_uri():
     assert dataset_store_uri("s3://b/p/datasets/d/manifest.json", "s3://old/x") == "s3://b/p"
     assert dataset_store_uri("/data/s/datasets/d/manifest.json", "/gone") == "/data/s"
     assert dataset_store_uri("/somewhere/custom.json", "/built/in") == "/built/in"
+
+
+def test_pretrain_refuses_a_dataset_verify_rejects(tmp_path, capsys):
+    """Issue 28 item 10: `pretrain` trained on a dataset whose run manifest's `transitions` disagree with its
+    streams (`verify` rejects it); it now runs verify's consistency checks of the run manifests first."""
+    store = make(tmp_path)
+    key = "runs/synthetic-1/manifest.json"
+    run = store.get_json(key)
+    run["transitions"] += 7
+    store.put_json(key, run)
+    code, out = cli("dataset", "verify", "ds", "--store", store.uri)
+    assert code == 1 and "transitions: manifest 607, streams 600, dataset 600" in out
+    out_dir = tmp_path / "model"
+    dataset = store.url("datasets/ds/manifest.json")
+    args = ["pretrain", "--dataset", dataset, "--preset", "tiny", "--steps", "2", "--output-uri", str(out_dir)]
+    code = run_cli(app, [*args, "--local", "--context", "4", "--batch-size", "2", "--nodes", "1", "--gpus", "0"])
+    out = " ".join(capsys.readouterr().err.split())
+    assert code == 2, out
+    assert f"error: DatasetError: {store.url(key)}: transitions: manifest 607, streams 600, dataset 600" in out, out
+    assert not (out_dir / "model").exists()
