@@ -4,10 +4,16 @@
 #   ulimits: podman asks for more open files / processes than the hard limits here, and containers fail to start.
 # Idempotent; prints what it did. Used by .ci/run before the container tier.
 set -euo pipefail
-if ! command -v podman >/dev/null || ! command -v runc >/dev/null || ! command -v debootstrap >/dev/null; then
+# catatonit: the pause process of `podman pod create` (a Recommends of podman, so --no-install-recommends leaves it out).
+packages=(podman runc debootstrap catatonit fuse-overlayfs slirp4netns uidmap)
+missing=()
+for package in "${packages[@]}"; do
+  dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q 'install ok installed' || missing+=("$package")
+done
+if [[ ${#missing[@]} -gt 0 ]]; then
   apt-get update -q
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends podman runc debootstrap \
-    fuse-overlayfs slirp4netns uidmap >/dev/null
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends "${missing[@]}" >/dev/null
+  echo "podman-setup: installed ${missing[*]}"
 fi
 conf=/etc/containers/containers.conf
 if ! grep -q '^runtime = "runc"' "$conf" 2>/dev/null; then

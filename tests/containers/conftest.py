@@ -5,7 +5,8 @@ Images are built once per session with the project's one builder (ldm_core/image
 images/build.sh): a build that `.ci/run` already made is a layer-cache hit.
 
 Settings (environment): LDM_BASE (a base image; default "local": the debootstrap base, no registry needed),
-LDM_TORCH_SOURCE (default: /opt/wheels when it holds a torch wheel, else the CPU index), TAG (default dev).
+LDM_TORCH_SOURCE (default: .ci/run's wheelhouse or /opt/wheels, the first that holds a torch wheel, else the CPU
+index), TAG (default dev).
 """
 
 from __future__ import annotations
@@ -49,7 +50,8 @@ class Images:
 def _torch_source() -> str | None:
     if os.environ.get("LDM_TORCH_SOURCE"):
         return os.environ["LDM_TORCH_SOURCE"]
-    return "/opt/wheels" if glob.glob("/opt/wheels/torch-*.whl") else None
+    wheelhouses = (os.environ.get("LDM_WHEELHOUSE", "/var/cache/ldm/wheels"), "/opt/wheels")
+    return next((path for path in wheelhouses if glob.glob(os.path.join(path, "torch-*.whl"))), None)
 
 
 @pytest.fixture(scope="session")
