@@ -26,6 +26,7 @@ from ldm_core.images import (
     ENV_SERVER_DIR,
     ENV_SERVER_FILES,
     PIP_SOURCE_KEYS,
+    default_base,
     envlib_containerfile,
     envlib_image_ref,
     pip_variable,
@@ -169,6 +170,22 @@ def image_exists(engine: str, ref: str) -> bool:
     return subprocess.run(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).returncode == 0
 
 
+def ensure_base(engine: str, base: str, log: Callable[[str], None] = print) -> None:
+    """Pull `base` unless the engine's store holds it; one that cannot be pulled (no registry reachable) is a
+    BuildError saying so, with the engine's reason and the way to build without a registry (`--base local`)."""
+    if image_exists(engine, base):
+        return
+    log(f"$ {engine} pull {base}")
+    pulled = subprocess.run([engine, "pull", base], capture_output=True, text=True)
+    if pulled.returncode != 0:
+        lines = [line for line in pulled.stderr.splitlines() if line.strip()]
+        reason = lines[-1].removeprefix("Error: ") if lines else f"exit status {pulled.returncode}"
+        raise BuildError(
+            f"base image {base} is not in {engine}'s store and cannot be pulled ({reason}); without a registry, "
+            "build a base here with --base local (debootstrap + podman), or pass --base IMAGE of an image you have"
+        )
+
+
 def build_envlib(
     library: EnvLibrary, engine: str, base: str | None = None, registry: str = "", log: Callable[[str], None] = print
 ) -> str:
@@ -181,6 +198,7 @@ def build_envlib(
     settings = host_pip_settings(engine)
     if base:
         settings.args["BASE"] = base
+    ensure_base(engine, base or default_base(library), log)
     with tempfile.TemporaryDirectory(prefix="ldm-envlib-") as tmp:
         context = Path(tmp)
         (context / "Containerfile").write_text(envlib_containerfile(library))
