@@ -97,6 +97,12 @@ class Store(ABC):
         self.delete(key)  # S3 has no conditional delete: a tiny window, taken only by a holder still at `version`
         return True
 
+    def clear(self, prefix: str) -> None:
+        """Delete every object under `prefix` and whatever a killed writer left there (a local store's
+        temporary files); only the holder of the prefix's lease calls it (`ldm_core.leases`)."""
+        for key in self.list(prefix):
+            self.delete(key)
+
     def url(self, key: str) -> str:
         """Full URI of `key`."""
         return f"{self.uri.rstrip('/')}/{key}"
@@ -174,6 +180,14 @@ class LocalStore(Store):
         except OSError as exc:
             raise StorageError(f"cannot delete {self.url(key)}: {_reason(exc)}") from exc
 
+    def clear(self, prefix: str) -> None:
+        super().clear(prefix)
+        folder = self._file(prefix.rpartition("/")[0])
+        for path in folder.rglob("*.tmp") if folder.is_dir() else ():
+            key = path.relative_to(self.root).as_posix()
+            if key.startswith(prefix) and not path.name.endswith(".lock.tmp"):  # a lock file may be held now
+                path.unlink(missing_ok=True)
+
     def _locked(self, key: str) -> _FileLock:
         path = self._file(key)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -250,6 +264,9 @@ class PrefixStore(Store):
 
     def delete(self, key: str) -> None:
         self.base.delete(self.prefix + key)
+
+    def clear(self, prefix: str) -> None:
+        self.base.clear(self.prefix + prefix)
 
     def get_versioned(self, key: str) -> tuple[bytes, str]:
         return self.base.get_versioned(self.prefix + key)

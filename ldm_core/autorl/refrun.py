@@ -72,8 +72,7 @@ def run_reference(
         return load_manifest(store, run_id)
     # leftovers of an attempt killed before its manifest; safe: only the holder of the run's lease gets here
     # (`units.run_unit` runs every unit under one, ldm_core.leases), so nobody else is writing this prefix
-    for key in store.list(run_prefix(run_id)):
-        store.delete(key)
+    store.clear(run_prefix(run_id))  # a killed writer's temporary files too
     tb = store.sub(run_tensorboard_prefix(run_id)) if spec.tensorboard else None
     model, recorder = train(
         spec.candidate,
