@@ -81,6 +81,13 @@ def exit_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
+def work_done() -> None:
+    """In a worker whose work is over (done, or failed and reported): SIGTERM now ends it at once, with the
+    signal's status. The interpreter's shutdown still runs atexit callbacks (multiprocessing's, torch's), and a
+    SystemExit raised inside one is only printed ("Exception ignored in atexit callback"), never obeyed."""
+    signal.signal(signal.SIGTERM, lambda signum, _frame: os._exit(128 + signum))
+
+
 def worker_setup() -> None:
     """The first call of a worker process: die with the parent (via SIGTERM, handled as SystemExit)."""
     exit_on_sigterm()
@@ -128,10 +135,13 @@ def stop_children(grace: float = STOP_GRACE_S) -> list[str]:
 
 
 def describe(tag: Any) -> str:
-    """A worker's process name from what it runs: a pool job's label, or "<kind> <id>" of an (owner, unit)."""
+    """A worker's process name from what it runs: a pool job's label, or "<kind> <id>" of an (owner, unit) —
+    "<kind> <owner kind>/<owner name>" for a resource's one unit of its kind, whose id is its kind."""
     label = getattr(tag, "label", None)
     if label:
         return str(label)
-    unit = tag[1] if isinstance(tag, tuple) and len(tag) == 2 else tag
+    owner, unit = tag if isinstance(tag, tuple) and len(tag) == 2 else (None, tag)
     kind, uid = getattr(unit, "kind", None), getattr(unit, "id", None)
+    if kind and uid == kind and isinstance(owner, tuple) and len(owner) == 2:
+        return f"{kind} {owner[0]}/{owner[1]}"
     return f"{kind} {uid}" if kind and uid else str(tag)

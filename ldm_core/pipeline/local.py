@@ -60,6 +60,7 @@ def _end_worker(exc: BaseException, report: Connection) -> NoReturn:
             report.send(f"{type(exc).__name__}: {exc}")
         except (OSError, ValueError):
             pass
+    procs.work_done()
     raise SystemExit(exit_code(exc)) from exc
 
 
@@ -75,6 +76,7 @@ def _child(
         os.sched_setaffinity(0, cpus)
     try:
         target(*args)
+        procs.work_done()
     except BaseException as exc:
         if failure is not None:
             try:
@@ -91,6 +93,7 @@ def _unit_child(unit: dict[str, Any], report: Connection, cpus: set[int] | None)
         os.sched_setaffinity(0, cpus)
     try:
         run_unit(unit)
+        procs.work_done()
     except BaseException as exc:
         _end_worker(exc, report)
 
