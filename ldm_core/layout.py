@@ -144,6 +144,13 @@ def run_failure_key(run_id: str) -> str:
     return f"{run_prefix(run_id)}{FAILED}"
 
 
+def is_failure_record(key: str) -> bool:
+    """Whether `key` is a record of a failed attempt (`…failed.json`, `failed/<unit>.json`, under any prefix): a
+    note about one attempt that the next attempt replaces and a success deletes, never a result."""
+    name = key.rpartition("/")[2]
+    return name.endswith("failed.json") or (key.rpartition("/")[0].rpartition("/")[2] == "failed")
+
+
 def run_id_of_manifest(key: str) -> str | None:
     """The run id of a `runs/<id>/manifest.json` key, None for any other key."""
     parts = key.split("/")

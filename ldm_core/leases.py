@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 from typing import TypeVar
 
 from ldm_core.layout import lease_key
+from ldm_core.procs import stop_held_off
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 T = TypeVar("T")
@@ -196,26 +197,32 @@ def run_claimed(
     is_done = done or (lambda: store.exists(unit_key))
     start = time.monotonic()
     holder = ""
-    while True:
-        if is_done():
-            return Claimed(ran=False, waited_s=time.monotonic() - start, holder=holder)
-        got = try_acquire(store, unit_key, ttl)
-        if isinstance(got, Lease):
-            break
-        if not holder and on_wait is not None:
-            on_wait(got)
-        holder = got.owner
-        if not wait:
-            return Claimed(ran=False, holder=holder)
-        time.sleep(min(POLL_S, max(0.05, got.expires - time.time())))
+    got: Lease | LeaseRecord | None = None
     try:
+        while True:
+            if is_done():
+                return Claimed(ran=False, waited_s=time.monotonic() - start, holder=holder)
+            with stop_held_off():  # a stop in the middle of the claim would leave the lease behind
+                got = try_acquire(store, unit_key, ttl)
+            if isinstance(got, Lease):
+                break
+            if not holder and on_wait is not None:
+                on_wait(got)
+            holder = got.owner
+            if not wait:
+                return Claimed(ran=False, holder=holder)
+            time.sleep(min(POLL_S, max(0.05, got.expires - time.time())))
         if is_done():  # finished by the previous holder just before its lease ended
             return Claimed(ran=False, waited_s=time.monotonic() - start, holder=holder)
-        with Renewer(got):
+        with Renewer(got) as renewer:
             value = run()
+        if isinstance(renewer.error, LeaseLost):  # another run holds the unit now: its records are its own
+            raise renewer.error
         return Claimed(ran=True, value=value, waited_s=time.monotonic() - start, holder=holder)
     finally:
-        try:
-            got.release()
-        except StorageError:
-            pass  # it expires on its own
+        if isinstance(got, Lease):
+            with stop_held_off():
+                try:
+                    got.release()
+                except StorageError:
+                    pass  # it expires on its own

@@ -20,7 +20,8 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 PR_SET_PDEATHSIG = 1
@@ -69,16 +70,38 @@ def parent_death_preexec(sig: int = signal.SIGKILL) -> Callable[[], None] | None
     return preexec
 
 
+_held: list[int] = []  # signals that came while a stop was held off (`stop_held_off`)
+_holding = [0]  # how deep in `stop_held_off` blocks the main thread is
+
+
 def exit_on_sigterm() -> None:
     """In a worker: SIGTERM raises SystemExit(128 + SIGTERM), so cleanup in `finally` blocks runs; a cleanup
-    that takes longer than STOP_GRACE_S ends by SIGALRM (whose default action ends the process)."""
+    that takes longer than STOP_GRACE_S ends by SIGALRM (whose default action ends the process). Within a
+    `stop_held_off` block the SystemExit comes at the block's end."""
 
     def handler(signum: int, _frame: Any) -> None:
         signal.signal(signal.SIGALRM, signal.SIG_DFL)
         signal.alarm(max(1, int(STOP_GRACE_S)))
+        if _holding[0]:
+            _held.append(signum)
+            return
         raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, handler)
+
+
+@contextmanager
+def stop_held_off() -> Iterator[None]:
+    """Hold off a worker's SIGTERM stop while the block runs — a step that must not be cut in two, such as
+    claiming or releasing a lease (cut, it leaves a lease in the store that nobody releases) — and stop right
+    after it. The stop's grace period (SIGALRM) still bounds how long the block may take."""
+    _holding[0] += 1
+    try:
+        yield
+    finally:
+        _holding[0] -= 1
+        if not _holding[0] and _held:
+            raise SystemExit(128 + _held.pop())
 
 
 def work_done() -> None:

@@ -28,6 +28,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
+from ldm_core.layout import is_failure_record
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 T = TypeVar("T")
@@ -212,8 +213,8 @@ class S3Store(Store):
         try:
             self._retry("write", key, call)
         except StorageError as exc:
-            if not is_transient(exc.__cause__ or exc):
-                raise
+            if not is_transient(exc.__cause__ or exc) or is_failure_record(key):  # a failure note is not kept:
+                raise  # published later, it would outlive the unit's success
             kept = self._keep_locally(key, data)
             raise StorageError(
                 f"{exc}; the object is kept at {kept} and written by the next run on this machine"

@@ -498,8 +498,11 @@ def failure_record(unit: Unit, exc: BaseException) -> dict[str, Any]:
 
 
 def record_failure(store: Store, unit: Unit, exc: BaseException) -> None:
-    """Write why `unit` failed at its failure key (best effort: a dead store must not hide the first error)."""
-    if not unit.failure_key:
+    """Write why `unit` failed at its failure key (best effort: a dead store must not hide the first error) —
+    not for a lease that was taken over: the unit's records are the new holder's now."""
+    from ldm_core.leases import LeaseLost
+
+    if not unit.failure_key or isinstance(exc, LeaseLost):
         return
     try:
         store.put_json(unit.failure_key, failure_record(unit, exc))

@@ -252,3 +252,95 @@ def test_concurrent_claims_on_s3_run_each_unit_once(moto):
         list(pool.map(runner, (0, 1)))
     assert sorted(k for _, k in ran) == sorted(units) and {w for w, _ in ran} == {0, 1}
     assert S3Store(BUCKET, "t12", endpoint=endpoint).list("leases/") == []
+
+
+def _claim_forever(endpoint: str, prefix: str) -> None:
+    """A worker (SIGTERM → SystemExit, as local workers and Jobs) claiming units on S3 one after another."""
+    from ldm_core import procs
+    from ldm_core.leases import run_claimed
+
+    procs.exit_on_sigterm()
+    store = S3Store(BUCKET, prefix, endpoint=endpoint)
+    i = 0
+    while True:
+        key = f"sweeps/s/trials/u{i}.json"
+        run_claimed(store, key, lambda key=key: store.put_json(key, {}), ttl=30)
+        i += 1
+
+
+def test_a_stop_while_a_lease_is_claimed_or_released_leaves_no_lease(moto):
+    """Issue 28 item 13: Ctrl-C with an S3 store left a lease object in 2 of 3 tries (the stop came while the lease
+    was being claimed). The claim and the release hold off the stop, which comes right after them."""
+    import multiprocessing as mp
+    import os
+    import signal
+
+    _, endpoint = moto
+    ctx = mp.get_context("spawn")
+    for attempt in range(3):
+        prefix = f"t13-{attempt}"
+        worker = ctx.Process(target=_claim_forever, args=(endpoint, prefix))
+        worker.start()
+        store = S3Store(BUCKET, prefix, endpoint=endpoint)
+        deadline = time.monotonic() + 60
+        while len(store.list("sweeps/")) < 5 + attempt:  # claiming, running and releasing units
+            assert worker.is_alive() and time.monotonic() < deadline
+            time.sleep(0.02)
+        os.kill(worker.pid, signal.SIGTERM)
+        worker.join(10)
+        assert worker.exitcode == 128 + signal.SIGTERM, worker.exitcode
+        assert store.list("leases/") == [], f"try {attempt + 1}: a lease was left"
+
+
+def test_a_failure_record_is_not_spooled(moto):
+    """Issue 28 item 13: a failure record spooled during an outage was published by a later run, after the unit
+    had succeeded (its record deleted): it then stayed in the bucket. A failure record is about one attempt, so
+    one that cannot be written is dropped, not kept for later."""
+    from ldm_core.layout import run_failure_key, trial_failure_key
+
+    target, _ = moto
+    proxy = TcpProxy(target, fail=-1)
+    down = S3Store(BUCKET, "t14", endpoint=proxy.endpoint, max_attempts=2, retry_window=0)
+    for key in (trial_failure_key("s", "t1"), run_failure_key("r1")):
+        with pytest.raises(StorageError) as info:
+            down.put_json(key, {"error": "x"})
+        assert "kept at" not in str(info.value)
+    proxy.close()
+    assert down.publish_spool() == []
+
+
+def test_a_run_whose_lease_was_taken_over_is_told_and_leaves_the_records_alone(moto):
+    """Issue 28 item 13: a run whose lease was taken over was not told and still deleted `runs/<id>/failed.json`
+    (the new holder's). Its renewals fail (the store is cut off from it), the lease expires, another run takes
+    it over; when the store comes back the run's unit ends with LeaseLost, and no failure record is written or
+    deleted for it."""
+    import threading
+
+    from ldm_core.layout import run_failure_key
+    from ldm_core.leases import Lease, LeaseLost, run_claimed, try_acquire
+    from ldm_core.pipeline.units import Unit, record_failure
+
+    target, endpoint = moto
+    proxy = TcpProxy(target)
+    mine = S3Store(BUCKET, "t15", endpoint=proxy.endpoint, max_attempts=1, retry_window=0)
+    other = S3Store(BUCKET, "t15", endpoint=endpoint)
+    done_key, failure_key = "runs/r1/manifest.json", run_failure_key("r1")
+    theirs = {"error": "the new holder's own failure record"}
+
+    def takeover() -> None:
+        time.sleep(2.0)  # the lease (ttl 1.5 s) expired: its renewals met the cut
+        assert isinstance(try_acquire(other, done_key, ttl=30), Lease)
+        other.put_json(failure_key, theirs)
+
+    def unit() -> None:
+        proxy.cut(2.6)
+        thief = threading.Thread(target=takeover)
+        thief.start()
+        thief.join()
+        time.sleep(1.5)  # the store is back: the next renewal finds another owner
+
+    with pytest.raises(LeaseLost, match="taken over"):
+        run_claimed(mine, done_key, unit, ttl=1.5)
+    record_failure(mine, Unit("refrun", "refrun", {}, done_key, failure_key), LeaseLost("taken over"))
+    assert other.get_json(failure_key) == theirs
+    proxy.close()
