@@ -153,6 +153,10 @@ def evaluate_model(
     )
     store.put_json(key, result.model_dump(mode="json"))
     write_report(store, result)
+    if store.exists(layout.MODEL_CONFIG):  # a PretrainJob output: its model card gets the evaluation table
+        from ldm_core.model.hub import refresh_model_card
+
+        refresh_model_card(store, dataset_uri)
     return result
 
 

@@ -29,7 +29,7 @@ LIBRARY = "ldm"
 TAGS = ["reinforcement-learning", "offline-reinforcement-learning", "generalist-agent", "transformer", "ldm"]
 
 
-class LDMHub(LDM, PyTorchModelHubMixin, library_name=LIBRARY, tags=TAGS):  # type: ignore[call-arg]
+class LDMHub(LDM, PyTorchModelHubMixin, library_name=LIBRARY, tags=TAGS):
     """An `LDM` that `huggingface_hub` saves and loads (`from_pretrained` / `save_pretrained` / `push_to_hub`)."""
 
     def __init__(self, config: LDMConfig) -> None:
@@ -61,7 +61,7 @@ def _eval_results(evaluation: Any) -> list[EvalResult]:
                     metric_type=metric,
                     metric_name=metric.replace("_", " "),
                     metric_value=round(float(value), 4),
-                    metric_config={"evaluation": evaluation.name},
+                    metric_config=evaluation.name,
                 )
             )
     return results
@@ -111,6 +111,15 @@ def write_model_card(model_dir: Store, model_name: str, dataset: str, evaluation
     """Write the model card README.md beside the config and weights saved in `model_dir`."""
     config = model_dir.get_json(CONFIG)
     model_dir.put_bytes(CARD, str(model_card(model_name, config, dataset, evaluations or [])).encode())
+
+
+def refresh_model_card(output: Store, dataset: str) -> None:
+    """Write the card of the final model in a PretrainJob output (`model/`), named after the output and carrying
+    every evaluation stored there: at the trainer's final save and after each evaluation."""
+    from ldm_core.layout import MODEL
+
+    name = output.uri.rstrip("/").rsplit("/", 1)[-1]
+    write_model_card(output.sub(MODEL), name, dataset, evaluations_of(output))
 
 
 def evaluations_of(output: Store, names: list[str] | None = None) -> list[Any]:

@@ -83,10 +83,10 @@ def save_final_model(model: LDM, store: Store, dataset: str) -> str:
     """Save with the model area's `save_model` under `model/` of the store, with its Hugging Face model card
     (trained on `dataset`); returns the model's URI."""
     from ldm_core.model.checkpoint import save_model
-    from ldm_core.model.hub import write_model_card
+    from ldm_core.model.hub import refresh_model_card
 
     save_model(model, store.sub(MODEL_PREFIX))
-    write_model_card(store.sub(MODEL_PREFIX), store.uri.rstrip("/").rsplit("/", 1)[-1], dataset)
+    refresh_model_card(store, dataset)
     return store.url(MODEL_PREFIX)
 
 

@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 from ldm_core.cli import app
 from ldm_core.evaluate.result import evaluation_key
 from ldm_core.model.checkpoint import load_model, save_model
-from ldm_core.model.hub import LDMHub, write_model_card
+from ldm_core.model.hub import LDMHub, refresh_model_card
 from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
 from ldm_core.storage import open_store
@@ -29,7 +29,7 @@ def job(tmp_path):
     model = LDM(get_preset("tiny")).eval()
     out = open_store(str(tmp_path / "job"))
     save_model(model, out.sub("model"))
-    write_model_card(out.sub("model"), "job", "store/datasets/d/manifest.json")
+    refresh_model_card(out, "store/datasets/d/manifest.json")  # as the trainer's final save: no evaluation yet
     out.put_json("summary.json", {"dataset": "store/datasets/d/manifest.json", "step": 1})
     evaluation = cartpole_evaluation("main", "store/datasets/d/manifest.json", [[480.0, 500.0], [490.0, 470.0]])
     out.put_json(evaluation_key("main"), evaluation.model_dump(mode="json"))
@@ -64,6 +64,8 @@ def test_the_card_parses_with_its_metadata_and_evaluation(job, tmp_path) -> None
     assert metrics[("classic-control/CartPole-v1", "mean_reward")] == 485.0
     assert metrics[("classic-control/CartPole-v1", "normalized_score")] == pytest.approx((485 - 20) / 440, abs=1e-4)
     assert "| classic-control | CartPole-v1 | 485.00 |" in card.text
+    refresh_model_card(open_store(str(path)), "store/datasets/d/manifest.json")  # as after an evaluation
+    assert ModelCard.load(str(path / "model" / "README.md")).data.eval_results == card.data.eval_results
 
 
 def test_export_errors_name_what_is_missing(job, tmp_path, monkeypatch) -> None:
