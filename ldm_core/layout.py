@@ -9,6 +9,7 @@ evaluations live in its output store (`spec.output`, by default `<store>/models/
     catalogs/<library>.failed.json                  why the last probe attempt failed
     sweeps/<sweep>/trials/<trial>.json              TrialResult of a finished trial (its existence = done)
     sweeps/<sweep>/failed/<trial>.json              why the last attempt of a trial failed
+    sweeps/<sweep>/rank-plan.json                   what the rank unit ranks: the planned trials, the skipped pairs
     sweeps/<sweep>/result.json                      trial table, pairwise matrix, ranking, selection
     sweeps/<sweep>/refruns.json                     the reference-run ids the sweep planned
     sweeps/<sweep>/tensorboard/<trial>/…            SB3's TensorBoard logs of a trial (spec.tensorboard)
@@ -40,6 +41,10 @@ evaluations live in its output store (`spec.output`, by default `<store>/models/
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import re
+
 CATALOGS = "catalogs/"
 SWEEPS = "sweeps/"
 RUNS = "runs/"
@@ -57,6 +62,35 @@ MODEL_CONFIG = MODEL + "/config.json"
 EVALUATIONS = "eval"
 COMPARE = "compare/"
 QUICKSTART = "quickstart/"
+
+
+_NOT_SLUG = re.compile(r"[^a-z0-9]+")
+
+
+# --- names -----------------------------------------------------------------------------------------------
+def dns_slug(text: str, limit: int) -> str:
+    """`text` lower-cased, every run of other characters than [a-z0-9] as one '-', cut to at most `limit`
+    characters with no '-' at either end ("x" when nothing is left): a piece of a DNS-1123 name."""
+    slug = _NOT_SLUG.sub("-", text.lower()).strip("-")
+    return slug[:limit].rstrip("-") or "x"
+
+
+def short_digest(text: str, length: int) -> str:
+    """The first `length` hex digits of the SHA-256 of `text`: the unique part of a deterministic name."""
+    return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+@functools.lru_cache(maxsize=65536)  # a sweep's trials are planned again on every pass (10,000s of ids)
+def trial_id(env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
+    """Deterministic, DNS-label-safe trial id, unique within its sweep (a changed budget is a new trial)."""
+    ident = f"{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
+    return f"{dns_slug(env_id, 30)}-{candidate.lower()}-s{seed}-{short_digest(ident, 8)}"
+
+
+def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
+    """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget, sub-env count)."""
+    key = f"{library}|{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
+    return f"{dns_slug(f'{library}-{env_id}', 30)}-{candidate.lower()}-s{seed}-{short_digest(key, 10)}"
 
 
 # --- libraries -------------------------------------------------------------------------------------------
@@ -84,6 +118,12 @@ def trial_key(sweep: str, trial_id: str) -> str:
 def trial_failure_key(sweep: str, trial_id: str) -> str:
     """Record of a trial's last failed attempt."""
     return f"{sweep_prefix(sweep)}failed/{trial_id}.json"
+
+
+def sweep_rank_plan_key(sweep: str) -> str:
+    """What a sweep's rank unit ranks (the planned trials, the skipped pairs, why trials without a record failed):
+    in storage, so that no unit's arguments grow with the size of the sweep."""
+    return f"{sweep_prefix(sweep)}rank-plan.json"
 
 
 def sweep_result_key(sweep: str) -> str:

@@ -22,8 +22,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import stats
 
+from ldm_core import layout
+
 if TYPE_CHECKING:
-    from ldm_core.pipeline.plan import TrialUnit
     from ldm_core.specs.sweep import CandidateSweep
     from ldm_core.storage import Store
 
@@ -142,35 +143,38 @@ def rank(samples: Mapping[str, Mapping[str, Sequence[float]]], alpha: float = 0.
 
 def sweep_result(
     sweep: CandidateSweep,
-    units: Sequence[TrialUnit],
+    planned: Sequence[Mapping[str, Any]],
     store: Store,
     incompatible: Sequence[Mapping[str, str]] = (),
     errors: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """Collect a sweep's finished trials from storage and rank them → the sweep result (what `result.json`
-    holds; the rank unit writes it). A failed trial is listed by its failure record (`errors[id]` gives the
-    reason where the record has none, e.g. retries ran out without one)."""
+    holds; the rank unit writes it). `planned`: the trials of the sweep's rank plan (`id`, `env_id`,
+    `candidate`; `ldm_core.pipeline.units.rank_plan`). A failed trial is listed by its failure record
+    (`errors[id]` gives the reason where the record has none, e.g. retries ran out without one)."""
+    name = sweep.metadata.name
     trials, failed = [], []
     samples: dict[str, dict[str, list[float]]] = {}
-    for u in units:
-        if store.exists(u.key):
-            r = store.get_json(u.key)
+    for u in planned:
+        key, failure_key = layout.trial_key(name, u["id"]), layout.trial_failure_key(name, u["id"])
+        if store.exists(key):
+            r = store.get_json(key)
             trials.append(
                 {k: r[k] for k in ("id", "env_id", "candidate", "seed", "score", "transitions", "wall_s")}
                 | {"episodes": len(r["returns"])}
             )
-            samples.setdefault(u.env_id, {}).setdefault(u.candidate, []).extend(r["last10"])
-        elif store.exists(u.failure_key):
-            failed.append(store.get_json(u.failure_key))
+            samples.setdefault(u["env_id"], {}).setdefault(u["candidate"], []).extend(r["last10"])
+        elif store.exists(failure_key):
+            failed.append(store.get_json(failure_key))
         else:
-            failed.append({"id": u.id, "env_id": u.env_id, "candidate": u.candidate, "error": "not run"})
+            failed.append({"id": u["id"], "env_id": u["env_id"], "candidate": u["candidate"], "error": "not run"})
     for record in failed:
         record.setdefault("error", (errors or {}).get(record.get("id", ""), "failed"))
     ranking = rank(samples, sweep.spec.alpha)
     return {
         "sweep": sweep.metadata.name,
         "library": sweep.spec.library,
-        "envs": sorted({u.env_id for u in units}),
+        "envs": sorted({u["env_id"] for u in planned}),
         "alpha": sweep.spec.alpha,
         "topN": sweep.spec.topN,
         "trials": trials,

@@ -21,7 +21,6 @@ from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_
 from ldm_core.envs.spaces import action_layout, obs_layout
 from ldm_core.errors import PermanentError
 from ldm_core.layout import run_returns_key, run_tensorboard_prefix
-from ldm_core.pipeline.units import ref_run_id
 from ldm_core.specs.refpolicy import RefPolicyRunSpec
 from ldm_core.storage import Store
 
@@ -67,20 +66,20 @@ def run_reference(
     from ldm_core.envs.libraries import get_library
     from ldm_core.envs.wire import space_to_json
 
-    run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget, spec.numEnvs)
+    run_id = spec.run_id
     if store.exists(manifest_key(run_id)):
         return load_manifest(store, run_id)
     # leftovers of an attempt killed before its manifest; safe: only the holder of the run's lease gets here
-    # (`units.run_unit` runs every unit under one, ldm_core.leases), so nobody else is writing this prefix
+    # (`worker.run_unit` runs every unit under one, ldm_core.leases), so nobody else is writing this prefix
     store.clear(run_prefix(run_id))  # a killed writer's temporary files too
     tb = store.sub(run_tensorboard_prefix(run_id)) if spec.tensorboard else None
     model, recorder = train(
-        spec.candidate,
         library or spec.library,
         spec.envId,
+        spec.candidate,
+        spec.seed,
         spec.budget,
         spec.numEnvs,
-        spec.seed,
         keep=True,
         tensorboard_to=tb,
     )

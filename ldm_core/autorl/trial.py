@@ -43,18 +43,19 @@ def library_name(library: Any) -> str:
 
 
 def train(
-    candidate_id: str,
     library: Any,
     env_id: str,
+    candidate_id: str,
+    seed: int,
     budget: int,
     num_envs: int,
-    seed: int,
     *,
     keep: bool = False,
     tensorboard_to: Store | None = None,
 ) -> tuple[Any, TransitionRecorder]:
     """Train `candidate_id` on `env_id` of `library` (a name or a resolved `EnvLibrary`) → (the SB3 model,
-    its recorder); `tensorboard_to`: where SB3's TensorBoard logs go (`ldm_core.autorl.tblogs`)."""
+    its recorder); `tensorboard_to`: where SB3's TensorBoard logs go (`ldm_core.autorl.tblogs`). The fields come
+    in one order everywhere: library, env, candidate, seed, budget, sub-envs (`ldm_core.layout.ref_run_id`)."""
     from ldm_core.envs.launch import make_sb3_vec_env
 
     limit_torch_threads()
@@ -106,18 +107,19 @@ class TrialResult:
 
 
 def run_trial(
-    trial_id: str,
     library: Any,
     env_id: str,
     candidate: str,
     seed: int,
     budget: int,
     num_envs: int,
+    *,
+    trial_id: str,
     tensorboard_to: Store | None = None,
 ) -> TrialResult:
     """Train the candidate (recording returns only; SB3's TensorBoard logs to `tensorboard_to`) and score it."""
     start = time.perf_counter()
-    _, recorder = train(candidate, library, env_id, budget, num_envs, seed, keep=False, tensorboard_to=tensorboard_to)
+    _, recorder = train(library, env_id, candidate, seed, budget, num_envs, keep=False, tensorboard_to=tensorboard_to)
     recorder.close()
     returns = recorder.episode_returns
     last = last_fraction(returns)

@@ -37,7 +37,7 @@ def run(
 
     def steps_per_s(library_spec: Any) -> float:
         t0 = time.perf_counter()
-        _, recorder = train(candidate, library_spec, env_id, budget, num_envs, 0, keep=False)
+        _, recorder = train(library_spec, env_id, candidate, 0, budget, num_envs, keep=False)
         steps = recorder.transitions
         recorder.close()
         return steps / (time.perf_counter() - t0)

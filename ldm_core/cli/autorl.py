@@ -72,14 +72,14 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Show a sweep's trial table, pairwise matrix, ranking and selection (`-o zoo`: the selected candidates
         as rl-zoo3 hyperparameter YAML)."""
-        from ldm_core.pipeline.plan import result_key
+        from ldm_core.layout import sweep_result_key
         from ldm_core.storage import ObjectNotFound
 
         st = _store(store, endpoint, region)
         try:
-            result = st.get_json(result_key(name))
+            result = st.get_json(sweep_result_key(name))
         except ObjectNotFound:
-            fail(f"sweep {name!r} has no result at {st.url(result_key(name))}", EXIT_TEMPORARY)
+            fail(f"sweep {name!r} has no result at {st.url(sweep_result_key(name))}", EXIT_TEMPORARY)
         if output == SweepFormat.zoo:
             print(_zoo_yaml(st, name, result), end="")
             return

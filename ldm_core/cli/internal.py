@@ -47,7 +47,8 @@ def unit_cmd(
     """Run one work unit → its summary as a JSON line; exit status 1 on a transient failure, 2 on a
     permanent one (ldm_core.errors; the reason is also recorded at the unit's failure key)."""
     from ldm_core.errors import PermanentError, exit_code
-    from ldm_core.pipeline.units import Unit, run_unit
+    from ldm_core.pipeline.units import Unit
+    from ldm_core.pipeline.worker import run_unit
 
     try:
         parsed = Unit.from_json(unit)
@@ -67,9 +68,10 @@ def pretrain_cmd(
 ) -> None:
     """One PretrainJob worker: joins the DDP group described by the torchrun variables (alone without them);
     rank 0 prints the summary."""
-    from ldm_core.train.job import load_resource, run_worker
+    from ldm_core.specs.load import load_pretrain_job
+    from ldm_core.train.job import run_worker
 
-    summary = run_worker(load_resource(resource), progress=False if no_progress else None)
+    summary = run_worker(load_pretrain_job(resource), progress=False if no_progress else None)
     if int(os.environ.get("RANK", "0")) == 0:
         print_json_line(summary)
 

@@ -182,12 +182,13 @@ def resolve_model(model: str) -> tuple[str, Store]:
 
 def trained_on(store: Store) -> str:
     """The dataset a PretrainJob output was trained on (its `summary.json`), for its normalisation anchors."""
-    from ldm_core.train.trainer import SUMMARY_KEY
 
     try:
-        return store.get_json(SUMMARY_KEY)["dataset"]
+        return store.get_json(layout.SUMMARY)["dataset"]
     except (ObjectNotFound, KeyError):
-        raise EvaluationError(f"{store.url(SUMMARY_KEY)} does not name the training dataset: pass --dataset") from None
+        raise EvaluationError(
+            f"{store.url(layout.SUMMARY)} does not name the training dataset: pass --dataset"
+        ) from None
 
 
 def run_evaluation(

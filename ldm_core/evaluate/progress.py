@@ -115,9 +115,9 @@ def eval_command(resource_json: str, step: int) -> list[str]:
 
 def evaluate_step(resource_json: str, step: int, device: str = "cpu") -> dict[str, Any]:
     """Evaluate the snapshot of `step` of the PretrainJob (a YAML/JSON file or JSON string); its headline counts."""
-    from ldm_core.train.job import load_resource
+    from ldm_core.specs.load import load_pretrain_job
 
-    return evaluate_snapshot(load_resource(resource_json).spec, step, device)
+    return evaluate_snapshot(load_pretrain_job(resource_json).spec, step, device)
 
 
 def evaluate_snapshot(spec: Any, step: int, device: str = "cpu", make_env: Any = None) -> dict[str, Any]:

@@ -15,8 +15,8 @@ from typing import Any, TypeVar, cast
 
 from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV
 from ldm_core.kube.settings import ClusterSettings
+from ldm_core.layout import dns_slug, short_digest
 from ldm_core.specs import GROUP_VERSION, EnvLibrary, PretrainJob, Resource, Scheduling, SpecError, StorageRef
-from ldm_core.specs.common import dns_slug, short_digest
 
 MANAGED_BY = "ldm-operator"
 LABEL_KIND = "ldm.dev/owner-kind"

@@ -2,7 +2,7 @@
 
 `LocalExecutor.run` steps every resource (those of the file and the children they create, e.g. a sweep's
 RefPolicyRuns, held in memory) and translates the actions: a RunUnit becomes a spawned worker process running
-`ldm_core.pipeline.units.run_unit`, a WriteJSON a write to storage, a CreateResource one more resource to step.
+`ldm_core.pipeline.worker.run_unit`, a WriteJSON a write to storage, a CreateResource one more resource to step.
 What runs next is the planner's decision only, exactly as on a cluster.
 
 Each work unit runs in its own (spawned) process, at most `parallelism` at once (default: one per core), so a
@@ -32,7 +32,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from ldm_core import layout, procs
 from ldm_core.errors import EXIT_PERMANENT, exit_code
 from ldm_core.pipeline import machine
-from ldm_core.pipeline.units import Unit, run_unit, store_of
+from ldm_core.pipeline.units import Unit, store_of
+from ldm_core.pipeline.worker import run_unit
 from ldm_core.specs import EnvLibrary, Resource, SpecError
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun

@@ -273,10 +273,7 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
         raise SpecError(f"CandidateSweep/{name}: spec.envs/refEnvs: {exc}") from None
     spaces = {e: pool[e] for e in envs}
 
-    trials = plan.plan_trials(sweep, spaces)
-    unit_list = U.trial_units(
-        name, library, [(t.env_id, t.candidate, t.seed, t.budget, t.num_envs) for t in trials], s.storage, s.tensorboard
-    )
+    unit_list = U.trial_units(sweep, library, plan.compatible_pairs(sweep, spaces))
     t = tally(unit_list, store, obs)
     if not t.settled:
         return Step(
@@ -299,10 +296,13 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
             t.progress("trials"),
         )
     actions: list[Action] = []
-    rank = U.rank_unit(
-        sweep, [(u.env_id, u.candidate, u.seed) for u in trials], plan.incompatible_pairs(sweep, spaces), t.failed
-    )
+    rank = U.rank_unit(sweep)
     pending = _unit_stage(tally([rank], store, obs), "ranking")
+    if pending and pending.phase == "Running":
+        rank_plan = U.rank_plan(unit_list, plan.incompatible_pairs(sweep, spaces), t.failed)
+        plan_key = layout.sweep_rank_plan_key(name)
+        if not store.exists(plan_key) or store.get_json(plan_key) != rank_plan:  # before the rank unit starts
+            pending.actions.insert(0, WriteJSON(s.storage, plan_key, rank_plan))
     if pending:
         pending.progress = f"{t.progress('trials')}, {pending.progress}"
         return pending

@@ -1,7 +1,7 @@
-"""Pure planning of a CandidateSweep: functions of (spec, env spaces, what is in storage) → trials, the rank
-unit's inputs, reference runs. The state machines (`ldm_core.pipeline.machine`) call these for both executors;
-storage is the record of what is done (keys: `ldm_core.layout`), so planning again after a crash yields exactly
-what is missing.
+"""Pure planning of a CandidateSweep: functions of (spec, env spaces, what is in storage) → the compatible
+(env, candidate) pairs whose seeds are its trials, the pairs it skips, reference runs. The state machines
+(`ldm_core.pipeline.machine`) call these for both executors; storage is the record of what is done (keys:
+`ldm_core.layout`), so planning again after a crash yields exactly what is missing.
 
 Light by design (the operator plans with it): env spaces are the probe catalog's JSON descriptions (compatibility:
 `ldm_core.autorl.candidates`), and the ranking itself (scipy's Welch test) runs in the rank unit
@@ -13,13 +13,10 @@ from __future__ import annotations
 import hashlib
 import random
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
 from typing import Any
 
 from ldm_core.autorl.candidates import CANDIDATES, get_candidate, incompatibility
 from ldm_core.autorl.selection import final_policy_rejection, per_env_candidates
-from ldm_core.layout import manifest_key, sweep_result_key, trial_failure_key, trial_key
-from ldm_core.pipeline.units import ref_run_id, trial_id
 from ldm_core.specs.common import Metadata
 from ldm_core.specs.refpolicy import RefPolicyRun, RefPolicyRunSpec
 from ldm_core.specs.sweep import CandidateSweep
@@ -27,41 +24,6 @@ from ldm_core.storage import Store
 
 SpaceDoc = dict[str, Any]  # a space's JSON description (ldm_core.envs.wire.spaces)
 EnvSpaces = Mapping[str, tuple[SpaceDoc, SpaceDoc]]
-
-
-result_key = sweep_result_key  # the name the CLI and tests use
-
-
-@dataclass(frozen=True)
-class TrialUnit:
-    """One trial of a sweep: a candidate trained on an env with one seed."""
-
-    sweep: str
-    library: str
-    env_id: str
-    candidate: str
-    seed: int
-    budget: int
-    num_envs: int
-
-    @property
-    def id(self) -> str:
-        """Deterministic, DNS-label-safe id, unique within the sweep (a changed budget is a new trial)."""
-        return trial_id(self.env_id, self.candidate, self.seed, self.budget, self.num_envs)
-
-    @property
-    def key(self) -> str:
-        """Key of its result."""
-        return trial_key(self.sweep, self.id)
-
-    @property
-    def failure_key(self) -> str:
-        """Key of the record of its last failed attempt."""
-        return trial_failure_key(self.sweep, self.id)
-
-    def to_json(self) -> dict[str, Any]:
-        """Arguments of the unit (what a container entrypoint receives)."""
-        return {**asdict(self), "id": self.id}
 
 
 def catalog_spaces(catalog: Mapping[str, Any]) -> dict[str, tuple[SpaceDoc, SpaceDoc]]:
@@ -112,23 +74,15 @@ def incompatible_pairs(sweep: CandidateSweep, env_spaces: EnvSpaces) -> list[dic
     return out
 
 
-def plan_trials(sweep: CandidateSweep, env_spaces: EnvSpaces) -> list[TrialUnit]:
-    """Every (env, compatible candidate, seed) trial of the sweep; `env_spaces` holds the sweep's envs."""
-    s = sweep.spec
-    units = []
-    for env in env_spaces:
-        obs, act = env_spaces[env]
-        for cid in sweep_candidates(sweep):
-            if incompatibility(get_candidate(cid), obs, act) is None:
-                units += [
-                    TrialUnit(sweep.metadata.name, s.library, env, cid, seed, s.budget, s.numEnvs) for seed in s.seeds
-                ]
-    return units
-
-
-def pending(units: Sequence[TrialUnit], store: Store) -> list[TrialUnit]:
-    """The units whose result is not in storage yet."""
-    return [u for u in units if not store.exists(u.key)]
+def compatible_pairs(sweep: CandidateSweep, env_spaces: EnvSpaces) -> list[tuple[str, str]]:
+    """Every (env, compatible candidate) pair of the sweep, whose seeds are its trials
+    (`ldm_core.pipeline.units.trial_units`); `env_spaces` holds the sweep's envs."""
+    return [
+        (env, cid)
+        for env, (obs, act) in env_spaces.items()
+        for cid in sweep_candidates(sweep)
+        if incompatibility(get_candidate(cid), obs, act) is None
+    ]
 
 
 def plan_ref_runs(
@@ -151,18 +105,8 @@ def plan_ref_runs(
     for env in env_spaces:
         obs, act = env_spaces[env]
 
-        def run_name(cid: str, env: str = env) -> str:
-            return ref_run_id(s.library, env, cid, seed, budget, s.numEnvs)
-
-        def compatible(cid: str, obs: SpaceDoc = obs, act: SpaceDoc = act) -> bool:
-            return incompatibility(get_candidate(cid), obs, act) is None
-
-        def rejected(cid: str, run_name=run_name) -> bool:
-            return failed_check is not None and failed_check(run_name(cid))
-
-        for cid in per_env_candidates(order, s.topN, compatible, rejected):
-            name = run_name(cid)
-            spec = RefPolicyRunSpec(
+        def run_spec(cid: str, env: str = env) -> RefPolicyRunSpec:
+            return RefPolicyRunSpec(
                 library=s.library,
                 envId=env,
                 candidate=cid,
@@ -174,19 +118,16 @@ def plan_ref_runs(
                 storage=s.storage,
                 scheduling=s.scheduling,
             )
+
+        def compatible(cid: str, obs: SpaceDoc = obs, act: SpaceDoc = act) -> bool:
+            return incompatibility(get_candidate(cid), obs, act) is None
+
+        def rejected(cid: str, run_spec=run_spec) -> bool:
+            return failed_check is not None and failed_check(run_spec(cid).run_id)
+
+        for cid in per_env_candidates(order, s.topN, compatible, rejected):
+            spec = run_spec(cid)
             labels = {"ldm.dev/sweep": sweep.metadata.name, "ldm.dev/candidate": cid}
-            runs.append(
-                RefPolicyRun(metadata=Metadata(name=name, namespace=sweep.metadata.namespace, labels=labels), spec=spec)
-            )
+            meta = Metadata(name=spec.run_id, namespace=sweep.metadata.namespace, labels=labels)
+            runs.append(RefPolicyRun(metadata=meta, spec=spec))
     return runs
-
-
-def ref_run_key(run: RefPolicyRun) -> str:
-    """Key whose existence means the run is done (its manifest)."""
-    s = run.spec
-    return manifest_key(ref_run_id(s.library, s.envId, s.candidate, s.seed, s.budget, s.numEnvs))
-
-
-def pending_runs(runs: Sequence[RefPolicyRun], store: Store) -> list[RefPolicyRun]:
-    """The reference runs whose manifest is not in storage yet."""
-    return [r for r in runs if not store.exists(ref_run_key(r))]

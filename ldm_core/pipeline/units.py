@@ -1,36 +1,122 @@
-"""Work units: what one process (a local worker or a container of a Job) runs, and the one function that runs it.
+"""Work units: the one typed contract between the planner and the workers (what one process — a local worker or a
+container of a Job — runs).
 
 A unit carries everything it needs as JSON — the resolved EnvLibrary document (never just a name to look up),
 the storage it writes to, the key whose existence means it is done and the key where a failure is recorded —
 so a user library works in every unit, locally (its own venv) and in a pod (its image's env server sidecar).
+Its arguments have one pydantic model per kind (`ARGS`: `TrialArgs`, `RankArgs`, …); `Unit.parsed()` validates
+them, a worker reads typed fields. What grows with the size of a sweep (the rank unit's trial plan) is in storage
+(`ldm_core.layout.sweep_rank_plan_key`), never in a unit: a Job's argv stays small at any N.
 
-    run_unit(unit)   the single entry point: `ldmctl internal unit KIND --unit JSON` (a Job's container) and the
-                     local executor's workers call it
-
-Importing this module is light (standard library, pydantic specs, layout, storage): the operator builds units
-without pyarrow, scipy, gymnasium or torch; each `_run_*` imports what its work needs.
-
-A failure is recorded at the unit's `failure_key` with `deterministic` true when the error is permanent
-(`ldm_core.errors`: an invalid spec, an incompatible candidate, an env the library lacks, a run that learns
-nothing); the planner then fails the owner with that reason instead of retrying.
+Light on purpose (standard library, pydantic specs, layout, storage): the operator imports this module and no
+other of the pipeline's workers; running a unit is `ldm_core.pipeline.worker.run_unit` (`ldmctl internal unit
+KIND --unit JSON`, and the local executor's workers), which only workers import.
 """
 
 from __future__ import annotations
 
-import functools
 import json
-import traceback
-from collections.abc import Callable, Container, Mapping, Sequence
+from collections.abc import Container, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
 
 from ldm_core import layout
-from ldm_core.errors import PermanentError, is_permanent
+from ldm_core.errors import PermanentError
 from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRunSpec, StorageRef
-from ldm_core.specs.common import dns_slug, short_digest
+from ldm_core.specs.sweep import Curation
 from ldm_core.storage import Store, open_store
 
 UNIT_KINDS = ("probe", "trial", "rank", "refrun", "curate", "pretrain", "evaluate", "progress")
+PROGRESS_REPORT_ID = "progress-report"
+
+
+# --- the arguments of each kind ---------------------------------------------------------------------------
+class UnitArgs(BaseModel):
+    """What every unit carries: the store its records live in."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    storage: StorageRef
+
+
+class ProbeArgs(UnitArgs):
+    """Probe `library` and write its catalog."""
+
+    library: EnvLibrary
+
+
+class TrialArgs(UnitArgs):
+    """One trial of a sweep: `candidate` trained on `env_id` of `library` with one seed."""
+
+    sweep: str
+    library: EnvLibrary
+    env_id: str
+    candidate: str
+    seed: int
+    budget: int
+    num_envs: int
+    tensorboard: bool = False  # write SB3's TensorBoard logs beside the result (the sweep's `spec.tensorboard`)
+
+    @property
+    def id(self) -> str:
+        """The trial's id (`ldm_core.layout.trial_id`)."""
+        return layout.trial_id(self.env_id, self.candidate, self.seed, self.budget, self.num_envs)
+
+
+class RankArgs(UnitArgs):
+    """Rank a sweep's trials; what to rank is the sweep's rank plan in storage (`layout.sweep_rank_plan_key`)."""
+
+    sweep: CandidateSweep
+
+
+class RefRunArgs(UnitArgs):
+    """One reference-policy run."""
+
+    spec: RefPolicyRunSpec
+    library: EnvLibrary
+
+
+class CurateArgs(UnitArgs):
+    """Curate the reference runs of `sweeps` into dataset `dataset`."""
+
+    dataset: str
+    sweeps: list[str]
+    curation: Curation
+
+
+class PretrainArgs(UnitArgs):
+    """Pretrain the job's model."""
+
+    job: PretrainJob
+
+
+class EvaluateArgs(UnitArgs):
+    """Evaluate the job's model on the dataset's envs (`libraries` resolved by the planner)."""
+
+    job: PretrainJob
+    libraries: dict[str, EnvLibrary]
+
+
+class ProgressArgs(UnitArgs):
+    """Evaluate the training snapshot of `step`, or (no step) write the job's progress report."""
+
+    job: PretrainJob
+    step: int | None = None
+    libraries: dict[str, EnvLibrary] = {}
+
+
+ARGS: dict[str, type[UnitArgs]] = {
+    "probe": ProbeArgs,
+    "trial": TrialArgs,
+    "rank": RankArgs,
+    "refrun": RefRunArgs,
+    "curate": CurateArgs,
+    "pretrain": PretrainArgs,
+    "evaluate": EvaluateArgs,
+    "progress": ProgressArgs,
+}
 
 
 @dataclass(frozen=True)
@@ -39,7 +125,7 @@ class Unit:
 
     kind: str
     id: str  # DNS-label-safe, unique among its owner's units
-    args: dict[str, Any] = field(default_factory=dict)  # JSON; always holds "storage" (a StorageRef document)
+    args: dict[str, Any] = field(default_factory=dict)  # JSON of ARGS[kind]; always holds "storage"
     done_key: str = ""
     failure_key: str = ""
 
@@ -71,6 +157,10 @@ class Unit:
             failure_key=d.get("failure_key", ""),
         )
 
+    def parsed(self) -> Any:
+        """The arguments as the kind's model (`ARGS`); a document that does not validate is a permanent error."""
+        return ARGS[self.kind].model_validate(self.args)
+
     @property
     def storage(self) -> StorageRef:
         """The store the unit's records live in."""
@@ -97,124 +187,100 @@ def _storage_doc(ref: StorageRef) -> dict[str, Any]:
     return ref.model_dump(mode="json", exclude_none=True)
 
 
+def _args(kind: str, **docs: Any) -> dict[str, Any]:
+    """A unit's arguments as JSON (documents already dumped); the keys are the kind's fields, checked here."""
+    unknown = set(docs) - set(ARGS[kind].model_fields)
+    assert not unknown, f"{kind} unit: no such argument(s) {sorted(unknown)}"
+    return docs
+
+
 # --- unit builders (pure) ---------------------------------------------------------------------------------
 def probe_unit(library: EnvLibrary, storage: StorageRef) -> Unit:
     """Probe `library` and write its catalog into `storage`."""
     name = library.metadata.name
+    args = _args("probe", library=library_doc(library), storage=_storage_doc(storage))
+    return Unit("probe", "probe", args, layout.catalog_key(name), layout.catalog_failure_key(name))
+
+
+def trial_unit(trial: TrialArgs) -> Unit:
+    """One trial of a sweep as a unit (a changed budget is a new trial)."""
+    args = trial.model_dump(mode="json", exclude_none=True)
+    args["library"] = library_doc(trial.library)
     return Unit(
-        "probe",
-        "probe",
-        {"library": library_doc(library), "storage": _storage_doc(storage)},
-        layout.catalog_key(name),
-        layout.catalog_failure_key(name),
+        "trial",
+        trial.id,
+        args,
+        layout.trial_key(trial.sweep, trial.id),
+        layout.trial_failure_key(trial.sweep, trial.id),
     )
 
 
-@functools.lru_cache(maxsize=65536)  # a sweep's trials are planned again on every pass (10,000s of ids)
-def trial_id(env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
-    """Deterministic, DNS-label-safe trial id, unique within its sweep (a changed budget is a new trial)."""
-    ident = f"{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
-    return f"{dns_slug(env_id, 30)}-{candidate.lower()}-s{seed}-{short_digest(ident, 8)}"
-
-
-def ref_run_id(library: str, env_id: str, candidate: str, seed: int, budget: int, num_envs: int) -> str:
-    """Deterministic, DNS-label-safe run id from (library, env, candidate, seed, budget, sub-env count)."""
-    key = f"{library}|{env_id}|{candidate}|{seed}|{budget}|{num_envs}"
-    return f"{dns_slug(f'{library}-{env_id}', 30)}-{candidate.lower()}-s{seed}-{short_digest(key, 10)}"
-
-
-def trial_unit(
-    sweep: str,
-    library: EnvLibrary,
-    env_id: str,
-    candidate: str,
-    seed: int,
-    budget: int,
-    num_envs: int,
-    storage: StorageRef,
-) -> Unit:
-    """One trial of a sweep: a candidate trained on an env with one seed (a changed budget is a new trial)."""
-    return trial_units(sweep, library, [(env_id, candidate, seed, budget, num_envs)], storage)[0]
-
-
-def trial_units(
-    sweep: str,
-    library: EnvLibrary,
-    trials: Sequence[tuple[str, str, int, int, int]],
-    storage: StorageRef,
-    tensorboard: bool = False,
-) -> list[Unit]:
-    """The trials (env id, candidate, seed, budget, sub-envs) of a sweep as units (`tensorboard`: each writes
-    SB3's TensorBoard logs). Their library and storage documents are built once and shared: a sweep of 10,000
-    trials is planned on every pass."""
-    lib, store = library_doc(library), _storage_doc(storage)
+def trial_units(sweep: CandidateSweep, library: EnvLibrary, pairs: Sequence[tuple[str, str]]) -> list[Unit]:
+    """The trials of a sweep, every seed of each (env id, candidate) pair, as units (with the sweep's
+    `tensorboard`, each writes SB3's TensorBoard logs). Their library and storage documents are built once and
+    shared: a sweep of 10,000 trials is planned on every pass."""
+    s, name = sweep.spec, sweep.metadata.name
+    base = _args(
+        "trial",
+        sweep=name,
+        library=library_doc(library),
+        budget=s.budget,
+        num_envs=s.numEnvs,
+        storage=_storage_doc(s.storage),
+        **({"tensorboard": True} if s.tensorboard else {}),
+    )
     out = []
-    for env_id, candidate, seed, budget, num_envs in trials:
-        tid = trial_id(env_id, candidate, seed, budget, num_envs)
-        args = {
-            "sweep": sweep,
-            "library": lib,
-            "env_id": env_id,
-            "candidate": candidate,
-            "seed": seed,
-            "budget": budget,
-            "num_envs": num_envs,
-            "storage": store,
-            **({"tensorboard": True} if tensorboard else {}),
-        }
-        out.append(Unit("trial", tid, args, layout.trial_key(sweep, tid), layout.trial_failure_key(sweep, tid)))
+    for env_id, candidate in pairs:
+        for seed in s.seeds:
+            tid = layout.trial_id(env_id, candidate, seed, s.budget, s.numEnvs)
+            args = {**base, "env_id": env_id, "candidate": candidate, "seed": seed}
+            out.append(Unit("trial", tid, args, layout.trial_key(name, tid), layout.trial_failure_key(name, tid)))
     return out
 
 
-def rank_unit(
-    sweep: CandidateSweep,
-    trials: list[tuple[str, str, int]],
-    incompatible: list[dict[str, str]],
-    errors: Mapping[str, str],
-) -> Unit:
-    """Rank a sweep's trials (pairwise Welch tests, `ldm_core.autorl.ranking`) into its `result.json`.
-
-    `trials`: the planned (env, candidate, seed) triples (budget, sub-envs and library are the sweep's);
-    `incompatible`: the (env, candidate) pairs skipped and why; `errors`: trial id → why a trial whose
-    retries ran out failed, for one that left no failure record."""
+def rank_unit(sweep: CandidateSweep) -> Unit:
+    """Rank a sweep's trials (pairwise Welch tests, `ldm_core.autorl.ranking`) into its `result.json`, by the
+    sweep's rank plan in storage (`rank_plan`)."""
     name = sweep.metadata.name
     doc = sweep.model_dump(mode="json", exclude={"status"}, exclude_none=True)
     doc["metadata"] = {"name": name}
-    args = {
-        "sweep": doc,
-        "trials": [list(t) for t in trials],
-        "incompatible": list(incompatible),
-        "errors": dict(errors),
-        "storage": _storage_doc(sweep.spec.storage),
-    }
+    args = _args("rank", sweep=doc, storage=_storage_doc(sweep.spec.storage))
     return Unit("rank", "rank", args, layout.sweep_result_key(name), layout.sweep_rank_failure_key(name))
+
+
+def rank_plan(
+    trials: Sequence[Unit], incompatible: Sequence[Mapping[str, str]], errors: Mapping[str, str]
+) -> dict[str, Any]:
+    """What a sweep's rank unit ranks (written at `layout.sweep_rank_plan_key`): the planned trials (id, env,
+    candidate, seed), the (env, candidate) pairs skipped and why, and trial id → why a trial whose retries ran
+    out failed, for one that left no failure record."""
+    return {
+        "trials": [
+            {"id": u.id, "env_id": u.args["env_id"], "candidate": u.args["candidate"], "seed": u.args["seed"]}
+            for u in trials
+        ],
+        "incompatible": [dict(i) for i in incompatible],
+        "errors": dict(errors),
+    }
 
 
 def refrun_unit(spec: RefPolicyRunSpec, library: EnvLibrary) -> Unit:
     """One reference-policy run."""
-    run_id = ref_run_id(spec.library, spec.envId, spec.candidate, spec.seed, spec.budget, spec.numEnvs)
-    args = {
-        "spec": spec.model_dump(mode="json", exclude_none=True),
-        "library": library_doc(library),
-        "storage": _storage_doc(spec.storage),
-    }
-    return Unit("refrun", "refrun", args, layout.manifest_key(run_id), layout.run_failure_key(run_id))
+    args = _args(
+        "refrun",
+        spec=spec.model_dump(mode="json", exclude_none=True),
+        library=library_doc(library),
+        storage=_storage_doc(spec.storage),
+    )
+    return Unit("refrun", "refrun", args, layout.manifest_key(spec.run_id), layout.run_failure_key(spec.run_id))
 
 
 def curate_unit(dataset: str, sweeps: list[str], storage: StorageRef, curation: dict[str, Any] | None = None) -> Unit:
     """Curate the reference runs of `sweeps` into dataset `dataset` (`curation`: a sweep's `spec.curation`)."""
-    return Unit(
-        "curate",
-        "curate",
-        {
-            "dataset": dataset,
-            "sweeps": list(sweeps),
-            "storage": _storage_doc(storage),
-            "curation": dict(curation or {}),
-        },
-        layout.dataset_key(dataset),
-        layout.dataset_failure_key(dataset),
+    args = _args(
+        "curate", dataset=dataset, sweeps=list(sweeps), storage=_storage_doc(storage), curation=dict(curation or {})
     )
+    return Unit("curate", "curate", args, layout.dataset_key(dataset), layout.dataset_failure_key(dataset))
 
 
 def _job_doc(job: PretrainJob) -> dict[str, Any]:
@@ -231,38 +297,33 @@ def output_ref(job: PretrainJob) -> StorageRef:
 
 def pretrain_unit(job: PretrainJob) -> Unit:
     """Pretrain the job's model (done once the final model's config is in the output store)."""
-    return Unit(
-        "pretrain",
-        "pretrain",
-        {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
-        layout.MODEL_CONFIG,
-        layout.pretrain_failure_key("pretrain"),
-    )
+    args = _args("pretrain", job=_job_doc(job), storage=_storage_doc(output_ref(job)))
+    return Unit("pretrain", "pretrain", args, layout.MODEL_CONFIG, layout.pretrain_failure_key("pretrain"))
+
+
+def _libraries_doc(libraries: Mapping[str, EnvLibrary]) -> dict[str, Any]:
+    return {k: library_doc(v) for k, v in sorted(libraries.items())}
 
 
 def evaluate_unit(job: PretrainJob, libraries: Mapping[str, EnvLibrary]) -> Unit:
     """Evaluate the job's model by its `spec.evaluation` on the dataset's envs (`libraries` resolved)."""
     name = job.metadata.name
-    args = {
-        "job": _job_doc(job),
-        "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
-        "storage": _storage_doc(output_ref(job)),
-    }
+    args = _args(
+        "evaluate", job=_job_doc(job), libraries=_libraries_doc(libraries), storage=_storage_doc(output_ref(job))
+    )
     return Unit("evaluate", "evaluate", args, layout.evaluation_key(name), layout.evaluation_failure_key(name))
-
-
-PROGRESS_REPORT_ID = "progress-report"
 
 
 def progress_unit(job: PretrainJob, step: int, libraries: Mapping[str, EnvLibrary]) -> Unit:
     """Evaluate the snapshot of `step` (evaluation during training, `spec.evaluateEvery`) by `spec.evaluation`
     on the dataset's envs (`libraries` resolved), as `ldm_core.evaluate.progress` does locally."""
-    args = {
-        "job": _job_doc(job),
-        "step": step,
-        "libraries": {k: library_doc(v) for k, v in sorted(libraries.items())},
-        "storage": _storage_doc(output_ref(job)),
-    }
+    args = _args(
+        "progress",
+        job=_job_doc(job),
+        step=step,
+        libraries=_libraries_doc(libraries),
+        storage=_storage_doc(output_ref(job)),
+    )
     return Unit(
         "progress",
         f"progress-{step:08d}",
@@ -274,161 +335,17 @@ def progress_unit(job: PretrainJob, step: int, libraries: Mapping[str, EnvLibrar
 
 def progress_report_unit(job: PretrainJob) -> Unit:
     """Write the training-progress figure of the job (`progress/report/`) from its evaluated snapshots."""
+    args = _args("progress", job=_job_doc(job), storage=_storage_doc(output_ref(job)))
     return Unit(
         "progress",
         PROGRESS_REPORT_ID,
-        {"job": _job_doc(job), "storage": _storage_doc(output_ref(job))},
+        args,
         layout.progress_report_key("json"),
         layout.pretrain_failure_key(PROGRESS_REPORT_ID),
     )
 
 
-# --- running a unit ---------------------------------------------------------------------------------------
-def _library(doc: Mapping[str, Any]) -> EnvLibrary:
-    return EnvLibrary.model_validate(doc)
-
-
-def _run_probe(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.envs.probe import probe_library, raise_for_error, summarize
-
-    catalog = probe_library(_library(unit.args["library"]), progress=False, store=store)
-    if catalog["error"]:  # retried when the library did not start (its venv failed to install), not when refused
-        store.delete(unit.done_key)
-        raise_for_error(catalog)
-    return summarize(catalog)
-
-
-def _run_trial(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.autorl.trial import run_trial
-
-    a = unit.args
-    result = run_trial(
-        unit.id,
-        _library(a["library"]),
-        a["env_id"],
-        a["candidate"],
-        int(a["seed"]),
-        int(a["budget"]),
-        int(a["num_envs"]),
-        tensorboard_to=store.sub(layout.trial_tensorboard_prefix(a["sweep"], unit.id))
-        if a.get("tensorboard")
-        else None,
-    )
-    store.put_json(unit.done_key, result.to_json())
-    return {"trial": unit.id, "score": result.score, "result": store.url(unit.done_key)}
-
-
-def _run_rank(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.autorl.ranking import sweep_result
-    from ldm_core.pipeline.plan import TrialUnit
-
-    a = unit.args
-    sweep = CandidateSweep.model_validate(a["sweep"])
-    s = sweep.spec
-    trials = [
-        TrialUnit(sweep.metadata.name, s.library, env, cid, int(seed), s.budget, s.numEnvs)
-        for env, cid, seed in a["trials"]
-    ]
-    result = sweep_result(sweep, trials, store, a.get("incompatible", []), a.get("errors", {}))
-    store.put_json(unit.done_key, result)
-    return {"sweep": sweep.metadata.name, "selection": result["selection"], "result": store.url(unit.done_key)}
-
-
-def _run_refrun(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.autorl.refrun import run_reference
-
-    manifest = run_reference(
-        RefPolicyRunSpec.model_validate(unit.args["spec"]), store, library=_library(unit.args["library"])
-    )
-    return {
-        "run_id": manifest.run_id,
-        "transitions": manifest.transitions,
-        "first10_mean": manifest.stats.first10_mean,
-        "last10_mean": manifest.stats.last10_mean,
-        "improvement_p": manifest.stats.improvement_p,
-        "manifest": store.url(unit.done_key),
-    }
-
-
-def _run_curate(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.autorl.curate import build_dataset
-    from ldm_core.specs.sweep import Curation
-
-    curation = Curation.model_validate(unit.args.get("curation") or {})
-    ds = build_dataset(
-        store,
-        unit.args["dataset"],
-        sweeps=unit.args["sweeps"],
-        final_policy_check=curation.finalPolicyCheck,
-        final_tolerance=curation.finalPolicyTolerance,
-    )
-    return {
-        "dataset": store.url(unit.done_key),
-        "runs": len(ds.runs),
-        "included": len(ds.included),
-        "transitions": sum(r.transitions for r in ds.included),
-    }
-
-
-def _run_pretrain(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.train.job import run_pretrain_job
-
-    return run_pretrain_job(PretrainJob.model_validate(unit.args["job"]))
-
-
-def _env_opener(unit: Unit) -> Callable[[str, str, int], Any]:
-    """`make_env(library, env_id, seed)` over the libraries an evaluation unit carries (resolved by the planner)."""
-    from ldm_core.envs.launch import make_env
-
-    libraries = {k: _library(v) for k, v in unit.args["libraries"].items()}
-
-    def open_env(library: str, env_id: str, seed: int) -> Any:
-        if library not in libraries:
-            raise PermanentError(f"library {library!r} of the dataset was not resolved for the evaluation")
-        return make_env(libraries[library], env_id, seed=seed)
-
-    return open_env
-
-
-def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.evaluate.job import evaluate_model, report_summary, resolve_model
-    from ldm_core.specs import EvaluationSpec
-
-    job = PretrainJob.model_validate(unit.args["job"])
-    model_uri, out = resolve_model(job.spec.output)
-    result = evaluate_model(
-        model_uri,
-        job.spec.dataset,
-        job.spec.evaluation or EvaluationSpec(),
-        out,
-        job.metadata.name,
-        progress=False,
-        make_env=_env_opener(unit),
-    )
-    return report_summary(out, result)
-
-
-def _run_progress(unit: Unit, store: Store) -> dict[str, Any]:
-    from ldm_core.evaluate.progress import evaluate_snapshot, write_progress_report
-
-    job = PretrainJob.model_validate(unit.args["job"])
-    if unit.id == PROGRESS_REPORT_ID:
-        return write_progress_report(store, job.metadata.name)
-    return evaluate_snapshot(job.spec, int(unit.args["step"]), make_env=_env_opener(unit))
-
-
-RUNNERS: dict[str, Callable[[Unit, Store], dict[str, Any]]] = {
-    "probe": _run_probe,
-    "trial": _run_trial,
-    "rank": _run_rank,
-    "refrun": _run_refrun,
-    "curate": _run_curate,
-    "pretrain": _run_pretrain,
-    "evaluate": _run_evaluate,
-    "progress": _run_progress,
-}
-
-
+# --- whether a unit is done -------------------------------------------------------------------------------
 _SELECTION = ("envIds", "envPrefix", "envRegex", "exclude", "maxEnvs", "storage")
 
 
@@ -455,56 +372,3 @@ def is_done(unit: Unit, store: Store, present: Container[str] | None = None) -> 
     return probed.model_dump(include=set(_SELECTION) - {"storage"}) == wanted.model_dump(
         include=set(_SELECTION) - {"storage"}
     )
-
-
-def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
-    """Run one unit: skipped when its result exists; on success its failure record is removed; on an error the
-    reason is recorded at its failure key (with `deterministic`) and the exception re-raised → a summary dict."""
-    u = unit if isinstance(unit, Unit) else Unit.from_json(unit)
-    store = u.store()
-    if is_done(u, store):
-        return {"unit": u.id, "skipped": "already done", "result": store.url(u.done_key)}
-    from ldm_core.leases import run_claimed
-
-    try:  # under the unit's lease: two runs of one spec never run a unit twice (ldm_core.leases)
-        claimed = run_claimed(
-            store, u.done_key or u.failure_key, lambda: RUNNERS[u.kind](u, store), done=lambda: is_done(u, store)
-        )
-    except BaseException as exc:
-        if not isinstance(exc, (KeyboardInterrupt, SystemExit)):
-            record_failure(store, u, exc)
-        raise
-    if not claimed.ran:
-        return {
-            "unit": u.id,
-            "skipped": f"done by another run ({claimed.holder or 'meanwhile'})",
-            "result": store.url(u.done_key),
-        }
-    summary = cast(dict[str, Any], claimed.value)  # what RUNNERS[u.kind] returned
-    if u.failure_key:
-        store.delete(u.failure_key)
-    return summary
-
-
-def failure_record(unit: Unit, exc: BaseException) -> dict[str, Any]:
-    """What is stored about a failed attempt: the error line, whether it is deterministic, the traceback."""
-    return {
-        "unit": unit.id,
-        "kind": unit.kind,
-        "error": f"{type(exc).__name__}: {exc}",
-        "deterministic": is_permanent(exc),
-        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
-    }
-
-
-def record_failure(store: Store, unit: Unit, exc: BaseException) -> None:
-    """Write why `unit` failed at its failure key (best effort: a dead store must not hide the first error) —
-    not for a lease that was taken over: the unit's records are the new holder's now."""
-    from ldm_core.leases import LeaseLost
-
-    if not unit.failure_key or isinstance(exc, LeaseLost):
-        return
-    try:
-        store.put_json(unit.failure_key, failure_record(unit, exc))
-    except Exception:
-        pass

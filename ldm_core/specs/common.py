@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import re
 from typing import Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -15,21 +13,6 @@ API_VERSION = "v1alpha1"
 # The type of every kind's `apiVersion` field (a type checker cannot read a Literal from an f-string).
 GroupVersion = Literal["ldm.dev/v1alpha1"]
 GROUP_VERSION = cast(GroupVersion, f"{API_GROUP}/{API_VERSION}")
-
-_NOT_SLUG = re.compile(r"[^a-z0-9]+")
-
-
-def dns_slug(text: str, limit: int) -> str:
-    """`text` lower-cased, every run of other characters than [a-z0-9] as one '-', cut to at most `limit`
-    characters with no '-' at either end ("x" when nothing is left): a piece of a DNS-1123 name."""
-    slug = _NOT_SLUG.sub("-", text.lower()).strip("-")
-    return slug[:limit].rstrip("-") or "x"
-
-
-def short_digest(text: str, length: int) -> str:
-    """The first `length` hex digits of the SHA-256 of `text`: the unique part of a deterministic name."""
-    return hashlib.sha256(text.encode()).hexdigest()[:length]
-
 
 Phase = Literal["Pending", "Running", "Succeeded", "Failed"]
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Any, get_args
 
@@ -82,3 +83,17 @@ def load_documents(path: str | Path) -> list[Resource]:
         if first != src:
             raise SpecError(f"{r.kind}/{r.metadata.name} is defined twice: {first} and {src}; give each its own name")
     return resources
+
+
+def load_pretrain_job(text_or_path: str) -> PretrainJob:
+    """A PretrainJob from a JSON string or a YAML/JSON file (as `--resource` passes it)."""
+    path = Path(text_or_path)
+    doc = (
+        yaml.safe_load(path.read_text())
+        if not text_or_path.lstrip().startswith("{") and path.is_file()
+        else json.loads(text_or_path)
+    )
+    resource = parse_document(doc, source=str(text_or_path)[:80])
+    if not isinstance(resource, PretrainJob):
+        raise SpecError(f"--resource must be a PretrainJob, got {resource.kind}")
+    return resource

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field
 
+from ldm_core import layout
 from ldm_core.specs.common import GROUP_VERSION, GroupVersion, Metadata, Scheduling, Status, StorageRef, Strict
 from ldm_core.specs.fields import DnsLabel
 
@@ -25,6 +26,11 @@ class RefPolicyRunSpec(Strict):
     )
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)
+
+    @property
+    def run_id(self) -> str:
+        """The run's id (`ldm_core.layout.ref_run_id`): the name of its records and of its RefPolicyRun."""
+        return layout.ref_run_id(self.library, self.envId, self.candidate, self.seed, self.budget, self.numEnvs)
 
 
 class RefPolicyRun(Strict):

@@ -9,13 +9,11 @@ the operator turns the resource into a PyTorchJob whose workers run `ldmctl inte
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from ldm_core.specs.load import parse_document
 from ldm_core.specs.pretrain import PretrainJob, PretrainJobSpec
 from ldm_core.storage import LocalStore
 from ldm_core.train.distributed import spawn_local
@@ -50,19 +48,3 @@ def run_pretrain_job(resource: PretrainJob, progress: bool | None = None) -> dic
     if n == 1 or "WORLD_SIZE" in os.environ:
         return run_worker(resource, progress)
     return spawn_local(run_worker, (resource, progress), n)
-
-
-def load_resource(text_or_path: str) -> PretrainJob:
-    """A PretrainJob from a JSON string or a YAML/JSON file (as `--resource` passes it)."""
-    import yaml
-
-    path = Path(text_or_path)
-    doc = (
-        yaml.safe_load(path.read_text())
-        if not text_or_path.lstrip().startswith("{") and path.is_file()
-        else json.loads(text_or_path)
-    )
-    resource = parse_document(doc, source=str(text_or_path)[:80])
-    if not isinstance(resource, PretrainJob):
-        raise ValueError(f"--resource must be a PretrainJob, got {resource.kind}")
-    return resource

@@ -41,7 +41,6 @@ from ldm_core.train.distributed import DistContext, init_distributed, shutdown
 from ldm_core.train.metrics import MetricsLogger
 
 MODEL_PREFIX = layout.MODEL
-SUMMARY_KEY = layout.SUMMARY
 # Spec fields a checkpoint must agree on to be resumed (others, like steps or checkpointEvery, may change).
 RESUME_FIELDS = ("dataset", "preset", "context", "actionEncoding", "batchSize", "seed", "sampling", "temperature")
 
@@ -314,7 +313,7 @@ class Trainer:
             summary["model"] = save_final_model(self.model, self.store, self.spec.dataset)
             summary["metrics"] = self.store.url("metrics.jsonl")
             self.metrics.close()  # type: ignore[union-attr]
-            self.store.put_json(SUMMARY_KEY, summary)
+            self.store.put_json(layout.SUMMARY, summary)
         return summary
 
 

@@ -17,7 +17,7 @@ from podrunner import PodRunner, PodSpecError
 from ldm_core.envs.libraries import get_library
 from ldm_core.kube import manifests
 from ldm_core.kube.settings import ClusterSettings
-from ldm_core.pipeline.units import trial_unit
+from ldm_core.pipeline.units import TrialArgs, trial_unit
 from ldm_core.specs import GROUP_VERSION, CandidateSweep, StorageRef
 from ldm_core.storage import open_store
 
@@ -61,7 +61,17 @@ def trial_job(images: Images, s3: dict[str, str]) -> tuple[dict, object]:
         "kind": "CandidateSweep",
         "metadata": {"name": "pod-trial", "namespace": NS, "uid": "0e4a3c1e-0000-4000-8000-000000000001"},
     }
-    unit = trial_unit("pod-trial", get_library("classic-control"), "CartPole-v1", "C1", 0, 1024, 1, storage)
+    trial = TrialArgs(
+        sweep="pod-trial",
+        library=get_library("classic-control"),
+        env_id="CartPole-v1",
+        candidate="C1",
+        seed=0,
+        budget=1024,
+        num_envs=1,
+        storage=storage,
+    )
+    unit = trial_unit(trial)
     return manifests.unit_manifest(owner, sweep, unit, 0, settings), unit
 
 

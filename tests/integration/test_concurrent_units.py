@@ -6,22 +6,30 @@ from __future__ import annotations
 import multiprocessing as mp
 
 from ldm_core.envs.libraries import builtin_libraries
-from ldm_core.pipeline.units import trial_unit
+from ldm_core.pipeline.units import TrialArgs, trial_unit
 from ldm_core.specs import StorageRef
 from ldm_core.storage import LocalStore
 
 
 def _run(unit_doc: dict, out, start) -> None:
-    from ldm_core.pipeline.units import run_unit
+    from ldm_core.pipeline.worker import run_unit
 
     start.wait()  # both call run_unit together, whatever their start-up took
     out.put(run_unit(unit_doc))
 
 
 def test_one_trial_unit_run_by_two_processes_trains_once(tmp_path):
-    unit = trial_unit(
-        "sw", builtin_libraries()["classic-control"], "CartPole-v1", "C1", 0, 256, 1, StorageRef(uri=str(tmp_path))
+    trial = TrialArgs(
+        sweep="sw",
+        library=builtin_libraries()["classic-control"],
+        env_id="CartPole-v1",
+        candidate="C1",
+        seed=0,
+        budget=256,
+        num_envs=1,
+        storage=StorageRef(uri=str(tmp_path)),
     )
+    unit = trial_unit(trial)
     ctx = mp.get_context("spawn")
     out, start = ctx.Queue(), ctx.Barrier(2)
     procs = [ctx.Process(target=_run, args=(unit.to_json(), out, start)) for _ in range(2)]

@@ -308,7 +308,7 @@ def test_a_run_on_an_env_whose_observations_do_not_match_names_the_env_and_key(l
 
     (library,) = load_documents(liars)
     with pytest.raises(ObservationMismatch) as caught:
-        train("C1", library, env_id, 64, 1, 0, keep=True)
+        train(library, env_id, "C1", 0, 64, 1, keep=True)
     message = str(caught.value)
     assert f"liars/{env_id}" in message and "step" in message, message
     assert (f"key {key!r}" in message) if key else ("(1, 7, 3)" in message and "(1, 1, 4)" in message), message

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
+from ldm_core import layout
 from ldm_core.autorl.curate import load_dataset
 from ldm_core.autorl.ranking import rank
 from ldm_core.data.shards import load_manifest, read_stream, stream_schema, to_arrays
-from ldm_core.pipeline import plan
 from ldm_core.pipeline.local import run_sweep
 from ldm_core.specs import parse_document
 from ldm_core.storage import LocalStore
@@ -44,7 +44,7 @@ def test_tiny_sweep_end_to_end(tmp_path):
     store = LocalStore(tmp_path / "store")
 
     # trials: C7 (DQN) only on the discrete env, C1 and C3 on both
-    result = store.get_json(plan.result_key("tiny"))
+    result = store.get_json(layout.sweep_result_key("tiny"))
     pairs = {(t["env_id"], t["candidate"]) for t in result["trials"]}
     assert pairs == {
         ("CartPole-v1", "C1"),

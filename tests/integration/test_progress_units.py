@@ -12,7 +12,7 @@ import pytest
 from ldm_core import layout
 from ldm_core.envs.libraries import builtin_libraries
 from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV, training_progress
-from ldm_core.pipeline import machine, units
+from ldm_core.pipeline import machine, units, worker
 from ldm_core.specs import PretrainJob
 from ldm_core.storage import open_store
 from ldm_core.train.job import run_pretrain_job
@@ -64,11 +64,11 @@ def test_snapshots_only_trainer_then_progress_units_evaluate_and_report(
     planned = _units(machine.step(job, obs))
     assert [u.id for u in planned] == ["progress-00000002", "progress-00000004"]
     for unit in planned:
-        result = units.run_unit(units.Unit.from_json(unit.arg()))  # as the Job's container receives it
+        result = worker.run_unit(units.Unit.from_json(unit.arg()))  # as the Job's container receives it
         assert result["step"] == unit.args["step"] and result["envs"] == 1
     (report,) = _units(machine.step(job, obs))
     assert report.id == units.PROGRESS_REPORT_ID
-    assert set(units.run_unit(report)) == {"png", "csv", "json"}
+    assert set(worker.run_unit(report)) == {"png", "csv", "json"}
     done = machine.step(job, obs)
     assert done.phase == "Succeeded" and done.status["snapshots"] == {"saved": 2, "evaluated": 2}
     rows = training_progress(out)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from ldm_core.autorl.refrun import RunFailed
-from ldm_core.pipeline.units import refrun_unit, run_unit
+from ldm_core.pipeline.units import refrun_unit
+from ldm_core.pipeline.worker import run_unit
 from ldm_core.specs import EnvLibrary, RefPolicyRunSpec
 from ldm_core.storage import LocalStore
 

@@ -54,9 +54,9 @@ def test_a_reference_runs_logs_are_in_the_store_and_tensorboard_reads_them(run) 
 def test_a_trials_logs_and_none_without_the_flag(tmp_path: Path) -> None:
     store = LocalStore(tmp_path)
     prefix = layout.trial_tensorboard_prefix("s", "t1")
-    run_trial("t1", "classic-control", "CartPole-v1", "C1", 0, 500, 1, tensorboard_to=store.sub(prefix))
+    run_trial("classic-control", "CartPole-v1", "C1", 0, 500, 1, trial_id="t1", tensorboard_to=store.sub(prefix))
     assert {"rollout/ep_rew_mean", "train/value_loss"} <= _scalars(tmp_path / prefix)
-    run_trial("t2", "classic-control", "CartPole-v1", "C1", 0, 500, 1)
+    run_trial("classic-control", "CartPole-v1", "C1", 0, 500, 1, trial_id="t2")
     assert store.list("sweeps/") == store.list(prefix)  # t2 wrote nothing
 
 
@@ -66,9 +66,10 @@ def test_the_flag_reaches_trials_and_reference_runs_and_the_paper_preset_sets_it
     quick, _ = qs.split_resources(qs.build_resources())
     assert not any(s.spec.tensorboard for s in quick)  # off by default
     sweep, lib = sweeps[0], get_library("classic-control")
-    (unit,) = trial_units("s", lib, [("CartPole-v1", "C8", 0, 10, 1)], sweep.spec.storage, True)
-    (plain,) = trial_units("s", lib, [("CartPole-v1", "C8", 0, 10, 1)], sweep.spec.storage)
-    assert unit.args["tensorboard"] is True and "tensorboard" not in plain.args
+    off = sweep.model_copy(update={"spec": sweep.spec.model_copy(update={"tensorboard": False})})
+    unit = trial_units(sweep, lib, [("CartPole-v1", "C8")])[0]
+    plain = trial_units(off, lib, [("CartPole-v1", "C8")])[0]
+    assert unit.args["tensorboard"] is True and unit.parsed().tensorboard and "tensorboard" not in plain.args
     cartpole = (spaces.Box(-1, 1, (4,), np.float32), spaces.Discrete(2))
     runs = plan_ref_runs(sweep, {"ranking": {"order": ["C8"]}}, {"CartPole-v1": cartpole})
     assert runs and all(r.spec.tensorboard for r in runs)

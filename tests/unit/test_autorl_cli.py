@@ -9,7 +9,7 @@ from ldm_core.autorl.curate import sweep_runs_key
 from ldm_core.cli import app
 from ldm_core.data.schema import RunStats
 from ldm_core.data.shards import manifest_key
-from ldm_core.pipeline.plan import result_key
+from ldm_core.layout import sweep_result_key
 from ldm_core.storage import LocalStore
 
 runner = CliRunner()
@@ -36,7 +36,7 @@ def test_sweep_show_and_missing(tmp_path):
             "pairwise": {"C1": {"C8": 1}, "C8": {"C1": 0}},
         },
     }
-    store.put_json(result_key("sw"), result)
+    store.put_json(sweep_result_key("sw"), result)
     res = runner.invoke(app, ["sweep", "show", "sw", "--store", str(tmp_path)])
     assert res.exit_code == 0 and "selection (top 1): C1" in res.stdout and "boom" in res.stdout
     res = runner.invoke(app, ["sweep", "show", "sw", "--store", str(tmp_path), "-o", "json"])
@@ -86,7 +86,7 @@ def test_dataset_show_reports_the_final_policy_check_apart_and_sweep_show_the_ve
         store.put_json(manifest_key(rid), m.model_dump())
     store.put_json(sweep_runs_key("sw"), ["good", "degenerate"])
     store.put_json(
-        result_key("sw"),
+        sweep_result_key("sw"),
         {
             "trials": [],
             "failed": [],

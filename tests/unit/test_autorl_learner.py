@@ -129,7 +129,7 @@ def test_trial_trains_on_the_view_and_relabels_on_it() -> None:
     from ldm_core.autorl.relabel import reference_of
     from ldm_core.autorl.trial import train
 
-    model, recorder = train("C1", "atari", "ALE/Pong-v5", 40, 2, 0, keep=True)
+    model, recorder = train("atari", "ALE/Pong-v5", "C1", 0, 40, 2, keep=True)
     try:
         assert model.observation_space.shape in ((84, 84, 4), (4, 84, 84))  # SB3 may transpose channels first
         streams = list(recorder.streams(reference_of(model)))

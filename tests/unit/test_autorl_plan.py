@@ -1,12 +1,13 @@
-"""Pure sweep planning: env pick, trials × compatibility, pending, aggregation, reference-run planning."""
+"""Pure sweep planning: env pick, trials × compatibility, aggregation, reference-run planning."""
 
 import numpy as np
 import pytest
 from gymnasium import spaces
 
 from ldm_core.autorl.ranking import sweep_result
-from ldm_core.autorl.refrun import ref_run_id
-from ldm_core.pipeline import plan
+from ldm_core.envs.libraries import builtin_libraries
+from ldm_core.layout import ref_run_id
+from ldm_core.pipeline import plan, units
 from ldm_core.specs import parse_document
 from ldm_core.storage import LocalStore
 
@@ -28,6 +29,11 @@ def sweep(**spec):
     )
 
 
+def trials(sw, env_spaces):
+    """The sweep's trial units, as the planner builds them."""
+    return units.trial_units(sw, builtin_libraries()["classic-control"], plan.compatible_pairs(sw, env_spaces))
+
+
 def test_pick_envs_reproducible_and_validated():
     envs = [f"E{i}" for i in range(20)]
     a = plan.pick_envs([], envs, 5, "lib")
@@ -41,42 +47,43 @@ def test_pick_envs_reproducible_and_validated():
 
 def test_plan_trials_only_compatible_pairs():
     sw = sweep()
-    units = plan.plan_trials(sw, {"disc": DISC, "cont": CONT})
-    pairs = sorted({(u.env_id, u.candidate) for u in units})
+    planned = trials(sw, {"disc": DISC, "cont": CONT})
+    args = [u.parsed() for u in planned]
+    pairs = sorted({(a.env_id, a.candidate) for a in args})
     assert pairs == [("cont", "C1"), ("cont", "C12"), ("disc", "C1"), ("disc", "C7")]
-    assert len(units) == 8 and {u.seed for u in units} == {0, 1}
-    assert len({u.id for u in units}) == 8 and all(u.key.startswith("sweeps/sw/trials/") for u in units)
+    assert len(planned) == 8 and {a.seed for a in args} == {0, 1} and [a.id for a in args] == [u.id for u in planned]
+    assert len({u.id for u in planned}) == 8 and all(u.done_key.startswith("sweeps/sw/trials/") for u in planned)
     skipped = plan.incompatible_pairs(sw, {"disc": DISC, "cont": CONT})
     assert {(p["env"], p["candidate"]) for p in skipped} == {("disc", "C12"), ("cont", "C7")}
     # ids are stable, and a different budget is a different trial
-    assert [u.id for u in plan.plan_trials(sw, {"disc": DISC, "cont": CONT})] == [u.id for u in units]
-    first = plan.plan_trials(sweep(), {"disc": DISC})[0]
-    assert plan.plan_trials(sweep(budget=200), {"disc": DISC})[0].id != first.id
+    assert [u.id for u in trials(sw, {"disc": DISC, "cont": CONT})] == [u.id for u in planned]
+    first = trials(sweep(), {"disc": DISC})[0]
+    assert trials(sweep(budget=200), {"disc": DISC})[0].id != first.id
 
 
 def test_unknown_candidate_is_an_error():
     with pytest.raises(KeyError, match="C99"):
-        plan.plan_trials(sweep(candidates=["C99"]), {"disc": DISC})
+        plan.compatible_pairs(sweep(candidates=["C99"]), {"disc": DISC})
 
 
-def test_pending_aggregate_and_ref_runs(tmp_path):
+def test_aggregate_and_ref_runs(tmp_path):
     store = LocalStore(tmp_path)
     sw = sweep(seeds=[0])
-    units = plan.plan_trials(sw, {"disc": DISC, "cont": CONT})
-    assert plan.pending(units, store) == units
+    planned = trials(sw, {"disc": DISC, "cont": CONT})
     good = {"C1": [10.0, 11.0, 12.0], "C7": [1.0, 2.0, 1.5], "C12": [-100.0, -90.0, -95.0]}
-    for u in units:
-        if (u.env_id, u.candidate) == ("cont", "C1"):
+    for u in planned:
+        a = u.parsed()
+        if (a.env_id, a.candidate) == ("cont", "C1"):
             store.put_json(u.failure_key, {"error": "RuntimeError: boom"})
             continue
-        last = good[u.candidate]
+        last = good[a.candidate]
         store.put_json(
-            u.key,
+            u.done_key,
             {
                 "id": u.id,
-                "env_id": u.env_id,
-                "candidate": u.candidate,
-                "seed": u.seed,
+                "env_id": a.env_id,
+                "candidate": a.candidate,
+                "seed": a.seed,
                 "score": float(np.mean(last)),
                 "transitions": 100,
                 "wall_s": 1.0,
@@ -84,8 +91,7 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
                 "last10": last,
             },
         )
-    assert [u.candidate for u in plan.pending(units, store)] == ["C1"]
-    result = sweep_result(sw, units, store)  # what the rank unit writes
+    result = sweep_result(sw, units.rank_plan(planned, [], {})["trials"], store)  # what the rank unit writes
     assert not result["complete"] and result["failed"] == [{"error": "RuntimeError: boom"}]
     # C1 beats C7 on disc; C12 is alone on cont (C1 failed there) and wins the tie with C7 by normalised score
     assert result["ranking"]["pairwise"]["C1"]["C7"] == 1 and result["ranking"]["points"]["C12"] == 0
@@ -100,11 +106,8 @@ def test_pending_aggregate_and_ref_runs(tmp_path):
         ("disc", "C7"),
     ]
     r = runs[0]
-    assert r.metadata.name == ref_run_id("lib", r.spec.envId, r.spec.candidate, 0, 100, r.spec.numEnvs)
+    assert r.metadata.name == r.spec.run_id == ref_run_id("lib", r.spec.envId, r.spec.candidate, 0, 100, 2)
     assert r.spec.sweep == "sw" and r.metadata.labels["ldm.dev/sweep"] == "sw"
-    assert plan.pending_runs(runs, store) == runs
-    store.put_json(plan.ref_run_key(r), {})
-    assert plan.pending_runs(runs, store) == runs[1:]
 
 
 def test_ref_run_id_is_deterministic_and_a_dns_label():

@@ -9,10 +9,9 @@ from gymnasium import spaces
 from helpers.manifests import run_manifest
 
 from ldm_core.autorl.curate import build_dataset, curate, final_policy_threshold
-from ldm_core.autorl.refrun import ref_run_id
 from ldm_core.autorl.selection import final_policy_rejection, per_env_candidates
 from ldm_core.data.schema import FinalPolicyEval, RunStats
-from ldm_core.layout import manifest_key, sweep_runs_key
+from ldm_core.layout import manifest_key, ref_run_id, sweep_runs_key
 from ldm_core.pipeline import plan
 from ldm_core.specs import parse_document
 from ldm_core.storage import LocalStore
@@ -118,7 +117,7 @@ def degenerate_dqn():
     """C7 (DQN) trained for a handful of updates on CartPole: its greedy policy is near-constant."""
     from ldm_core.autorl.trial import train
 
-    model, recorder = train("C7", "classic-control", "CartPole-v1", 300, 1, 0)
+    model, recorder = train("classic-control", "CartPole-v1", "C7", 0, 300, 1)
     recorder.close()
     return model
 
@@ -226,7 +225,7 @@ def pong_a2c():
     stacked): its policy saw (4, 84, 84) observations, while the run records the env's (210, 160, 3)."""
     from ldm_core.autorl.trial import train
 
-    model, recorder = train("C1", "atari", "ALE/Pong-v5", 16, 1, 0)
+    model, recorder = train("atari", "ALE/Pong-v5", "C1", 0, 16, 1)
     recorder.close()
     return model, recorder.observation_space, recorder.action_space
 

@@ -20,7 +20,7 @@ from ldm_core.errors import EXIT_PERMANENT, EXIT_TEMPORARY, PermanentError, exit
 from ldm_core.evaluate.job import EvaluationError
 from ldm_core.leases import LeaseLost
 from ldm_core.model.checkpoint import CheckpointError
-from ldm_core.pipeline import units
+from ldm_core.pipeline import units, worker
 from ldm_core.pipeline.datasets import NoDataset
 from ldm_core.specs import SpecError
 from ldm_core.storage import ObjectNotFound, StorageError
@@ -87,8 +87,8 @@ def test_the_env_client_maps_an_unknown_env_reply_to_a_permanent_error():
 
 def test_failure_record_says_deterministic_by_class(tmp_path):
     unit = units.Unit("trial", "t", {"storage": {"uri": str(tmp_path)}}, "x.json", "failed/t.json")
-    assert units.failure_record(unit, PermanentError("no"))["deterministic"] is True
-    assert units.failure_record(unit, StorageError("later"))["deterministic"] is False
+    assert worker.failure_record(unit, PermanentError("no"))["deterministic"] is True
+    assert worker.failure_record(unit, StorageError("later"))["deterministic"] is False
 
 
 def _library_with(env_ids):

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from ldm_core import layout
-from ldm_core.pipeline import units
+from ldm_core.pipeline import units, worker
 from ldm_core.storage import LocalStore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,9 +47,12 @@ body = {"apiVersion": "ldm.dev/v1alpha1", "kind": "CandidateSweep",
 sweep = parse_document(body)
 obs = machine.Observed(open_store=store_of, library=lambda name: planning.resolve_library(name, None))
 step = machine.step(sweep, obs)
-out = {"phase": step.phase, "reason": step.reason, "message": step.message, "units": [], "jobs": [],
+out = {"phase": step.phase, "reason": step.reason, "message": step.message, "units": [], "jobs": [], "written": [],
        "created": [a.resource.metadata.name for a in step.actions if isinstance(a, machine.CreateResource)]}
 for action in step.actions:
+    if isinstance(action, machine.WriteJSON):  # as the operator's pass does, before it creates the Jobs
+        store_of(action.storage).put_json(action.key, action.value)
+        out["written"].append(action.key)
     if isinstance(action, machine.RunUnit):
         job = manifests.unit_manifest(body, sweep, action.unit, 0, ClusterSettings())
         spec = job["spec"]["template"]["spec"]
@@ -122,8 +125,11 @@ def test_operator_plans_a_sweep_with_the_heavy_libraries_blocked(tmp_path):
     assert third["phase"] == "Running" and rank.kind == "rank" and rank.done_key == layout.sweep_result_key("light")
     assert third["jobs"] == [{"kind": "Job", "command": ["ldmctl", "internal", "unit", "rank"], "sidecar": False}]
     assert not store.exists(layout.sweep_result_key("light")), "the operator does not rank"
+    # what to rank is in storage, not in the Job's argv (which stays the same size at any number of trials)
+    assert third["written"] == [layout.sweep_rank_plan_key("light")] and "trials" not in rank.args
+    assert len(store.get_json(layout.sweep_rank_plan_key("light"))["trials"]) == 4
 
-    units.run_unit(rank)  # the rank Job's work: scipy runs here, as in the trainer image
+    worker.run_unit(rank)  # the rank Job's work: scipy runs here, as in the trainer image
     result = store.get_json(layout.sweep_result_key("light"))
     assert result["selection"] == ["C7"] and {i["candidate"] for i in result["incompatible"]} == {"C12"}
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from test_pipeline_machine import observed, probed, sweep
 
 from ldm_core import layout
-from ldm_core.pipeline import machine, units
+from ldm_core.pipeline import machine, worker
 
 
 def finish(store, unit, score: float) -> None:
@@ -50,7 +50,10 @@ def test_trials_lost_to_an_outage_fail_the_sweep_without_a_ranking(tmp_path):
     (rank,) = [a.unit for a in step.actions if isinstance(a, machine.RunUnit)]
     assert step.reason != "TrialsMissing" and rank.kind == "rank"
     assert rank.done_key == layout.sweep_result_key("sw")
-    units.run_unit(rank)  # the rank unit (scipy's Welch tests) writes the result, as a worker or a Job would
+    for action in step.actions:  # the rank plan, written before the rank unit starts (as an executor does)
+        if isinstance(action, machine.WriteJSON):
+            store.put_json(action.key, action.value)
+    worker.run_unit(rank)  # the rank unit (scipy's Welch tests) writes the result, as a worker or a Job would
     result = store.get_json(layout.sweep_result_key("sw"))
     assert [f["error"] for f in result["failed"]] == ["IncompatibleCandidate: no"]
     assert result["complete"] is False
