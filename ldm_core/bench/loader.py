@@ -49,8 +49,8 @@ from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
 from ldm_core.layout import dataset_key, manifest_key, run_prefix, run_returns_key, shard_key
 from ldm_core.storage import Store, open_store
-from ldm_core.train.sample_data import write_dataset_manifest
-from ldm_core.transition import IMAGE_SHAPE, Layout
+from ldm_core.testing.sample_data import synthetic_stream, write_dataset_manifest
+from ldm_core.transition import Layout
 
 GB = 2**30
 RUNS = 16
@@ -61,18 +61,7 @@ LOADER_GOAL = 1_000_000
 
 
 def _template(rows: int, obs_dims: int, act_dims: int, image: bool, seed: int) -> StreamArrays:
-    rng = np.random.default_rng(seed)
-    t = np.arange(rows)
-    return StreamArrays(
-        obs=rng.standard_normal((rows, obs_dims), np.float32),
-        image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None,
-        action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
-        ref_action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
-        reward=rng.standard_normal(rows, np.float32),
-        terminated=(t % 1000) == 999,
-        truncated=np.zeros(rows, bool),
-        episode=(t // 1000).astype(np.int32),
-    )
+    return synthetic_stream(np.random.default_rng(seed), rows, obs_dims, act_dims, image)
 
 
 def write_bench_dataset(

@@ -103,11 +103,11 @@ def run_design(
     """Measure one design (`events` or `poll`) → its figures, and under `catalog` the probe's (key, catalog).
 
     With `catalog` (from an earlier design's run) the store already holds it and no probe Job is made."""
-    from ldm_core.kube.emulator import NS, Cluster, Operator, wait_for
     from ldm_core.pipeline.units import Unit
     from ldm_core.pipeline.worker import run_unit
     from ldm_core.specs import GROUP_VERSION
     from ldm_core.storage import open_store
+    from ldm_core.testing.emulator import NS, Cluster, Operator, wait_for
 
     workdir.mkdir(parents=True, exist_ok=True)
     store = str(workdir / "store")

@@ -19,8 +19,8 @@ import torch
 from ldm_core.bench.paired import DEFAULT_PAIRS, paired_rounds
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.distributed import init_distributed, shutdown, spawn_local
-from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import Trainer
 
 

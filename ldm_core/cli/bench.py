@@ -31,7 +31,7 @@ def bench_operator_cmd(
     """The real operator against kmock: N child Jobs finishing at a steady rate, event-driven vs the poll design."""
     try:
         from ldm_core.bench.operator import QUICK, bench_operator
-        from ldm_core.kube import emulator  # noqa: F401  (kmock: a test dependency)
+        from ldm_core.testing import emulator  # noqa: F401  (kmock: a test dependency)
     except ImportError as exc:
         from ldm_core.cli.common import fail
 

@@ -231,8 +231,3 @@ def summarize(catalog: dict[str, Any]) -> dict[str, Any]:
         "failures": {r["id"]: r["error"] for r in catalog["envs"] if not r["ok"]},
         "no_time_limit": catalog.get("no_time_limit", []),
     }
-
-
-def apply_library(resource: EnvLibrary) -> dict[str, Any]:
-    """`ldmctl apply -f lib.yaml --local` for an EnvLibrary: probe it and write its catalog."""
-    return summarize(probe_library(resource))

@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from ldm_core.cli import app
 from ldm_core.storage import LocalStore
-from ldm_core.train.sample_data import write_rollout_dataset
+from ldm_core.testing.sample_data import write_rollout_dataset
 
 
 def exported_rollouts(tmp_path_factory: pytest.TempPathFactory, fmt: str) -> tuple[LocalStore, Path]:

@@ -11,8 +11,8 @@ import pytest
 
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[Any]:
-    """The kmock API emulator on a background event loop (ldm_core.kube.emulator.Cluster)."""
-    from ldm_core.kube.emulator import Cluster
+    """The kmock API emulator on a background event loop (ldm_core.testing.emulator.Cluster)."""
+    from ldm_core.testing.emulator import Cluster
 
     c = Cluster()
     yield c
@@ -22,7 +22,7 @@ def cluster() -> Iterator[Any]:
 @pytest.fixture(scope="module")
 def operator(cluster: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
     """One operator process for the module (tests use distinct resources; one test restarts it)."""
-    from ldm_core.kube.emulator import Operator, wait_for
+    from ldm_core.testing.emulator import Operator, wait_for
 
     tmp = tmp_path_factory.mktemp("operator")
     # As a Helm install gives it: the chart requires storage.uri (the store of specs that keep the local default).

@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("kmock")
 
-from ldm_core.kube.emulator import CLIENT_AGENT, NS, Cluster
+from ldm_core.testing.emulator import CLIENT_AGENT, NS, Cluster
 
 JOBS = f"/apis/batch/v1/namespaces/{NS}/jobs"
 

@@ -1,7 +1,7 @@
 """The event-driven operator against kmock: in steady state it LISTs nothing and patches no status that would not
 change; a child's event is what makes it act. And `ldmctl bench operator --quick` runs end to end.
 
-The emulator counts the requests it serves by verb (`ldm_core.kube.emulator`); the operator is the real
+The emulator counts the requests it serves by verb (`ldm_core.testing.emulator`); the operator is the real
 `python -m ldm_operator` process (events mode, the default).
 """
 
@@ -22,9 +22,9 @@ pytest.importorskip("kopf")
 
 from test_operator_kmock import children, phase_of, resource
 
-from ldm_core.kube.emulator import ROOT, Cluster, Operator, wait_for
 from ldm_core.kube.manifests import LABEL_OWNER_UID
 from ldm_core.specs import GROUP_VERSION
+from ldm_core.testing.emulator import ROOT, Cluster, Operator, wait_for
 
 
 def _cartpole_run(cluster: Cluster, name: str, tmp_path: Path) -> dict[str, Any]:

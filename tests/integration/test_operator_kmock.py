@@ -1,6 +1,6 @@
 """The real Kopf operator (`python -m ldm_operator`, a subprocess) against the kmock API emulator over HTTP.
 
-kmock stores objects and serves list/watch/patch; a small subclass (`ldm_core.kube.emulator`) adds what the API
+kmock stores objects and serves list/watch/patch; a small subclass (`ldm_core.testing.emulator`) adds what the API
 server assigns on create (uid, resourceVersion, creationTimestamp, generateName). The tests play the kubelet/Job
 controller by patching child status, and poll the emulator's state with timeouts (no sleeps asserting timing).
 """
@@ -24,9 +24,12 @@ pytest.importorskip("kopf")
 
 from helpers.specs import USER_LIBRARY  # noqa: E402
 
-# The emulator, its client and the operator process live in ldm_core.kube.emulator (shared with `ldmctl bench
+from ldm_core.kube.validate import manifest_errors  # noqa: E402
+from ldm_core.specs import GROUP_VERSION  # noqa: E402
+
+# The emulator, its client and the operator process live in ldm_core.testing.emulator (shared with `ldmctl bench
 # operator`); re-exported here for the other kmock test modules that import them from this one.
-from ldm_core.kube.emulator import (  # noqa: E402,F401
+from ldm_core.testing.emulator import (  # noqa: E402,F401
     HEAVY,
     NS,
     ROOT,
@@ -38,8 +41,6 @@ from ldm_core.kube.emulator import (  # noqa: E402,F401
     _collection,
     wait_for,
 )
-from ldm_core.kube.validate import manifest_errors  # noqa: E402
-from ldm_core.specs import GROUP_VERSION  # noqa: E402
 
 
 def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:

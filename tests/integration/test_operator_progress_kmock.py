@@ -25,9 +25,9 @@ from test_operator_kmock import assert_valid, children, finish, phase_of, resour
 from ldm_core import layout
 from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV
 from ldm_core.evaluate.result import EnvResult, EvaluationResult
-from ldm_core.kube.emulator import Cluster, Operator, wait_for
 from ldm_core.pipeline.units import PROGRESS_REPORT_ID, Unit
 from ldm_core.storage import LocalStore
+from ldm_core.testing.emulator import Cluster, Operator, wait_for
 
 
 def progress_jobs(cluster: Cluster, owner: dict[str, Any]) -> dict[str, dict[str, Any]]:

@@ -17,10 +17,10 @@ from ldm_core.data.windows import DatasetError
 from ldm_core.model.checkpoint import load_model
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.checkpoint import LATEST
 from ldm_core.train.distributed import free_port
 from ldm_core.train.metrics import read_metrics
-from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import train
 
 

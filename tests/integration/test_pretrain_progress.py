@@ -14,8 +14,8 @@ from ldm_core.evaluate.progress import training_progress
 from ldm_core.layout import progress_prefix, progress_report_key
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.metrics import read_metrics
-from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import train
 
 

@@ -14,9 +14,9 @@ import pytest
 from safetensors.torch import load_file
 
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.checkpoint import LATEST
 from ldm_core.train.metrics import read_metrics
-from ldm_core.train.sample_data import write_rollout_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 STEPS, EVERY = 40, 5

@@ -11,9 +11,9 @@ import torch
 from ldm_core.data.training_data import StreamingData, open_training_data
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.checkpoint import load_latest
 from ldm_core.train.metrics import read_metrics
-from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import ResumeMismatch, train
 
 BUCKET = "ldm-stream"

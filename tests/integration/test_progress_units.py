@@ -15,8 +15,8 @@ from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV, training_progress
 from ldm_core.pipeline import machine, units, worker
 from ldm_core.specs import PretrainJob
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.job import run_pretrain_job
-from ldm_core.train.sample_data import write_rollout_dataset
 
 
 def _units(step: machine.Step) -> list[units.Unit]:

@@ -8,7 +8,7 @@ import pytest
 from ldm_core.cli import app
 from ldm_core.cli.common import run_cli
 from ldm_core.storage import LocalStore
-from ldm_core.train.sample_data import write_synthetic_dataset
+from ldm_core.testing.sample_data import write_synthetic_dataset
 
 SWEEP = """\
 apiVersion: ldm.dev/v1alpha1

@@ -12,7 +12,7 @@ from ldm_core.data.schema import RunManifest
 from ldm_core.data.verify import dataset_store_uri, verify_dataset
 from ldm_core.data.windows import WindowDataset, open_manifest
 from ldm_core.storage import LocalStore
-from ldm_core.train.sample_data import write_synthetic_dataset
+from ldm_core.testing.sample_data import write_synthetic_dataset
 
 
 def make(tmp_path):

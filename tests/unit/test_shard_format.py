@@ -21,7 +21,7 @@ from ldm_core.data.shards import (
 )
 from ldm_core.data.verify import verify_dataset
 from ldm_core.storage import LocalStore
-from ldm_core.train.sample_data import write_synthetic_dataset
+from ldm_core.testing.sample_data import write_synthetic_dataset
 
 FIELDS = ("t", "obs", "action", "ref_action", "reward", "terminated", "truncated", "episode", "image")
 

@@ -19,8 +19,8 @@ from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, r
 from ldm_core.layout import dataset_key
 from ldm_core.specs.pretrain import PretrainJobSpec
 from ldm_core.storage import LocalStore, open_store
+from ldm_core.testing.sample_data import write_rollout_dataset, write_synthetic_dataset
 from ldm_core.train.distributed import spawn_local
-from ldm_core.train.sample_data import write_rollout_dataset, write_synthetic_dataset
 
 CONTEXT = 48
 

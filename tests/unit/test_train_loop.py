@@ -10,10 +10,10 @@ from ldm_core.model.ldm import LDM
 from ldm_core.model.presets import get_preset
 from ldm_core.specs.pretrain import PretrainJob, PretrainJobSpec
 from ldm_core.storage import open_store
+from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.checkpoint import LATEST, load_latest
 from ldm_core.train.distributed import spawn_local
 from ldm_core.train.metrics import read_metrics
-from ldm_core.train.sample_data import write_rollout_dataset
 from ldm_core.train.trainer import ResumeMismatch, train
 
 

@@ -9,6 +9,8 @@
 * the env server (`ldm_core/envs/server.py`, `ldm_core/envs/wire/`) runs in a library's own venv: Python 3.8
   syntax, and at import only the standard library, numpy and the wire package (the library's gym is imported by
   the requests that need it);
+* the declared test kits (`ldm_core/testing/`) serve the tests and the benches only: no product module imports
+  them;
 * no import cycle among the modules of `ldm_core` (every import counted, also those inside functions), but the
   one lazily loaded backend: `open_store` imports `storage_s3` (boto3) only for an `s3://` URI, and `storage_s3`
   builds on `storage`'s Store.
@@ -117,6 +119,18 @@ def test_the_env_server_is_python_3_8_and_stdlib_plus_numpy():
             and n != "ldm_core.envs"
         }
         assert foreign == set(), path
+
+
+def test_only_the_benches_import_the_test_kits():
+    crossing = {
+        f"{path.relative_to(ROOT)}: {name}"
+        for folder in ("ldm_core", "operator/ldm_operator")
+        for path in sources(folder)
+        if not str(path.relative_to(ROOT)).startswith(("ldm_core/testing/", "ldm_core/bench/", "ldm_core/cli/bench.py"))
+        for name in imports_of(path)
+        if name.startswith("ldm_core.testing")
+    }
+    assert crossing == set()
 
 
 LAZY_BACKENDS = [["ldm_core.storage", "ldm_core.storage_s3"]]

@@ -23,7 +23,7 @@ from ldm_core.data.windows import (
     open_manifest,
 )
 from ldm_core.storage import open_store
-from ldm_core.train.sample_data import write_rollout_dataset, write_synthetic_dataset
+from ldm_core.testing.sample_data import write_rollout_dataset, write_synthetic_dataset
 from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS
 
 

@@ -183,6 +183,21 @@ def write_rollout_dataset(
     return write_dataset_manifest(store, name, manifests)
 
 
+def synthetic_stream(rng: np.random.Generator, rows: int, obs_dims: int, act_dims: int, image: bool) -> StreamArrays:
+    """`rows` schema-valid random steps: continuous obs and actions, episodes of 1000 steps."""
+    t = np.arange(rows)
+    return StreamArrays(
+        obs=rng.standard_normal((rows, obs_dims), np.float32),
+        image=rng.integers(0, 256, (rows, *IMAGE_SHAPE), np.uint8) if image else None,
+        action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
+        ref_action=rng.uniform(-1, 1, (rows, act_dims)).astype(np.float32),
+        reward=rng.standard_normal(rows, np.float32),
+        terminated=(t % 1000) == 999,
+        truncated=np.zeros(rows, bool),
+        episode=(t // 1000).astype(np.int32),
+    )
+
+
 def write_synthetic_dataset(
     store: Store,
     *,
@@ -204,17 +219,7 @@ def write_synthetic_dataset(
         run_id = f"synthetic-{r}"
         infos = []
         for k in range(streams):
-            t = np.arange(steps)
-            arrays = StreamArrays(
-                obs=rng.standard_normal((steps, obs_dims), np.float32),
-                image=rng.integers(0, 256, (steps, *IMAGE_SHAPE), np.uint8) if image else None,
-                action=rng.uniform(-1, 1, (steps, act_dims)).astype(np.float32),
-                ref_action=rng.uniform(-1, 1, (steps, act_dims)).astype(np.float32),
-                reward=rng.standard_normal(steps, np.float32),
-                terminated=(t % 1000) == 999,
-                truncated=np.zeros(steps, bool),
-                episode=(t // 1000).astype(np.int32),
-            )
+            arrays = synthetic_stream(rng, steps, obs_dims, act_dims, image)
             infos.append(write_stream(store, run_id, k, arrays, obs_dims, act_dims))
         m = _run_manifest(run_id, f"Synthetic{r}-v0", "synthetic", obs_l, act_l, infos, seed, {}, {})
         store.put_json(manifest_key(run_id), m.model_dump())
