@@ -238,26 +238,66 @@ def probe_for(sweep: CandidateSweep, library: EnvLibrary) -> EnvLibrary:
     return library.model_copy(update={"spec": spec})
 
 
+@dataclass(frozen=True)
+class _Sweep:
+    """What every stage of a sweep's step reads: the sweep, what is observed, its store and library, its cap."""
+
+    sweep: CandidateSweep
+    obs: Observed
+    store: Store
+    library: EnvLibrary
+    limit: int | None
+
+    @property
+    def name(self) -> str:
+        """The sweep's name."""
+        return self.sweep.metadata.name
+
+
 def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
     """CandidateSweep: probe (if no catalog of the library fits) → trials → the rank unit (result.json) →
     refruns.json and the RefPolicyRuns → curated dataset `spec.dataset` (default: the sweep's name) → Succeeded.
+    Each stage returns the Step that ends this pass, or what the next stage needs.
 
     The env pool is the probe catalog's usable envs, on both executors, so the seeded pick is the same."""
-    s, name = sweep.spec, sweep.metadata.name
-    store = obs.open_store(s.storage)
-    library = obs.library(s.library)
+    s = sweep.spec
+    store, library = obs.open_store(s.storage), obs.library(s.library)
     try:
         plan.sweep_candidates(sweep)
     except KeyError as exc:
-        raise SpecError(f"CandidateSweep/{name}: spec.candidates: {exc.args[0] if exc.args else exc}") from None
-    limit = s.parallelism or obs.default_parallelism
+        reason = exc.args[0] if exc.args else exc
+        raise SpecError(f"CandidateSweep/{sweep.metadata.name}: spec.candidates: {reason}") from None
+    sw = _Sweep(sweep, obs, store, library, s.parallelism or obs.default_parallelism)
+    pool = _sweep_probe(sw)
+    if isinstance(pool, Step):
+        return pool
+    try:
+        envs = plan.pick_envs(s.envs, list(pool), s.maxEnvs, s.library)
+        ref_envs = plan.pick_envs(s.refEnvs, list(pool), s.maxRefEnvs, s.library)
+    except ValueError as exc:
+        raise SpecError(f"CandidateSweep/{sw.name}: spec.envs/refEnvs: {exc}") from None
+    spaces = {e: pool[e] for e in envs}
+    trials = _sweep_trials(sw, spaces)
+    if isinstance(trials, Step):
+        return trials
+    result = _sweep_rank(sw, spaces, *trials)
+    if isinstance(result, Step):
+        return result
+    refruns = _sweep_refruns(sw, result, {e: pool[e] for e in ref_envs}, trials[1].progress("trials"))
+    if isinstance(refruns, Step):
+        return refruns
+    return _sweep_curate(sw, refruns)
 
-    probe = U.probe_unit(probe_for(sweep, library), s.storage)
-    pending = _unit_stage(tally([probe], store, obs), "probe")
+
+def _sweep_probe(sw: _Sweep) -> Step | dict[str, tuple[plan.SpaceDoc, plan.SpaceDoc]]:
+    """The probe stage → the usable envs of the library's catalog (the pool the sweep picks from)."""
+    s = sw.sweep.spec
+    probe = U.probe_unit(probe_for(sw.sweep, sw.library), s.storage)
+    pending = _unit_stage(tally([probe], sw.store, sw.obs), "probe")
     if pending:
         pending.message = f"probing library {s.library}: {pending.message}"
         return pending
-    catalog = store.get_json(probe.done_key)
+    catalog = sw.store.get_json(probe.done_key)
     pool = plan.catalog_spaces(catalog)
     if not pool:
         return Step(
@@ -266,26 +306,24 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
             f"library {s.library} has no env that passed the probe: "
             f"{catalog_summary(catalog)['failures'] or catalog.get('error')}",
         )
-    try:
-        envs = plan.pick_envs(s.envs, list(pool), s.maxEnvs, s.library)
-        ref_envs = plan.pick_envs(s.refEnvs, list(pool), s.maxRefEnvs, s.library)
-    except ValueError as exc:
-        raise SpecError(f"CandidateSweep/{name}: spec.envs/refEnvs: {exc}") from None
-    spaces = {e: pool[e] for e in envs}
+    return pool
 
-    unit_list = U.trial_units(sweep, library, plan.compatible_pairs(sweep, spaces))
-    t = tally(unit_list, store, obs)
+
+def _sweep_trials(sw: _Sweep, spaces: plan.EnvSpaces) -> Step | tuple[list[U.Unit], Tally]:
+    """The trials stage → the trial units and their tally, once every one is done or failed for good."""
+    unit_list = U.trial_units(sw.sweep, sw.library, plan.compatible_pairs(sw.sweep, spaces))
+    t = tally(unit_list, sw.store, sw.obs)
     if not t.settled:
         return Step(
             "Running",
             "TrialsRunning",
             f"{len(t.running)} trials running, {len(t.failed)} failed",
             t.progress("trials"),
-            t.launch(limit),
+            t.launch(sw.limit),
         )
     # A trial lost to a passing fault (its retries ran out: storage outage, dead worker) is missing, not a verdict:
     # never rank on a subset of the trials because of it. Deterministic failures are ranked without, and listed.
-    lost = [u.id for u in unit_list if u.id in t.failed and not (_failure(store, u) or {}).get("deterministic")]
+    lost = [u.id for u in unit_list if u.id in t.failed and not (_failure(sw.store, u) or {}).get("deterministic")]
     if lost:
         return Step(
             "Failed",
@@ -295,33 +333,54 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
             f"resume, finished trials are kept",
             t.progress("trials"),
         )
-    actions: list[Action] = []
-    rank = U.rank_unit(sweep)
-    pending = _unit_stage(tally([rank], store, obs), "ranking")
+    return unit_list, t
+
+
+def _sweep_rank(sw: _Sweep, spaces: plan.EnvSpaces, unit_list: list[U.Unit], t: Tally) -> Step | dict[str, Any]:
+    """The ranking stage (its plan written to storage before the rank unit starts) → the sweep's result."""
+    rank = U.rank_unit(sw.sweep)
+    pending = _unit_stage(tally([rank], sw.store, sw.obs), "ranking")
     if pending and pending.phase == "Running":
-        rank_plan = U.rank_plan(unit_list, plan.incompatible_pairs(sweep, spaces), t.failed)
-        plan_key = layout.sweep_rank_plan_key(name)
-        if not store.exists(plan_key) or store.get_json(plan_key) != rank_plan:  # before the rank unit starts
-            pending.actions.insert(0, WriteJSON(s.storage, plan_key, rank_plan))
+        rank_plan = U.rank_plan(unit_list, plan.incompatible_pairs(sw.sweep, spaces), t.failed)
+        plan_key = layout.sweep_rank_plan_key(sw.name)
+        if not sw.store.exists(plan_key) or sw.store.get_json(plan_key) != rank_plan:
+            pending.actions.insert(0, WriteJSON(sw.sweep.spec.storage, plan_key, rank_plan))
     if pending:
         pending.progress = f"{t.progress('trials')}, {pending.progress}"
         return pending
-    result = store.get_json(rank.done_key)
-    progress = t.progress("trials")
+    result = sw.store.get_json(rank.done_key)
     if not result["selection"]:
         return Step(
-            "Failed", "NoSelection", f"no trial produced a score; failures: {result['failed']}", progress, actions
+            "Failed", "NoSelection", f"no trial produced a score; failures: {result['failed']}", t.progress("trials")
         )
+    return result
 
-    runs = plan.plan_ref_runs(sweep, result, {e: pool[e] for e in ref_envs}, store)
+
+@dataclass
+class _RefRuns:
+    """What the reference-run stage hands the curation stage."""
+
+    actions: list[Action]
+    status: dict[str, Any]
+    progress: str
+    done: list[str]
+    failed: list[str]
+
+
+def _sweep_refruns(sw: _Sweep, result: dict[str, Any], ref_spaces: plan.EnvSpaces, progress: str) -> Step | _RefRuns:
+    """The reference-run stage: refruns.json and the RefPolicyRuns (at most `limit` unfinished) → their outcome
+    once none is left to run."""
+    s = sw.sweep.spec
+    actions: list[Action] = []
+    runs = plan.plan_ref_runs(sw.sweep, result, ref_spaces, sw.store)
     run_ids = [r.metadata.name for r in runs]
-    runs_key = layout.sweep_runs_key(name)
-    if not store.exists(runs_key) or store.get_json(runs_key) != run_ids:
+    runs_key = layout.sweep_runs_key(sw.name)
+    if not sw.store.exists(runs_key) or sw.store.get_json(runs_key) != run_ids:
         actions.append(WriteJSON(s.storage, runs_key, run_ids))
     done, failed, active, missing = [], [], [], []
     for r in runs:
-        phase = obs.phases.get(("RefPolicyRun", r.metadata.name))
-        if store.exists(layout.manifest_key(r.metadata.name)):
+        phase = sw.obs.phases.get(("RefPolicyRun", r.metadata.name))
+        if sw.store.exists(layout.manifest_key(r.metadata.name)):
             done.append(r.metadata.name)
         elif phase == "Failed":
             failed.append(r.metadata.name)
@@ -329,7 +388,7 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
             active.append(r)
         else:
             missing.append(r)
-    room = len(missing) if limit is None else max(0, limit - len(active))
+    room = len(missing) if sw.limit is None else max(0, sw.limit - len(active))
     actions += [CreateResource(r) for r in missing[:room]]
     status = {"selected": result["selection"], "refRuns": sorted(run_ids)}
     progress += f", refruns {len(done)}/{len(runs)}"
@@ -351,22 +410,28 @@ def sweep_step(sweep: CandidateSweep, obs: Observed) -> Step:
             actions,
             {**status, "refRunsFailed": failed},
         )
+    return _RefRuns(actions, status, progress, done, failed)
 
-    dataset = s.dataset or name
-    curate = U.curate_unit(dataset, [name], s.storage, s.curation.model_dump())
-    pending = _unit_stage(tally([curate], store, obs), "curation")
+
+def _sweep_curate(sw: _Sweep, runs: _RefRuns) -> Step:
+    """The curation stage: the sweep's dataset from its reference runs → Succeeded."""
+    s = sw.sweep.spec
+    dataset = s.dataset or sw.name
+    curate = U.curate_unit(dataset, [sw.name], s.storage, s.curation.model_dump())
+    pending = _unit_stage(tally([curate], sw.store, sw.obs), "curation")
     if pending:
-        pending.actions = actions + pending.actions
-        pending.progress, pending.status = progress + ", " + pending.progress, status
+        pending.actions = runs.actions + pending.actions
+        pending.progress, pending.status = runs.progress + ", " + pending.progress, runs.status
         return pending
+    failed = runs.failed
     return Step(
         "Succeeded",
         "Completed",
-        f"dataset {dataset} curated from {len(done)} reference runs"
+        f"dataset {dataset} curated from {len(runs.done)} reference runs"
         + (f" ({len(failed)} failed: {', '.join(failed)})" if failed else ""),
-        progress,
-        actions,
-        {**status, "dataset": store.url(curate.done_key), **({"refRunsFailed": failed} if failed else {})},
+        runs.progress,
+        runs.actions,
+        {**runs.status, "dataset": sw.store.url(curate.done_key), **({"refRunsFailed": failed} if failed else {})},
     )
 
 
