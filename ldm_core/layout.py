@@ -316,3 +316,9 @@ LEASES = "leases/"
 def lease_key(unit_key: str) -> str:
     """Lease of the unit whose result (done key) lives at `unit_key`: who runs it and until when."""
     return f"{LEASES}{unit_key.strip('/')}.lease.json"
+
+
+def unit_key_of_lease(key: str) -> str | None:
+    """The unit key a `leases/<unit key>.lease.json` key is the lease of, None for any other key."""
+    suffix = ".lease.json"
+    return key[len(LEASES) : -len(suffix)] if key.startswith(LEASES) and key.endswith(suffix) else None

@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import TypeVar
 
-from ldm_core.layout import lease_key
+from ldm_core.layout import LEASES, lease_key, unit_key_of_lease
 from ldm_core.procs import stop_held_off
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
@@ -140,6 +140,24 @@ def try_acquire(store: Store, unit_key: str, ttl: float | None = None) -> Lease 
             if LeaseRecord.decode(data) == record:
                 return Lease(store, unit_key, record, version, ttl)
         # somebody else wrote the lease between our read and our write: look again
+
+
+def clear_dead(store: Store) -> list[str]:
+    """Delete the leases of done units whose holder is gone (expired, or a process of this host that no longer
+    exists: killed with -9, no handler released them) → their keys. A resume never visits a done unit, so
+    nothing else would; a dead lease of a unit not done yet is taken over when the unit runs."""
+    cleared = []
+    for key in store.list(LEASES):
+        unit_key = unit_key_of_lease(key)
+        current = _read(store, key) if unit_key and store.exists(unit_key) else None
+        if current is None:
+            continue
+        record, version = current
+        if (record is None or record.expires < time.time() or _owner_gone(record.owner)) and store.delete_if(
+            key, version
+        ):
+            cleared.append(key)
+    return cleared
 
 
 class Renewer:

@@ -31,6 +31,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from ldm_core import layout, procs
 from ldm_core.errors import EXIT_PERMANENT, exit_code
+from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import Unit, store_of
 from ldm_core.pipeline.worker import run_unit
@@ -382,8 +383,14 @@ class LocalExecutor:
 
 
 def run_resources(resources: Sequence[Resource], parallelism: int | None = None) -> dict[str, Any]:
-    """Run every resource of a file with one local executor → {"Kind/name": status summary}."""
+    """Run every resource of a file with one local executor → {"Kind/name": status summary}. After a run in which
+    every resource succeeded, the dead leases of done units are cleared from their stores (`leases.clear_dead`:
+    those of a run killed with -9 before this one)."""
     steps = LocalExecutor(list(resources), parallelism).run()
+    if all(s.phase == "Succeeded" for s in steps.values()):
+        uris = {r.spec.storage.model_dump_json(): r.spec.storage for r in resources if hasattr(r.spec, "storage")}
+        for storage in uris.values():
+            clear_dead(store_of(storage))
     return {
         f"{k}/{n}": {"phase": s.phase, "reason": s.reason, "message": s.message, "progress": s.progress, **s.status}
         for (k, n), s in steps.items()

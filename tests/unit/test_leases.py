@@ -128,3 +128,33 @@ def test_lease_of_a_dead_local_process_is_taken_over_at_once(tmp_path):
     )
     store.put_bytes(lease_key(key), stale.encode())
     assert isinstance(try_acquire(store, key, ttl=5), Lease)
+
+
+def test_dead_leases_of_done_units_are_cleared(tmp_path):
+    """Issue 28 item 13: dead leases (a run killed with -9) of units that were done stayed in the store after a
+    successful resume, which never visits a done unit. `clear_dead` (the local executor's last step after a
+    run that succeeded) deletes them, and leaves a live lease and the lease of a unit not done yet."""
+    import socket
+    import subprocess
+    import sys
+
+    from ldm_core.leases import clear_dead
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    store = LocalStore(tmp_path)
+    now = time.time()
+
+    def lease(key: str, owner: str, expires: float) -> None:
+        record = LeaseRecord(unit=key, owner=owner, token="t", expires=expires, acquired=now)
+        store.put_bytes(lease_key(key), record.encode())
+
+    killed = f"{socket.gethostname()}:{dead.stdout.strip()}"
+    done_dead, done_expired, done_live, pending_dead = UNITS[5:9]
+    for key in (done_dead, done_expired, done_live):
+        store.put_json(key, {"done": True})
+    lease(done_dead, killed, now + 3600)
+    lease(done_expired, "elsewhere:1", now - 1)
+    lease(done_live, "elsewhere:1", now + 3600)
+    lease(pending_dead, killed, now + 3600)
+    assert sorted(clear_dead(store)) == sorted([lease_key(done_dead), lease_key(done_expired)])
+    assert sorted(store.list("leases/")) == sorted([lease_key(done_live), lease_key(pending_dead)])
