@@ -49,11 +49,11 @@ def test_streaming_from_s3_through_the_node_cache_matches_local_disk(s3: str, tm
         assert _same(a, b)
         epochs = from_s3.windows.epoch
     assert epochs >= 1  # the second epoch re-read shards: some from the cache, some fetched again after eviction
+    from_s3.close()  # first: the loader's prefetch evicts cache files, racing the listing below
+    from_disk.close()
     stats = from_s3.windows.source.stats
     assert stats.misses > 0 and stats.hits > 0 and stats.evicted > 0
     assert sum(f.stat().st_size for f in (tmp_path / "cache").glob("*.parquet")) <= 0.00004 * 2**30 + 20_000
-    from_s3.close()
-    from_disk.close()
 
 
 def _spec(dataset: str, out: Path, **kw) -> PretrainJobSpec:
