@@ -318,7 +318,8 @@ def test_a_run_whose_lease_was_taken_over_is_told_and_leaves_the_records_alone(m
 
     from ldm_core.layout import run_failure_key
     from ldm_core.leases import Lease, LeaseLost, run_claimed, try_acquire
-    from ldm_core.pipeline.units import Unit, record_failure
+    from ldm_core.pipeline.units import Unit
+    from ldm_core.pipeline.worker import record_failure
 
     target, endpoint = moto
     proxy = TcpProxy(target)
