@@ -1,4 +1,5 @@
-"""Runs the infra/ flow (kind-agnostic: any cluster in KUBECONFIG) when a cluster is reachable; skipped otherwise."""
+"""Runs the infra/up.sh flow (a kind cluster, Docker) when kind and a cluster are reachable; skipped otherwise.
+The local cluster of infra/cluster is tested by test_local_cluster.py."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ pytestmark = pytest.mark.cluster
 
 
 def _reachable() -> str:
-    if not shutil.which("kubectl") or not shutil.which("helm"):
-        return "kubectl and helm are needed on PATH"
+    if not all(shutil.which(tool) for tool in ("kind", "docker", "kubectl", "helm")):
+        return "kind, docker, kubectl and helm are needed on PATH (infra/up.sh makes a kind cluster)"
     if not (os.environ.get("KUBECONFIG") or (Path.home() / ".kube" / "config").exists()):
         return "no KUBECONFIG / ~/.kube/config"
     probe = subprocess.run(["kubectl", "version", "--request-timeout=5s"], capture_output=True, text=True)

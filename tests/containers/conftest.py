@@ -1,29 +1,20 @@
 """The container tier (`pytest -m containers`): the project's images built with podman and run as pods.
 
 Skipped, with the reason, where podman does not answer (`.ci/podman-setup.sh` installs and configures it).
-Images are built once per session with the project's one builder (ldm_core/imagebuild.py, the code behind
-images/build.sh): a build that `.ci/run` already made is a layer-cache hit.
-
-Settings (environment): LDM_BASE (a base image; default "local": the debootstrap base, no registry needed),
-LDM_TORCH_SOURCE (default: .ci/run's wheelhouse or /opt/wheels, the first that holds a torch wheel, else the CPU
-index), TAG (default dev).
+Images are built once per session (tests/helpers/images.py).
 """
 
 from __future__ import annotations
 
-import glob
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import pytest
+from helpers.images import Images, build_images
 from podrunner import bridge_gateway
 
-from ldm_core.envs.libraries import get_library
-from ldm_core.imagebuild import build_envlib, build_local_base, build_project_image, engine_works
 from ldm_core.train.distributed import free_port
 
-ENGINE = "podman"
 ENVLIB_REGISTRY = "ldm.local"  # a name only: the pods run local images (imagePullPolicy Never)
 
 
@@ -35,44 +26,10 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
             item.add_marker(pytest.mark.containers)
 
 
-@dataclass(frozen=True)
-class Images:
-    """References of the images under test."""
-
-    base: str
-    registry: str  # the prefix of the env-library images (the chart's images.envlibRegistry)
-    operator: str
-    trainer: str
-    pretrain: str
-    envlib: str
-
-
-def _torch_source() -> str | None:
-    if os.environ.get("LDM_TORCH_SOURCE"):
-        return os.environ["LDM_TORCH_SOURCE"]
-    wheelhouses = (os.environ.get("LDM_WHEELHOUSE", "/var/cache/ldm/wheels"), "/opt/wheels")
-    return next((path for path in wheelhouses if glob.glob(os.path.join(path, "torch-*.whl"))), None)
-
-
 @pytest.fixture(scope="session")
 def images() -> Images:
     """Build (or find in the layer cache) every image the tier runs."""
-    if not engine_works(ENGINE):
-        pytest.skip(
-            "no container engine: podman is not installed or does not answer `podman info` "
-            "(.ci/podman-setup.sh sets it up)"
-        )
-    base = os.environ.get("LDM_BASE", "local")
-    if base == "local":
-        base = build_local_base(ENGINE)
-    tag = os.environ.get("TAG", "dev")
-    torch = _torch_source()
-    refs = {
-        name: build_project_image(name, ENGINE, tag, base=base, torch_source=torch)
-        for name in ("operator", "trainer", "pretrain")
-    }
-    envlib = build_envlib(get_library("classic-control"), ENGINE, base=base, registry=ENVLIB_REGISTRY)
-    return Images(base=base, registry=ENVLIB_REGISTRY, envlib=envlib, **refs)
+    return build_images(ENVLIB_REGISTRY)
 
 
 @pytest.fixture(scope="session")

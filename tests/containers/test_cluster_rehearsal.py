@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 import yaml
-from conftest import Images
+from helpers.images import Images
 from helpers.tcp_proxy import TcpProxy
 from podrunner import PodResult, PodRunner, bridge_gateway
 

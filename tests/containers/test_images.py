@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import Images
+from helpers.images import Images
 from podrunner import podman
 
 from ldm_core.envs.launch import make_env

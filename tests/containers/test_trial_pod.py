@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import Images
+from helpers.images import Images
 from podrunner import PodRunner, PodSpecError
 
 from ldm_core.envs.libraries import get_library
