@@ -104,6 +104,9 @@ def _s3_objects(image: str) -> list[dict[str, Any]]:
                 "image": image,
                 "imagePullPolicy": "Never",
                 "ports": [{"containerPort": 5000, "name": "s3"}],
+                # moto reads the first label of a dotted Host as a virtual-hosted bucket: s3.ldm-system:5000 would
+                # be bucket "s3" (NoSuchBucket for every path-style request the operator and the units make)
+                "env": [{"name": "S3_IGNORE_SUBDOMAIN_BUCKETNAME", "value": "true"}],
                 "readinessProbe": {"tcpSocket": {"port": 5000}, "periodSeconds": 2},
                 "resources": {"requests": {"cpu": "50m", "memory": "128Mi"}, "limits": {"memory": "1Gi"}},
                 "securityContext": {**RESTRICTED, "readOnlyRootFilesystem": True},
