@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import subprocess
+import time
 from collections.abc import Iterator
 from importlib.metadata import version
 from pathlib import Path
@@ -146,6 +147,7 @@ def store(kube: Kube, images: Images) -> Iterator[dict[str, str]]:
     """The S3 store in the cluster (moto, bucket `ldm`): the endpoint pods use (by Service name, through cluster
     DNS) and the one this process uses (the Service's cluster IP, through kube-proxy on the node)."""
     import boto3
+    import botocore.exceptions
 
     kube.kubectl("create", "namespace", NAMESPACE, check=False)
     kube.apply(_s3_objects(f"localhost/ldm-s3-moto:{version('moto')}"))
@@ -159,7 +161,17 @@ def store(kube: Kube, images: Images) -> Iterator[dict[str, str]]:
         aws_access_key_id=S3_CREDENTIALS["AWS_ACCESS_KEY_ID"],
         aws_secret_access_key=S3_CREDENTIALS["AWS_SECRET_ACCESS_KEY"],
     )
-    client.create_bucket(Bucket="ldm")
+    # Ready is not yet reachable: until kube-proxy has programmed the Service's endpoints, its rules reject
+    # connections to the cluster IP (connection refused).
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            client.create_bucket(Bucket="ldm")
+            break
+        except botocore.exceptions.EndpointConnectionError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(1)
     yield {"endpoint": f"http://s3.{NAMESPACE}:5000", "local_endpoint": local, **S3_CREDENTIALS}
     kube.kubectl("delete", "namespace", NAMESPACE, "--wait=false", check=False)
 

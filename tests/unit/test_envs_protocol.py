@@ -231,6 +231,7 @@ def test_no_polling_while_the_machine_has_more_runnable_tasks_than_cpus(monkeypa
     assert wire.poll_until(lambda: calls.append(1) or False, 1.0) is False
     assert calls == []  # gave up before the first poll: blocking is the answer under load
     monkeypatch.setattr(polling, "_cpus_to_spare", lambda: True)
+    monkeypatch.setattr(polling, "_context_switches", lambda: 0)  # no yield ran another task (a busy CI machine may)
     assert wire.poll_until(lambda: calls.append(1) or len(calls) == 3, 1.0) is True
 
 
