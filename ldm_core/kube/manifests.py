@@ -392,6 +392,19 @@ def unit_job(
         trainer["env"].append({"name": "LDM_ENV_SERVER", "value": f"tcp://127.0.0.1:{settings.env_server_port}"})
         sidecars.append(env_server_container(library, settings))
         template_labels[LABEL_ENV_SERVER] = "true"  # lets a NetworkPolicy close the server's port to other pods
+    return batch_job(
+        meta,
+        template_labels,
+        pod_spec([trainer], resource.spec.scheduling, settings, init_containers=sidecars),
+        settings,
+    )
+
+
+def batch_job(
+    meta: dict[str, Any], template_labels: dict[str, str], pod: dict[str, Any], settings: ClusterSettings
+) -> dict[str, Any]:
+    """A batch/v1 Job of one pod that the Job controller never retries for our code's failures (backoffLimit 0;
+    the operator retries as a new attempt), only for disruptions (podFailurePolicy), ended by the deadline."""
     spec: dict[str, Any] = {"backoffLimit": 0, "podFailurePolicy": DISRUPTION_POLICY}
     if settings.unit_deadline_s:
         spec["activeDeadlineSeconds"] = settings.unit_deadline_s
@@ -399,24 +412,19 @@ def unit_job(
         "apiVersion": "batch/v1",
         "kind": "Job",
         "metadata": meta,
-        "spec": {
-            **spec,
-            "template": {
-                "metadata": {"labels": template_labels},
-                "spec": pod_spec([trainer], resource.spec.scheduling, settings, init_containers=sidecars),
-            },
-        },
+        "spec": {**spec, "template": {"metadata": {"labels": template_labels}, "spec": pod}},
     }
 
 
 def unit_manifest(
     owner: dict[str, Any], resource: Resource, unit: Any, attempt: int, settings: ClusterSettings
 ) -> dict[str, Any]:
-    """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): a PyTorchJob for pretraining,
-    else a Job running `ldmctl internal unit <kind> --unit <json>`, with the unit's library's env server as its
-    sidecar."""
+    """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): for pretraining a PyTorchJob (on
+    more than one node) or a Job (one node: no distributed-training controller needed), else a Job running `ldmctl
+    internal unit <kind> --unit <json>`, with the unit's library's env server as its sidecar."""
     if unit.kind == "pretrain":
-        return pytorchjob(owner, resource, attempt, settings)  # type: ignore[arg-type]
+        job = cast(PretrainJob, resource)
+        return (pytorchjob if job.spec.nodes > 1 else pretrain_job)(owner, job, attempt, settings)
     lib_doc = unit.args.get("library")
     library = EnvLibrary.model_validate(lib_doc) if lib_doc else None
     return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings, library=library)
@@ -428,6 +436,49 @@ def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings
 
     library = for_cluster(library, settings)
     return unit_manifest(owner, library, probe_unit(library, library.spec.storage), attempt, settings)
+
+
+def _training_container(job: PretrainJob, settings: ClusterSettings, name: str) -> dict[str, Any]:
+    """The container every node of a PretrainJob runs: `torchrun --no-python ldmctl internal pretrain` (torchrun
+    reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* that the training controller sets; each
+    process runs ldmctl itself), GPUs per node as requests = limits."""
+    spec = job.spec
+    resources = {k: dict(v) for k, v in _resources(spec.scheduling, settings.pretrain_resources).items()}
+    if spec.gpusPerNode:
+        for part in ("requests", "limits"):
+            resources.setdefault(part, {})["nvidia.com/gpu"] = str(spec.gpusPerNode)
+    container = trainer_container(
+        ["internal", "pretrain"], job, [], settings, image=spec.image or settings.pretrain_image, name=name
+    )
+    container["command"] = ["torchrun", "--no-python", *container["command"]]
+    container["resources"] = resources
+    container["env"] += [{"name": k, "value": v} for k, v in NCCL_ENV]
+    # Rank 0 only saves the `evaluateEvery` snapshots: each is evaluated by its own Job, which the planner plans
+    # (ldm_core.pipeline.machine), and not inside this GPU pod.
+    container["env"].append({"name": SNAPSHOTS_ONLY_ENV, "value": "1"})
+    container["volumeMounts"].append({"name": "dshm", "mountPath": "/dev/shm"})
+    return container
+
+
+SHM_VOLUME = {"name": "dshm", "emptyDir": {"medium": "Memory"}}
+
+
+def pretrain_job(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
+    """A single-node PretrainJob as a batch/v1 Job: torchrun standalone (its own rendezvous on the pod, one process
+    per GPU, one on a CPU), so one node needs no distributed-training controller. Failures as every unit's: the
+    operator retries as a new attempt, which resumes from the last checkpoint in `spec.output`."""
+    job = for_cluster(job, settings)
+    spec = job.spec
+    container = _training_container(job, settings, "trainer")
+    container["env"] += [
+        {"name": "PET_STANDALONE", "value": "1"},
+        {"name": "PET_NNODES", "value": "1"},
+        {"name": "PET_NPROC_PER_NODE", "value": str(spec.gpusPerNode or 1)},
+    ]
+    meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings)
+    template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
+    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=[copy.deepcopy(SHM_VOLUME)])
+    return batch_job(meta, template_labels, pod, settings)
 
 
 def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
@@ -442,26 +493,11 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     job = for_cluster(job, settings)
     spec = job.spec
     gpus = spec.gpusPerNode
-    resources = _resources(spec.scheduling, settings.pretrain_resources)
-    resources = {k: dict(v) for k, v in resources.items()}
-    if gpus:
-        for part in ("requests", "limits"):
-            resources.setdefault(part, {})["nvidia.com/gpu"] = str(gpus)
-    container = trainer_container(
-        ["internal", "pretrain"], job, [], settings, image=spec.image or settings.pretrain_image, name="pytorch"
-    )  # the training operator requires this container name
-    # torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* set by the training operator.
-    container["command"] = ["torchrun", "--no-python", *container["command"]]  # each worker runs ldmctl itself
-    container["resources"] = resources
-    container["env"] += [{"name": k, "value": v} for k, v in NCCL_ENV]
-    # Rank 0 only saves the `evaluateEvery` snapshots: each is evaluated by its own Job, which the planner plans
-    # (ldm_core.pipeline.machine), and not inside this GPU pod.
-    container["env"].append({"name": SNAPSHOTS_ONLY_ENV, "value": "1"})
-    container["volumeMounts"].append({"name": "dshm", "mountPath": "/dev/shm"})
+    container = _training_container(job, settings, "pytorch")  # the training operator requires this name
     container["ports"] = [{"name": "pytorchjob-port", "containerPort": 23456, "protocol": "TCP"}]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, PYTORCHJOB_NAME_LIMIT)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
-    shm = [{"name": "dshm", "emptyDir": {"medium": "Memory"}}]
+    shm = [SHM_VOLUME]
 
     def replica(count: int) -> dict[str, Any]:
         # Each replica its own copy: no object shared between the two (nor YAML aliases when printed).

@@ -81,6 +81,7 @@ def test_snapshots_become_evaluation_jobs_then_the_progress_report(
                 "steps": 4,
                 "evaluateEvery": 2,
                 "evaluateParallelism": 1,
+                "nodes": 2,  # a PyTorchJob (one node is a Job); its master alone is played here
             },
         )
     )

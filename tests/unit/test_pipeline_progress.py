@@ -245,7 +245,8 @@ def test_dry_run_children_of_a_job_with_evaluate_every(tmp_path: Path) -> None:
     result = CliRunner().invoke(app, ["apply", "-f", str(path), "--dry-run", "-o", "yaml", "--children"])
     assert result.exit_code == 0, result.output
     docs = [d for d in yaml.safe_load_all(result.stdout) if d]
-    assert {d["kind"] for d in docs} >= {"PretrainJob", "PyTorchJob"}
+    (trainer,) = [d for d in docs if d["kind"] == "Job"]  # one node: a Job, no distributed-training controller
+    assert trainer["spec"]["template"]["spec"]["containers"][0]["command"][:2] == ["torchrun", "--no-python"]
 
 
 @pytest.mark.parametrize("step", [2, 12345678])
