@@ -1,4 +1,4 @@
-"""CLI commands of the 'envs' area: `ldmctl library list|probe`, `ldmctl env check`, `ldmctl bench env-api`."""
+"""CLI commands of the envs area: `ldmctl library list|probe|spaces`, `env check`, `bench env-api|env-server`."""
 
 from __future__ import annotations
 
@@ -74,6 +74,28 @@ def probe_cmd(
         raise typer.Exit(1)
 
 
+@library_app.command("spaces")
+def spaces_cmd(
+    names: list[str] = typer.Argument(None, help="built-in libraries (default: all of them)"),
+    write: bool = typer.Option(False, "--write", help="write them into the catalog's spaces.json (a checkout)"),
+) -> None:
+    """The observation and action spaces of the built-in libraries' envs, read from the real envs (the data the
+    spec checks use without a probe catalog)."""
+    from ldm_core.envs import catalog_spaces
+    from ldm_core.envs.libraries import builtin_libraries
+
+    known = builtin_libraries()
+    for name in names or []:
+        if name not in known:
+            fail(f"NAMES: {name!r} is not a built-in library ({', '.join(sorted(known))})")
+    content = catalog_spaces.generate(names or list(known), log=console.print)
+    if write:
+        if names:  # the other libraries keep their stored spaces
+            content["libraries"] = {**catalog_spaces.builtin_spaces(), **content["libraries"]}
+        console.print(f"wrote {catalog_spaces.write(content)}")
+    print_json_line({lib: len(envs) for lib, envs in content["libraries"].items()})
+
+
 @env_app.command("check")
 def check_cmd(
     library: str = typer.Argument(..., help="built-in library name or an EnvLibrary YAML path"),
@@ -118,6 +140,18 @@ def bench_env_api(
     if quick:
         rtt_steps, batch_steps, ppo_steps, ppo_rounds = 2000, 100, 4096, 2
     print_json_line(run_env_api_bench(rtt_steps, batch_steps, ppo_steps, ppo_rounds, log=console.print))
+
+
+@bench_app.command("env-server")
+def bench_env_server(
+    steps: int = typer.Option(3000, help="single-env steps timed per round and side"),
+    connections: int = typer.Option(50, help="new connections timed per round and side"),
+    pairs: int = typer.Option(5, min=1, help="interleaved paired rounds"),
+) -> None:
+    """A TCP server's child process per connection vs the in-thread path it replaced: step round trip, connect."""
+    from ldm_core.bench.env_server import run_env_server_bench
+
+    print_json_line(run_env_server_bench(steps, connections, pairs, log=console.print))
 
 
 def register(app: typer.Typer) -> None:

@@ -4,7 +4,9 @@ local store, env ids against the library's env selection. Errors name the docume
 
 An env id is checked without importing the library: it must be one of the library's `envIds`, or match its
 `envPrefix` / `envRegex`, and not be excluded; where a probe catalog of the library is in a local store, it
-must be one of the envs that passed the probe. A library the check cannot see (an `EnvLibrary` applied to a
+must be one of the envs that passed the probe. A RefPolicyRun's candidate must be able to act in its env's
+spaces where they are known: the probe catalog's, else those the built-in catalog stores
+(`ldm_core.envs.catalog_spaces`). A library the check cannot see (an `EnvLibrary` applied to a
 cluster, or a catalog in S3) is left to the run, which names it.
 """
 
@@ -116,8 +118,15 @@ class _Checker:
             if cid not in known:
                 self.error(resource, f"{field}[{i}]", f"unknown candidate {cid!r}; known: {', '.join(known)}")
 
+    def builtin_spaces(self, library: str, env_id: str) -> dict | None:
+        """The stored spaces of a built-in library's env (not one the file redefines), or None."""
+        from ldm_core.envs.catalog_spaces import env_spaces
+
+        return None if library in self.given or library not in self.builtin else env_spaces(library, env_id)
+
     def acts(self, resource: Resource, cid: str, env: dict | None) -> None:
-        """Check that candidate `cid` can run on a probed env (its catalog record holds the spaces)."""
+        """Check that candidate `cid` can run on an env whose spaces are known (a probe catalog's record, else
+        the built-in catalog's stored spaces)."""
         from ldm_core.autorl.candidates import get_candidate, incompatibility
 
         if env is None or "action_space" not in env or "observation_space" not in env:
@@ -142,7 +151,7 @@ class _Checker:
             rs = r.spec
             lib, probed = self.library(r, "spec.library", rs.library, rs.storage)
             self.envs(r, [("spec.envId", rs.envId)], lib, probed)
-            self.acts(r, rs.candidate, (probed or {}).get(rs.envId))
+            self.acts(r, rs.candidate, (probed or {}).get(rs.envId) or self.builtin_spaces(rs.library, rs.envId))
         elif isinstance(r, PretrainJob) and r.spec.evaluation is not None:
             for i, ref in enumerate(r.spec.evaluation.envs):
                 name, sep, env_id = ref.partition("/")

@@ -134,6 +134,30 @@ def test_dry_run_rejects_a_candidate_that_cannot_act_in_the_known_action_space(t
     assert ldmctl(capsys, "apply", "-f", str(spec), "--local", "--dry-run") == (0, [])
 
 
+@pytest.mark.parametrize(
+    ("candidate", "env_id", "reason"),
+    [
+        ("C12", "CartPole-v1", "SAC needs Box actions, env has Discrete"),
+        ("C1", "Pendulum-v1", None),
+        ("C7", "MountainCarContinuous-v0", "env has Box"),
+        ("C14", "Acrobot-v1", "needs Box actions, env has Discrete"),
+    ],
+)
+def test_dry_run_knows_the_action_spaces_of_the_builtin_catalog(tmp_path, capsys, candidate, env_id, reason):
+    """Item 7, the rest: with no probe catalog in the store, C12 (SAC) on CartPole-v1 passed `--dry-run` — the
+    built-in catalog listed env ids, not spaces. It carries the spaces of its envs now (generated from the real
+    envs, tests/integration/test_catalog_spaces.py), so the pair is refused before anything runs."""
+    spec = tmp_path / "r.yaml"
+    spec.write_text(REFRUN.format(candidate=candidate, store=tmp_path / "empty-store").replace("CartPole-v1", env_id))
+    code, errors = ldmctl(capsys, "apply", "-f", str(spec), "--local", "--dry-run")
+    if reason is None:
+        assert (code, errors) == (0, [])
+    else:
+        assert code == 2 and len(errors) == 1, errors
+        assert f"RefPolicyRun/r: spec.candidate: {candidate} cannot run on {env_id}: " in errors[0]
+        assert reason in errors[0]
+
+
 def test_malformed_yaml_is_one_line_with_file_line_and_column(tmp_path, capsys):
     """Item 12: a YAML syntax error printed 8 lines of parser context."""
     spec = tmp_path / "bad.yaml"
