@@ -7,7 +7,7 @@ by path, so it never imports ``ldm_core``. Legacy gym APIs (0.21: ``done`` + ``s
 a client only ever sees Gymnasium 1.x semantics.
 
 Usage: ``server.py --fd N`` (serve one connection on an inherited socket) or ``server.py --listen tcp://HOST:PORT``
-(serve up to ``--max-connections`` connections, one thread each: the Kubernetes sidecar). ``--shm-fd M`` (with
+(serve up to ``--max-connections`` connections, each in a child process: the Kubernetes sidecar). ``--shm-fd M`` (with
 ``--fd``): the frames go through shared memory, the socket only rings (wire.SharedChannel). ``--spin-us N``: after
 each reply, poll for the next request for up to N µs before blocking (docs/env-protocol.md, "Waiting for a
 reply"). Limits against a hostile or broken peer (docs/env-protocol.md, "Limits"): ``--max-frame-mb``, and for TCP
@@ -23,14 +23,15 @@ handler for (docs/env-protocol.md, "Stopping").
 """
 
 import argparse
+import ctypes
 import importlib
 import mmap
 import os
 import re
 import signal
 import socket
+import struct
 import sys
-import threading
 import time
 import traceback
 
@@ -65,6 +66,9 @@ WATCH_TICK_S = 0.25  # how often the TCP server checks its connections' deadline
 STOP_SIGNALS = ("SIGTERM", "SIGINT")
 STOP_EXIT_CODE = 0  # a stop that was asked for and done (envs closed): a success, whichever signal asked
 STOP_GRACE_S = 3.0  # s a stopping TCP server gives its connections to close their envs
+EVICT_WAIT_S = 1.0  # s a newcomer waits for the process of the idle connection that gives way to be gone
+PR_SET_PDEATHSIG = 1  # prctl(2)
+_SERVER_PID = [None]  # set by a TCP server before it forks the children that serve its connections
 
 
 class EnvCallError(Exception):
@@ -184,12 +188,14 @@ class Session:
 
     # -- ops ---------------------------------------------------------------------------------------------------
     def op_hello(self, value):
-        """Versions, so the client can refuse an incompatible server."""
+        """Versions, so the client can refuse an incompatible server; the server's pid and the pid of the process
+        the envs run in (a TCP server's child serving this connection, else the server itself)."""
         info = {
             "protocol": wire.PROTOCOL_VERSION,
             "python": sys.version.split()[0],
             "numpy": np.__version__,
-            "pid": os.getpid(),
+            "pid": _SERVER_PID[0] or os.getpid(),
+            "env_pid": os.getpid(),
         }
         try:
             info["gym"] = "%s %s" % (self.api, _gym_module(self.api).__version__)
@@ -449,18 +455,16 @@ def _brief(value):
     return text if len(text) <= 80 else text[:77] + "..."
 
 
-def serve_connection(framed, defaults=None, slot=None):
+def serve_connection(framed, defaults=None, status=None):
     """Answer requests on one framed connection until 'close' or the peer goes away.
 
     A malformed request gets an error reply and the next one is served; a frame that loses the stream (over the
     limit, incomplete, a vanished peer) ends this connection only, with an error reply where the peer listens.
-    `slot` (TCP): the connection's `_Slot`, told when a request begins and when its reply is sent; once the
-    server has ended the connection (a request past its deadline, an idle connection giving way) nothing more is
-    sent on it.
+    `status` (TCP): the `_Status` of the child process serving the connection, told when a request begins and
+    when its reply is sent, so that the server can end a request past its deadline; it shuts the connection down
+    at the end (the server holds the socket too).
     """
     session = Session(defaults)
-    if slot is not None:
-        slot.session = session
     try:
         while True:
             try:
@@ -472,14 +476,16 @@ def serve_connection(framed, defaults=None, slot=None):
                 if not _send_quietly(framed, "error", _protocol_error(str(exc))):
                     return
                 continue
-            if slot is not None and not slot.begin(op):
-                return
+            if status is not None:
+                status.begin(op)
             reply_op, reply = session.handle(op, value)
-            sent = _reply(framed, reply_op, reply) if slot is None else slot.reply(framed, reply_op, reply)
+            sent = _reply(framed, reply_op, reply) if status is None else status.reply(framed, reply_op, reply)
             if not sent or op == "close":
                 return
     finally:
         session._close_envs()
+        if status is not None:
+            _shutdown(framed)
         framed.close()
 
 
@@ -539,136 +545,226 @@ def _signal_name(signum):
         return "signal %s" % signum
 
 
-class _Slot:
-    """One TCP connection and the slot it holds: what it is doing since when, so that the accepting thread can end
-    a request that outlives its deadline and make an idle connection give way to a newcomer.
-
-    Its lock orders the serving thread's replies and the server's ending of the connection: once ended, the
-    serving thread sends nothing more, and the slot is freed exactly once."""
-
-    def __init__(self, framed, slots):
-        self.framed = framed
-        self.session = None
-        self.worker = None
-        self.op = None  # the request being served, None while idle
-        self.since = time.monotonic()  # when that request began, or when the last reply went out
-        self._slots = slots
-        self._lock = threading.Lock()
-        self._ended = False
-        self._freed = False
-
-    def begin(self, op):
-        """A request arrived; False when the server has ended the connection meanwhile."""
-        with self._lock:
-            self.op, self.since = op, time.monotonic()
-            return not self._ended
-
-    def reply(self, framed, op, value):
-        """Send a request's reply unless the server ended the connection → whether it went out."""
-        with self._lock:
-            if self._ended:
-                return False
-            self.op = None
-            sent = _reply(framed, op, value)
-            self.since = time.monotonic()
-            return sent
-
-    def end(self, error, idle_only=False):
-        """End the connection with `error` as its last reply (only if idle, with `idle_only`) and free its slot;
-        its serving thread finds its socket shut and closes its envs. Whether this call ended it."""
-        with self._lock:
-            if self._ended or (idle_only and self.op is not None):
-                return False
-            self._ended = True
-            _send_quietly(self.framed, "error", error)
-        try:
-            self.framed.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        self.free()
-        return True
-
-    def free(self):
-        """Give the slot back (once)."""
-        with self._lock:
-            freed, self._freed = self._freed, True
-        if not freed:
-            self._slots.release()
+def _shutdown(framed):
+    """End the connection itself (its peer reads the end), whichever process still holds the socket."""
+    try:
+        framed.sock.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
 
 
-class _Connections:
-    """The TCP connections being served (their `_Slot`s), so that a stop can end them all, a request past its
-    deadline can be ended and an idle connection can give way to a newcomer."""
+class _Status:
+    """What the child process serving one TCP connection is doing, in memory it shares with the server: an
+    anonymous shared mapping made before the fork, so that nothing crosses as an object.
+
+    One word, written with one aligned 8-byte store so that the server never reads half of it: since when (µs
+    of the system-wide monotonic clock) × 16 + a code — 0 waiting for a request, 1 + the request's index in OPS
+    while it is served, REPLYING while its reply is sent. The server reads it to find a request past its
+    deadline or the connection idle the longest, and once the child is gone, whether it died in the middle of a
+    reply (then no other message can follow on the stream)."""
+
+    REPLYING = 15
+    _CODES = dict((op, i + 1) for i, op in enumerate(OPS))
+    _WORD = struct.Struct("=q")
 
     def __init__(self):
-        self._lock = threading.Lock()
-        self._open = []
+        self._mem = mmap.mmap(-1, self._WORD.size)
+        self._pack = self._WORD.pack_into
+        self._word = 0
+        self._set(0)
 
-    def add(self, slot):
-        """Track a connection before its worker starts."""
-        with self._lock:
-            self._open.append(slot)
+    def _set(self, code):
+        self._word = int(time.monotonic() * 1e6) * 16 + code
+        self._pack(self._mem, 0, self._word)
 
-    def discard(self, slot):
-        """Forget a connection whose worker is done (or that the server ended)."""
-        with self._lock:
-            if slot in self._open:
-                self._open.remove(slot)
+    def begin(self, op):
+        """A request `op` arrived (child side)."""
+        self._set(self._CODES.get(op, self.REPLYING - 1))
 
-    def end_overdue(self, step_timeout):
-        """End each connection whose reset/step/render has run longer than `step_timeout` s, and close its envs
-        (on a thread of their own: a hung env's close may hang too) → how many."""
-        now = time.monotonic()
-        with self._lock:
-            overdue = [s for s in self._open if s.op in TIMED_OPS and now - s.since > step_timeout]
-        ended = 0
-        for slot in overdue:
-            op = slot.op
-            message = (
-                "%r ran longer than the server's --step-timeout-s of %.1f s: its env was closed and this connection "
-                "ended; reconnect and make the env again" % (op, step_timeout)
-            )
-            if slot.end({"type": "StepTimeout", "traceback": "", "message": message}):
-                self.discard(slot)
-                ended += 1
-                if slot.session is not None:
-                    closer = threading.Thread(target=slot.session._close_envs)
-                    closer.daemon = True
-                    closer.start()
-                sys.stderr.write("ldm env server: %s\n" % message)
-        return ended
+    def reply(self, framed, op, value):
+        """Send a request's reply and record it (child side) → whether it went out."""
+        self._pack(self._mem, 0, self._word - self._word % 16 + self.REPLYING)  # since the request began
+        sent = _reply(framed, op, value)
+        self._set(0)
+        return sent
 
-    def evict_idle(self, max_connections):
-        """End the connection idle the longest, to free a slot for a newcomer → whether one was ended."""
-        with self._lock:
-            idle = sorted((s for s in self._open if s.op is None), key=lambda s: s.since)
-        for slot in idle:
-            message = (
-                "closed to serve a new connection: the env server serves at most --max-connections %d and this "
-                "one was idle the longest (%.1f s)" % (max_connections, time.monotonic() - slot.since)
-            )
-            if slot.end({"type": "ConnectionEvicted", "traceback": "", "message": message}, idle_only=True):
-                self.discard(slot)
-                return True
-        return False
+    def state(self):
+        """(the request being served or None while waiting, since when in monotonic seconds) (server side)."""
+        word = self._WORD.unpack_from(self._mem, 0)[0]
+        code = word % 16
+        op = None if code == 0 else OPS[code - 1] if code <= len(OPS) else "?"
+        return op, word // 16 / 1e6
 
-    def stop(self, grace):
-        """End every connection and wait up to `grace` seconds for their workers → how many there were.
+    def cut_mid_reply(self):
+        """Whether the child died while it sent a reply (server side, once the child is gone)."""
+        return self._WORD.unpack_from(self._mem, 0)[0] % 16 == self.REPLYING
 
-        A socket shut down ends its worker's wait for the next request (or its reply to the current one); the
-        worker then closes its envs itself, so no env is closed while another thread steps it."""
-        with self._lock:
-            serving = list(self._open)
-        for slot in serving:
+
+class _Child:
+    """One TCP connection and the child process that serves it (its env runs there, so that a request past its
+    deadline can be ended with the process, even one hung in C with the GIL held)."""
+
+    def __init__(self, framed):
+        self.framed = framed
+        self.status = _Status()
+        self.pid = None
+        self.ending = None  # the error its peer is told once the server ended it
+
+
+class _Children:
+    """The child processes serving TCP connections: at most `max_connections`, reaped between accepts; a
+    request past its deadline ends its child, and an idle child gives way to a newcomer.
+
+    The server keeps each connection's socket open until its child is gone, then tells the peer why the server
+    ended it (if it did), unless the child died in the middle of a reply."""
+
+    def __init__(self, max_connections):
+        self.max_connections = max_connections
+        self._by_pid = {}
+
+    def __len__(self):
+        return len(self._by_pid)
+
+    def start(self, framed, listener, defaults):
+        """Fork a child process that serves `framed` (raises OSError where the system refuses)."""
+        child = _Child(framed)
+        others = [c.framed for c in self._by_pid.values()]
+        server = os.getpid()
+        pid = os.fork()
+        if pid == 0:
+            _serve_in_child(child, server, listener, others, defaults)  # never returns
+        child.pid = pid
+        try:
+            os.setpgid(pid, pid)  # also done in the child: whichever runs first, its group exists before a kill
+        except OSError:
+            pass
+        self._by_pid[pid] = child
+
+    def reap(self):
+        """Collect the children that are gone and close their connections → how many."""
+        gone = 0
+        while self._by_pid:
             try:
-                slot.framed.sock.shutdown(socket.SHUT_RDWR)
+                pid, _ = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                break
+            if pid == 0:
+                break
+            child = self._by_pid.pop(pid, None)
+            if child is not None:
+                gone += 1
+                if child.ending is not None and not child.status.cut_mid_reply():
+                    _send_quietly(child.framed, "error", child.ending)
+                _shutdown(child.framed)
+                child.framed.close()
+        return gone
+
+    def _end(self, child, error, sig):
+        child.ending = error
+        try:
+            os.killpg(child.pid, sig)  # the child and what its env started
+        except OSError:
+            try:
+                os.kill(child.pid, sig)
             except OSError:
                 pass
+
+    def _wait_gone(self, child, seconds):
+        """Wait up to `seconds` for `child` to be reaped → whether it was."""
+        deadline = time.monotonic() + seconds
+        while child.pid in self._by_pid:
+            self.reap()
+            if child.pid not in self._by_pid or time.monotonic() > deadline:
+                break
+            time.sleep(0.005)
+        return child.pid not in self._by_pid
+
+    def end_overdue(self, step_timeout):
+        """Kill each child whose reset/step/render has run longer than `step_timeout` s (SIGKILL: its env may be
+        hung in C) → how many; its peer is told StepTimeout once it is reaped."""
+        now = time.monotonic()
+        ended = 0
+        for child in list(self._by_pid.values()):
+            op, since = child.status.state()
+            if child.ending is None and op in TIMED_OPS and now - since > step_timeout:
+                message = (
+                    "%r ran longer than the server's --step-timeout-s of %.1f s: the process its env ran in was "
+                    "ended and this connection closed; reconnect and make the env again" % (op, step_timeout)
+                )
+                self._end(child, {"type": "StepTimeout", "traceback": "", "message": message}, signal.SIGKILL)
+                sys.stderr.write("ldm env server: %s\n" % message)
+                ended += 1
+        return ended
+
+    def evict_idle(self):
+        """End the child idle the longest (SIGKILL: it is waiting for a request, so nothing is cut), to free a
+        slot for a newcomer → whether one is free now."""
+        idle = []
+        for child in self._by_pid.values():
+            op, since = child.status.state()
+            if op is None and child.ending is None:
+                idle.append((since, child))
+        if not idle:
+            return False
+        since, child = min(idle, key=lambda pair: pair[0])
+        message = (
+            "closed to serve a new connection: the env server serves at most --max-connections %d and this "
+            "one was idle the longest (%.1f s)" % (self.max_connections, time.monotonic() - since)
+        )
+        self._end(child, {"type": "ConnectionEvicted", "traceback": "", "message": message}, signal.SIGKILL)
+        self._wait_gone(child, EVICT_WAIT_S)
+        return len(self) < self.max_connections
+
+    def stop(self, grace):
+        """SIGTERM every child (each closes its envs), SIGKILL those left after `grace` s → how many there were."""
+        self.reap()
+        children = list(self._by_pid.values())
+        for child in children:
+            self._end(child, None, signal.SIGTERM)
         deadline = time.monotonic() + grace
-        for slot in serving:
-            if slot.worker.is_alive():
-                slot.worker.join(max(0.0, deadline - time.monotonic()))
-        return len(serving)
+        while self._by_pid and time.monotonic() < deadline:
+            if not self.reap():
+                time.sleep(0.02)
+        for child in list(self._by_pid.values()):
+            self._end(child, None, signal.SIGKILL)
+        for child in list(self._by_pid.values()):
+            self._wait_gone(child, 1.0)
+        return len(children)
+
+
+def _serve_in_child(child, server, listener, others, defaults):
+    """The forked child: serve one connection, then exit (never returns into the server's accept loop)."""
+    code = 0
+    try:
+        try:
+            os.setpgid(0, 0)
+        except OSError:
+            pass
+        _die_with(server)
+        listener.close()
+        for framed in others:  # the other connections' sockets: a copy held here would delay their end
+            framed.close()
+        serve_connection(child.framed, defaults, child.status)
+    except StopServer:
+        code = STOP_EXIT_CODE
+    except BaseException:
+        traceback.print_exc()
+        code = 1
+    finally:
+        try:
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+
+
+def _die_with(server):
+    """Have Linux kill this child when the server dies (even by SIGKILL, which no handler sees)."""
+    try:
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    except (OSError, AttributeError):  # not Linux: the server's stop still ends its children
+        return
+    if os.getppid() != server:  # the server died before the request was in place
+        os._exit(128 + signal.SIGKILL)
 
 
 class TcpLimits:
@@ -695,24 +791,30 @@ def _tcp_server(address, defaults, spin, limits):
         % (address, limits.max_connections, limits.max_frame)
     )
     sys.stderr.flush()
-    slots = threading.BoundedSemaphore(limits.max_connections)
-    connections = _Connections()
+    children = _Children(limits.max_connections)
+    _SERVER_PID[0] = os.getpid()
+    try:  # imported once here, not in every connection's child (hello and make need it)
+        _gym_module(defaults["api"])
+    except ImportError:  # hello reports it
+        pass
     try:
-        _accept_forever(listener, defaults, spin, limits, slots, connections)
+        _accept_forever(listener, defaults, spin, limits, children)
     except StopServer:
         listener.close()
-        ended = connections.stop(STOP_GRACE_S)
+        ended = children.stop(STOP_GRACE_S)
         sys.stderr.write("ldm env server: %d connection(s) ended\n" % ended)
         raise
 
 
-def _accept_forever(listener, defaults, spin, limits, slots, connections):
-    """Accept connections and serve each on a thread of its own, at most `limits.max_connections` at once: when
-    all are taken, the one idle the longest gives way, and a newcomer finding every one busy gets ServerBusy.
-    Between connections, every WATCH_TICK_S, end the requests past `limits.step_timeout`."""
+def _accept_forever(listener, defaults, spin, limits, children):
+    """Accept connections and serve each in a child process of its own, at most `limits.max_connections` at once:
+    when all are taken, the one idle the longest gives way, and a newcomer finding every one busy gets ServerBusy.
+    Between connections, every WATCH_TICK_S, reap the children that are gone and end the requests past
+    `limits.step_timeout`."""
     listener.settimeout(WATCH_TICK_S)
     while True:
-        connections.end_overdue(limits.step_timeout)
+        children.end_overdue(limits.step_timeout)
+        children.reap()
         try:
             conn, _ = listener.accept()
         except socket.timeout:
@@ -729,40 +831,23 @@ def _accept_forever(listener, defaults, spin, limits, slots, connections):
         except OSError:
             conn.close()
             continue
-        if not slots.acquire(blocking=False) and not (
-            connections.evict_idle(limits.max_connections) and slots.acquire(blocking=False)
-        ):
-            _send_quietly(
+        children.reap()
+        if len(children) >= limits.max_connections and not children.evict_idle():
+            _busy(
                 framed,
-                "error",
-                {
-                    "type": "ServerBusy",
-                    "traceback": "",
-                    "message": "the env server already serves %d connections (--max-connections), none of them idle"
-                    % limits.max_connections,
-                },
+                "the env server already serves %d connections (--max-connections), none of them idle"
+                % limits.max_connections,
             )
-            framed.close()
             continue
-        slot = _Slot(framed, slots)
-        slot.worker = threading.Thread(target=_serve_slot, args=(slot, defaults, connections))
-        slot.worker.daemon = True
-        connections.add(slot)
         try:
-            slot.worker.start()
-        except RuntimeError as exc:  # the system refuses another thread
-            connections.discard(slot)
-            slot.free()
-            _send_quietly(framed, "error", {"type": "ServerBusy", "traceback": "", "message": str(exc)})
-            framed.close()
+            children.start(framed, listener, defaults)
+        except OSError as exc:  # the system refuses another process
+            _busy(framed, "cannot serve another connection: %s" % exc)
 
 
-def _serve_slot(slot, defaults, connections):
-    try:
-        serve_connection(slot.framed, defaults, slot)
-    finally:
-        connections.discard(slot)
-        slot.free()
+def _busy(framed, message):
+    _send_quietly(framed, "error", {"type": "ServerBusy", "traceback": "", "message": message})
+    framed.close()
 
 
 def _spin_from_env():

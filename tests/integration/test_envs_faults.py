@@ -23,18 +23,22 @@ from ldm_core.envs.probe import probe_library
 from ldm_core.specs import parse_document
 
 FAULTY = textwrap.dedent('''
-    import os, time
+    import ctypes, os, time
     import gymnasium as gym
     import numpy as np
 
     class Faulty(gym.Env):
-        """Action 0: fine; 1: raises; 2: the process dies; 3: hangs."""
+        """Action 0: fine; 1: raises; 2: the process dies; 3: hangs; 4: hangs in C holding the GIL.
+        reset(options={"pid_file": path}) writes the pid of the process the env runs in."""
         observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        action_space = gym.spaces.Discrete(4)
+        action_space = gym.spaces.Discrete(5)
 
         def reset(self, *, seed=None, options=None):
             super().reset(seed=seed)
             self.t = 0
+            if options and options.get("pid_file"):
+                with open(options["pid_file"], "w") as f:
+                    f.write(str(os.getpid()))
             return np.zeros(2, np.float32), {}
 
         def step(self, action):
@@ -44,6 +48,8 @@ FAULTY = textwrap.dedent('''
                 os._exit(3)
             if action == 3:
                 time.sleep(120)
+            if action == 4:
+                ctypes.PyDLL(None).sleep(120)  # libc's sleep called with the GIL held: no thread of this process runs
             self.t += 1
             return np.full(2, self.t / 100, np.float32), 1.0, False, False, {"t": self.t}
 
@@ -72,7 +78,7 @@ def test_invalid_action_is_reported_and_the_env_keeps_serving(faulty, isolation)
     env = make_env(faulty, "Faulty-v0", isolation=isolation)
     try:
         env.reset(seed=0)
-        with pytest.raises(RemoteEnvError, match=r"invalid action: 7 is not in Discrete\(4\)"):
+        with pytest.raises(RemoteEnvError, match=r"invalid action: 7 is not in Discrete\(5\)"):
             env.step(7)
         with pytest.raises(RemoteEnvError, match="invalid action"):
             env.step(0.5)  # a float for a Discrete space is not silently truncated
@@ -178,10 +184,10 @@ def test_library_that_fails_to_install_is_reported_and_others_still_work(tmp_pat
     assert good["error"] is None and good["ok"] == 1
 
 
-def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty, start_tcp_server):
-    """Issue 28 item 3: two hung steps held both slots of a `--max-connections 2` TCP server forever. A request
-    that outlives `--step-timeout-s` is answered with an error, its env is closed and its slot is free again;
-    while both slots are busy (nobody idle to give way) a newcomer gets ServerBusy."""
+@pytest.fixture()
+def faulty_tcp(faulty, start_tcp_server):
+    """A TCP server of the faulty envs with `--max-connections 2 --step-timeout-s 3` → (its process, connect(timeout))
+    where connect gives a framed connection whose receives wait `timeout` s."""
     import socket
     import subprocess
 
@@ -195,18 +201,33 @@ def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty, start_tcp_
     )
     host, _, port = address[len("tcp://") :].rpartition(":")
 
-    def connect() -> wire.FramedSocket:
-        return wire.FramedSocket(socket.create_connection((host, int(port)), timeout=5), timeout=20)
+    def connect(timeout: float) -> wire.FramedSocket:
+        return wire.FramedSocket(socket.create_connection((host, int(port)), timeout=5), timeout=timeout)
 
-    def call(framed: wire.FramedSocket, op: str, value=None):
-        framed.send(op, value)
-        return framed.recv()
+    return proc, connect
+
+
+def _call(framed, op: str, value=None):
+    framed.send(op, value)
+    return framed.recv()
+
+
+def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty_tcp):
+    """Issue 28 item 3: two hung steps held both slots of a `--max-connections 2` TCP server forever. A request
+    that outlives `--step-timeout-s` is answered with an error, its env is closed and its slot is free again;
+    while both slots are busy (nobody idle to give way) a newcomer gets ServerBusy."""
+    from ldm_core.envs import wire
+
+    proc, connect_for = faulty_tcp
+
+    def connect():
+        return connect_for(20)
 
     time.sleep(0.3)  # the readiness probe's connection has been served and released
     hung = [connect() for _ in range(2)]
     for framed in hung:
-        assert call(framed, "make", {"env_id": "Faulty-v0"})[0] == "ok"
-        assert call(framed, "reset", {"seed": 0})[0] == "ok"
+        assert _call(framed, "make", {"env_id": "Faulty-v0"})[0] == "ok"
+        assert _call(framed, "reset", {"seed": 0})[0] == "ok"
     start = time.monotonic()
     for framed in hung:
         framed.send("step", 3)  # sleeps for 120 s
@@ -222,9 +243,49 @@ def test_a_hung_step_past_the_servers_deadline_frees_its_slot(faulty, start_tcp_
             framed.recv()
     assert time.monotonic() - start < 10
     fresh = connect()
-    assert call(fresh, "make", {"env_id": "Faulty-v0"})[0] == "ok"
-    assert call(fresh, "reset", {"seed": 0})[0] == "ok"
-    assert call(fresh, "step", 0)[0] == "ok"
+    assert _call(fresh, "make", {"env_id": "Faulty-v0"})[0] == "ok"
+    assert _call(fresh, "reset", {"seed": 0})[0] == "ok"
+    assert _call(fresh, "step", 0)[0] == "ok"
+    assert proc.poll() is None
+
+
+def test_a_step_hung_in_c_is_ended_with_the_process_its_env_runs_in(faulty_tcp, tmp_path):
+    """Issue 28 item 3, the rest: an env that hangs in C with the GIL held (a simulator's native call) froze a
+    server whose connections were threads of its own — no newcomer was answered, no deadline was enforced, and
+    the hung step went on after its StepTimeout. Each TCP connection is served by a child process of its own: the
+    server answers others meanwhile, and at the deadline kills that process (its env with it), frees the slot
+    and answers the hung request with StepTimeout."""
+    from ldm_core.envs import wire
+
+    proc, connect_for = faulty_tcp
+
+    def connect():
+        return connect_for(5)
+
+    pid_file = tmp_path / "env.pid"
+    hung = connect()
+    assert _call(hung, "make", {"env_id": "Faulty-v0"})[0] == "ok"
+    assert _call(hung, "reset", {"seed": 0, "options": {"pid_file": str(pid_file)}})[0] == "ok"
+    env_pid = int(pid_file.read_text())
+    assert env_pid != proc.pid  # the env runs in a process of its own
+    start = time.monotonic()
+    hung.send("step", 4)
+    time.sleep(1.0)  # the step is running, holding its process's GIL
+    other = connect()
+    assert _call(other, "hello")[0] == "ok"  # the server answers meanwhile
+    op, error = hung.recv()
+    assert op == "error" and error["type"] == "StepTimeout", error
+    assert time.monotonic() - start < 10
+    with pytest.raises(wire.ConnectionLost):
+        hung.recv()
+    deadline = time.monotonic() + 5
+    while os.path.exists(f"/proc/{env_pid}") and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not os.path.exists(f"/proc/{env_pid}"), "the process of the hung env is still there"
+    assert _call(other, "make", {"env_id": "Faulty-v0"})[0] == "ok"  # the other connection is untouched
+    assert _call(other, "reset", {"seed": 0})[0] == "ok" and _call(other, "step", 0)[0] == "ok"
+    fresh = connect()  # the hung connection's slot is free again
+    assert _call(fresh, "hello")[0] == "ok"
     assert proc.poll() is None
 
 
