@@ -23,9 +23,11 @@ from ldm_core.errors import PermanentError
 from ldm_core.kube import manifests
 from ldm_core.kube.lifecycle import attempt_of, phase_conditions
 from ldm_core.kube.settings import ClusterSettings
+from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import Unit, store_of
 from ldm_core.specs import PretrainJob, SpecError, parse_document
+from ldm_core.storage import StorageError
 from ldm_operator import kube, planning
 
 EventFn = Callable[[str, str, str], None]  # (type, reason, message)
@@ -167,6 +169,11 @@ def run_pass(
         return Outcome("Failed", "", "InvalidSpec", str(exc))
     except Rejected as exc:
         return Outcome("Failed", "", "Rejected", str(exc))
+    if step.phase == "Succeeded" and (body.get("status") or {}).get("phase") != "Succeeded":
+        try:  # the dead leases of its done units (a worker killed with -9), which no later pass visits
+            clear_dead(store_of(resource.spec.storage))
+        except StorageError as exc:
+            event("Warning", "LeasesNotCleared", f"dead leases of done units stay: {exc}")
     extra = dict(step.status)
     if isinstance(resource, PretrainJob):
         if pytorchjobs:

@@ -740,3 +740,27 @@ def test_api_server_rejection_is_failed_rejected_and_not_retried(cluster: Cluste
     # resource as it was then) reached the create too; never again once the verdict is in status.
     assert len(set(attempts)) == 1 and len(attempts) <= 2
     assert children(cluster, "batch/v1", "Job", run) == []
+
+
+def test_dead_leases_of_done_units_are_cleared_when_a_resource_succeeds(
+    cluster: Cluster, operator: Operator, tmp_path: Path
+):
+    """Issue 28 item 13, the operator's part: a unit whose worker was killed with -9 after it wrote its result
+    leaves a dead lease that no resume visits (the unit is done). The local executor cleared them after a run
+    that succeeded; the operator did not. The pass in which a resource turns Succeeded clears them too."""
+    from ldm_core.layout import catalog_key, lease_key
+    from ldm_core.leases import LeaseRecord
+    from ldm_core.storage import LocalStore
+
+    store = LocalStore(tmp_path / "store")
+    spec = {"envIds": ["CartPole-v1"], "storage": {"uri": store.uri}}
+    envs = [{"id": "CartPole-v1", "ok": True}]
+    store.put_json(catalog_key("done-lib"), {"library": "done-lib", "spec": spec, "envs": envs, "error": None})
+    expired = LeaseRecord(
+        unit=catalog_key("done-lib"), owner="gone:1", token="t", expires=time.time() - 60, acquired=time.time() - 120
+    )
+    store.put_bytes(lease_key(catalog_key("done-lib")), expired.encode())
+    lib = cluster.create(resource("EnvLibrary", "done-lib", spec))
+    wait_for("phase Succeeded", lambda: phase_of(cluster, lib, "Succeeded"))
+    assert not children(cluster, "batch/v1", "Job", lib)  # nothing ran: the unit was done
+    wait_for("the dead lease cleared", lambda: not store.exists(lease_key(catalog_key("done-lib"))) or None)
