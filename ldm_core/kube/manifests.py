@@ -57,16 +57,21 @@ def unit_label(unit_key: str) -> str:
     return f"{dns_slug(unit_key, 52)}-{short_digest(unit_key, 10)}"
 
 
-def child_name(kind: str, parent: str, unit_key: str, attempt: int, limit: int = NAME_LIMIT) -> str:
-    """Deterministic name of attempt `attempt` of a unit of the `kind` resource `parent`.
+def child_name(
+    kind: str, parent: str, unit_key: str, attempt: int, limit: int = NAME_LIMIT, owner_uid: str = ""
+) -> str:
+    """Deterministic name of attempt `attempt` of a unit of the `kind` resource `parent` (of uid `owner_uid`).
 
     `<kind prefix>-<parent>-<unit>-<digest>-<attempt>`, at most `limit` characters: a DNS-1035 label (starts
     with a letter), so it is valid for Jobs (≤ 63: the Job controller copies it into the pods'
     `batch.kubernetes.io/job-name` label) and for Kubeflow PyTorchJobs (whose webhook requires DNS-1035).
-    The digest covers the kind, the parent and the unit key, so truncation never makes two names equal.
+    The digest covers the kind, the parent and the unit key, so truncation never makes two names equal, and the
+    owner's uid: a resource deleted and created again under the same name is a new object (a new uid) whose children
+    must not meet the old one's, still there while the garbage collector works (or for good with
+    `--cascade=orphan`), with a 409.
     """
     prefix = KIND_PREFIX.get(kind) or dns_slug(kind, 8)
-    tail = f"-{short_digest(f'{kind}/{parent}/{unit_key}', 8)}-{attempt}"
+    tail = f"-{short_digest(f'{kind}/{parent}/{unit_key}' + (f'/{owner_uid}' if owner_uid else ''), 8)}-{attempt}"
     room = limit - len(prefix) - len(tail) - 2
     parent_part = dns_slug(parent, max(1, room * 3 // 5))
     unit_part = dns_slug(unit_key, max(1, room - len(parent_part)))
@@ -78,10 +83,12 @@ def child_resource_name(owner: dict[str, Any], name: str) -> str:
 
     The planner names a reference run by its content (library, env, candidate, seed, budget), so two sweeps
     can plan the same run; the object's name also carries its owner, so the second sweep creates its own
-    instead of meeting the first sweep's object (409) and waiting for a child it does not own.
+    instead of meeting the first sweep's object (409) and waiting for a child it does not own; and its owner's
+    uid, as `child_name`.
     """
     parent = owner["metadata"]["name"]
-    digest = short_digest(f"{owner['kind']}/{parent}/{name}", 10)
+    uid = owner["metadata"].get("uid")
+    digest = short_digest(f"{owner['kind']}/{parent}/{name}" + (f"/{uid}" if uid else ""), 10)
     return f"{dns_slug(parent, 20)}-{dns_slug(name, NAME_LIMIT - 20 - 12)}-{digest}"
 
 
@@ -133,7 +140,7 @@ def child_metadata(
     if queue:
         labels[QUEUE_LABEL] = queue
     out: dict[str, Any] = {
-        "name": child_name(owner["kind"], meta["name"], unit_key, attempt, name_limit),
+        "name": child_name(owner["kind"], meta["name"], unit_key, attempt, name_limit, meta.get("uid", "")),
         "labels": labels,
         "annotations": {"ldm.dev/unit-key": unit_key},
     }

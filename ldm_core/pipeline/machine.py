@@ -45,6 +45,11 @@ Phase = Literal["Pending", "Running", "Succeeded", "Failed"]
 TERMINAL = ("Succeeded", "Failed")
 
 
+class LibraryNotFound(SpecError):
+    """An `Observed.library` lookup found no EnvLibrary of that name where one may still appear (a cluster: it may
+    be applied after the resource naming it): the step is Pending with reason LibraryNotFound, not Failed."""
+
+
 # --- actions ------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunUnit:
@@ -653,8 +658,11 @@ STEPS: dict[str, Callable[[Any, Observed], Step]] = {
 
 def step(resource: Resource, obs: Observed) -> Step:
     """One step of `resource`'s state machine; an invalid spec (unknown library, candidate or env: a SpecError)
-    becomes Failed with reason InvalidSpec and the message naming the field."""
+    becomes Failed with reason InvalidSpec and the message naming the field; a library that may yet be applied
+    (`LibraryNotFound`) leaves it Pending."""
     try:
         return STEPS[resource.kind](resource, obs)
+    except LibraryNotFound as exc:
+        return Step("Pending", "LibraryNotFound", f"{exc}; waiting for it to be applied")
     except SpecError as exc:
         return Step("Failed", "InvalidSpec", str(exc))

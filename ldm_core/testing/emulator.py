@@ -87,6 +87,8 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
         self.counts: collections.Counter[str] = collections.Counter()
         self.counts_by_plural: collections.Counter[tuple[str, str]] = collections.Counter()
         self.revision = 0  # the last resourceVersion given out (one counter for all kinds, as etcd's)
+        self.list_delay: dict[str, float] = {}  # plural → seconds a LIST of it takes (a slow first list)
+        self.epoch = 0  # bumped by `expire`: the watches opened before answer 410 Gone
         buses: Any = self._buses  # kmock's defaultdict of buses, one per resource, made on first use
         buses.default_factory = lambda: _VersionedBus(self)
 
@@ -125,7 +127,42 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
                 meta.setdefault("namespace", request.namespace)
             meta.setdefault("uid", str(uuid.uuid4()))
             meta.setdefault("creationTimestamp", dt.datetime.now(dt.UTC).isoformat(timespec="seconds"))
+            meta["generation"] = 1
+        elif request.action == kmock.action.UPDATE and isinstance(request.data, dict) and not request.subresource:
+            self._bump_generation(request)
         return await super()._handle(request)
+
+    def _bump_generation(self, request: Any) -> None:
+        # The API server's rule: metadata.generation grows by one on every change of the spec, never on status or
+        # metadata; a client cannot set it.
+        request.data.get("metadata", {}).pop("generation", None)
+        key = (request.resource, request.namespace, request.name)
+        current = self._objects[key].raw if key in self._objects and not self._objects[key].deleted else None
+        spec = request.data.get("spec")
+        if current is None or not isinstance(spec, dict):
+            return
+        old = current.get("spec") or {}
+        if any(old.get(k) != v for k, v in spec.items()):
+            generation = int((current.get("metadata") or {}).get("generation") or 1) + 1
+            request.data.setdefault("metadata", {})["generation"] = generation
+
+    async def vanish(self, plural: str, name: str) -> None:
+        """Delete an object without a watch event: what a watch down while it was deleted never sees."""
+        async with self._lock:
+            for key in list(self._objects):
+                if key[0].plural == plural and key[2] == name and not self._objects[key].deleted:
+                    self._objects[key].delete()
+                    self.revision += 1
+
+    async def expire(self) -> None:
+        """Forget the watch history (as etcd's compaction does): every open watch ends with 410 Gone, and one that
+        resumes from an older resourceVersion gets 410 too (the client lists again)."""
+        async with self._lock:
+            self.epoch += 1
+            for bus in list(self._buses.values()):
+                cast(_VersionedBus, bus).evicted = self.revision
+        for bus in list(self._buses.values()):
+            await Bus.put(bus, {"type": "EXPIRED"})  # wakes the open streams; not numbered, never sent
 
     def _KubernetesEmulator__get_obj(self, request: Any, strict: bool) -> Any:
         # kmock finds the one object of a GET, create, patch or delete by scanning every object it stores (its
@@ -137,6 +174,9 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
         return super()._KubernetesEmulator__get_obj(request, strict)  # type: ignore[misc]
 
     async def _serve_list(self, request: Any) -> Any:
+        delay = self.list_delay.get(request.resource.plural if request.resource else "", 0.0)
+        if delay:
+            await asyncio.sleep(delay)
         # kmock answers resourceVersion "..."; the current one lets the client's watch resume from the list
         revision = self.revision  # read first: events after it may also be in the list, none are lost
         out: Any = await super()._serve_list(request)
@@ -154,20 +194,25 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
             return
         yield b""
         bus = cast(_VersionedBus, self._buses[request.resource])
+        epoch = self.epoch
         async with self._lock:  # kmock publishes under this lock: nothing slips between the history and the mark
             marker = await bus.mark()
             missed = [event for revision, event in bus.history if revision > int(since)]
             gone = int(since) < bus.evicted
+        status = {"kind": "Status", "apiVersion": "v1", "status": "Failure", "reason": "Expired", "code": 410}
+        expired = {"type": "ERROR", "object": {**status, "message": f"too old resource version: {since}"}}
         try:
             if gone:
-                status = {"kind": "Status", "apiVersion": "v1", "status": "Failure", "reason": "Expired", "code": 410}
-                yield {"type": "ERROR", "object": {**status, "message": f"too old resource version: {since}"}}
+                yield expired
                 return
             for event in missed:
                 if self._watched(request, event):
                     yield event
             async for event in bus.stream(since=marker):
-                if self._watched(request, event):
+                if self.epoch != epoch:
+                    yield expired
+                    return
+                if event.get("type") != "EXPIRED" and self._watched(request, event):
                     yield event
         finally:
             await bus.unmark(marker)
@@ -237,6 +282,16 @@ class Cluster:
 
     def delete(self, obj: dict[str, Any]) -> None:
         self.request("DELETE", f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}")
+
+    def patch(self, obj: dict[str, Any], patch: dict[str, Any]) -> dict[str, Any]:
+        """A merge patch of the object itself (its spec or metadata)."""
+        path = f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}"
+        return cast(dict[str, Any], self.request("PATCH", path, patch, "application/merge-patch+json"))
+
+    def on_loop(self, coro: Any) -> Any:
+        """Run a coroutine (of the emulator's) on the emulator's event loop; its result."""
+        assert self._loop is not None
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(30)
 
     def patch_status(self, obj: dict[str, Any], status: dict[str, Any]) -> None:
         path = f"{_collection(obj['apiVersion'], obj['kind'])}/{obj['metadata']['name']}/status"

@@ -8,6 +8,9 @@ burst of child events costs one or two passes, not one each. `wake(key, delay)` 
 Knows nothing of Kubernetes: a key is any string (the operator uses resource uids), `run(key)` does the work
 and returns the delay of the next wake-up it wants (None for none). An exception in `run` is logged and the
 resource retried after `error_backoff_s`.
+
+Created `held`, it queues marks but runs no pass until `release()`: the operator holds its passes until every
+watch has listed (a pass before then would read a registry that lacks what is not listed yet).
 """
 
 from __future__ import annotations
@@ -27,8 +30,9 @@ RunFn = Callable[[str], float | None]
 class Dispatcher:
     """Runs `run(key)` for dirty keys in `workers` threads, one pass per key at a time, coalescing marks."""
 
-    def __init__(self, run: RunFn, workers: int = 4, error_backoff_s: float = 5.0) -> None:
+    def __init__(self, run: RunFn, workers: int = 4, error_backoff_s: float = 5.0, held: bool = False) -> None:
         self._run = run
+        self._held = held
         self._workers = workers
         self._error_backoff_s = error_backoff_s
         self._cond = threading.Condition()
@@ -60,6 +64,18 @@ class Dispatcher:
         for t in self._threads:
             t.join(timeout)
         self._threads.clear()
+
+    def release(self) -> None:
+        """Start running passes (of a dispatcher created `held`)."""
+        with self._cond:
+            self._held = False
+            self._cond.notify_all()
+
+    @property
+    def held(self) -> bool:
+        """Whether passes are held back (`release` not called yet)."""
+        with self._cond:
+            return self._held
 
     def mark(self, key: str) -> None:
         """`key` needs a pass: queue it, or (while its pass runs) make one more pass after it."""
@@ -113,7 +129,7 @@ class Dispatcher:
     def _work(self) -> None:
         while True:
             with self._cond:
-                while not self._queue and not self._stopping:
+                while (self._held or not self._queue) and not self._stopping:
                     self._cond.wait()
                 if self._stopping:
                     return

@@ -167,6 +167,17 @@ def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
     return [o for o in items if controlled_by(o, meta["uid"])]
 
 
+def served(group: str, version: str, plural: str) -> bool:
+    """Whether the API server serves `plural` of `group/version` (its CRD is installed), from API discovery."""
+    try:
+        found = _objects().get_api_resources(group, version, _request_timeout=timeout())
+    except kubernetes.client.ApiException as exc:
+        if exc.status == 404:
+            return False
+        raise
+    return any(r.name == plural for r in (found.resources or []))
+
+
 def post_event(body: dict[str, Any], type_: str, reason: str, message: str) -> None:
     """Post a core/v1 Event about an LDM resource (what `kubectl describe` shows), as Kopf's `kopf.event` would;
     the event-driven passes run outside Kopf's handler context, where `kopf.event` has no queue to post to."""

@@ -14,20 +14,21 @@ from ldm_core import layout
 from ldm_core.kube import manifests
 from ldm_core.kube.lifecycle import decide
 from ldm_core.kube.settings import ClusterSettings
-from ldm_core.pipeline.machine import UnitState
-from ldm_core.specs import EnvLibrary, PretrainJob, SpecError, parse_document
+from ldm_core.pipeline.machine import LibraryNotFound, UnitState
+from ldm_core.specs import EnvLibrary, PretrainJob, parse_document
 from ldm_core.storage import ObjectNotFound, open_store
 
 
 def resolve_library(name: str, applied: dict[str, Any] | None) -> EnvLibrary:
-    """The EnvLibrary applied in the namespace, else the built-in catalog's definition of `name`."""
+    """The EnvLibrary applied in the namespace, else the built-in catalog's definition of `name`; neither:
+    `LibraryNotFound` (the resource waits, Pending: the library may be applied after it)."""
     if applied is not None:
         return parse_document(applied, f"EnvLibrary/{name}")  # type: ignore[return-value]
     from ldm_core.envs.libraries import builtin_libraries
 
     builtin = builtin_libraries()
     if name not in builtin:
-        raise SpecError(
+        raise LibraryNotFound(
             f"spec.library: no EnvLibrary {name!r} in the namespace or the built-in catalog "
             f"({', '.join(sorted(builtin))})"
         )

@@ -69,6 +69,12 @@ def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
     out["conditions"] = phase_conditions(
         list(status.get("conditions") or []), outcome.phase, outcome.reason, outcome.message
     )
+    # Pending has no condition of its own: what it waits for (LibraryNotFound, a sweep) is `status.waiting`, removed
+    # (a merge patch's null) once it waits no more
+    waiting = {"reason": outcome.reason, "message": outcome.message}
+    out["waiting"] = waiting if outcome.phase == "Pending" and outcome.reason else None
+    if out["waiting"] is None and "waiting" not in status:
+        del out["waiting"]
     out.update(outcome.extra)
     return out
 

@@ -146,6 +146,18 @@ class Registry:
                 self._children.pop(key, None)
         return key[1]
 
+    def relisted(self, kind: str, uids: set[str]) -> tuple[list[Body], list[str]]:
+        """A list of `kind` held `uids`: forget every resource and child of that kind not among them (deleted while
+        the watch was down: no DELETED event ever comes for it). Returns (the resources dropped, the owners of the
+        children dropped)."""
+        with self._lock:
+            gone = [b for uid, b in self._resources.items() if b["kind"] == kind and uid not in uids]
+            ghosts = [uid for uid, (k, _) in self._child_owner.items() if k == kind and uid not in uids]
+        for body in gone:
+            self.drop_resource(body)
+        owners = [self.drop_child({"metadata": {"uid": uid}}) for uid in ghosts]
+        return gone, [o for o in dict.fromkeys(owners) if o]
+
     def children(self, kind: str, owner: str) -> list[Body]:
         """The children of `kind` owned by the resource with uid `owner` (a snapshot)."""
         with self._lock:

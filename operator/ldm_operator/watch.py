@@ -16,15 +16,30 @@ It asks for a delayed wake-up when time alone changes something: a retry's backo
 past the stuck grace period (its pods are then looked at), a running PretrainJob's progress in storage, and a
 slow resync of every unfinished resource (`operator_resync_s`) as a safety net. Event handlers, unlike Kopf's
 timers, put no finalizer on the resources.
+
+Rules of the API server and the garbage collector this module keeps (issue 31):
+
+- no pass before every watch has listed (`FirstLists`): a sweep stepped before its applied EnvLibrary is listed
+  would meet the built-in one of that name, or none; a unit whose Job is not listed yet would be POSTed again;
+- a resource being deleted (`metadata.deletionTimestamp`: under foreground deletion it stays while the garbage
+  collector deletes its children, each DELETED waking it) gets no pass: nothing is created for it;
+- a list that lacks what the registry holds (a relist after 410 Gone: what was deleted in the gap never gets a
+  DELETED event) drops it (`streams`, `Registry.relisted`); a status write answered 404 drops the resource;
+- what is a change of a resource is a new `metadata.generation` (the API server bumps it on every spec change,
+  never on status); a finished resource (Succeeded/Failed) whose generation is past its `status.observedGeneration`
+  gets passes again.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import logging
+import threading
+from collections.abc import Callable
 from typing import Any, cast
 
 import kopf
+import kubernetes
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.lifecycle import retry_due_s, timestamp, waiting_unready
@@ -32,7 +47,7 @@ from ldm_core.kube.manifests import LABEL_OWNER_UID
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.pipeline.machine import TERMINAL
 from ldm_core.specs import API_GROUP, API_VERSION
-from ldm_operator import kube
+from ldm_operator import kube, streams
 from ldm_operator.dispatcher import Dispatcher
 from ldm_operator.planning import UnitStates
 from ldm_operator.reconcile import Outcome, run_pass, status_of
@@ -40,6 +55,9 @@ from ldm_operator.registry import REGISTRY, Body
 
 log = logging.getLogger("ldm_operator.watch")
 CHILD_KINDS = {kind: kube.PLURALS[kind] for kind in ("Job", "PyTorchJob")}
+KIND_OF_PLURAL = {plural: kind for kind, (_, _, plural) in kube.PLURALS.items()}
+PLURAL_OF_KIND = {kind: plural for plural, kind in KIND_OF_PLURAL.items()}
+CHILD_PLURALS = {plural for _, _, plural in CHILD_KINDS.values()}
 
 SETTINGS = ClusterSettings.from_env()
 DISPATCHER: Dispatcher | None = None
@@ -71,6 +89,95 @@ def _phase(body: Body | None) -> str:
     return str(((body or {}).get("status") or {}).get("phase") or "")
 
 
+def deleting(body: Body) -> bool:
+    """Whether the object is being deleted (it has a `metadata.deletionTimestamp`): a controller creates nothing
+    for it."""
+    return bool((body.get("metadata") or {}).get("deletionTimestamp"))
+
+
+def finished(body: Body, status: Body) -> bool:
+    """Whether a resource needs no more passes: its phase is final for the generation it has (`status` as it stands,
+    `Registry.status`). A spec change (a new `metadata.generation`) of a finished resource is acted on."""
+    generation = body["metadata"].get("generation")
+    seen = status.get("observedGeneration")
+    return status.get("phase") in TERMINAL and (generation is None or seen is None or seen == generation)
+
+
+class FirstLists:
+    """Holds the dispatcher until every watch has listed and every listed object is in the registry.
+
+    Kopf holds back only the handlers of kinds with an index; ours would otherwise step a sweep before its applied
+    EnvLibrary is listed. A stream's list is over when `streams` says so (with the uids it held); the handlers of
+    the listed objects may still be running then, so each object the handlers have put is counted too."""
+
+    def __init__(self, plurals: set[str], release: Callable[[], None]) -> None:
+        self._lock = threading.Lock()
+        self._waiting = set(plurals)  # streams whose first list is not over
+        self._handled: dict[str, set[str]] = {p: set() for p in plurals}  # uids put before the list's end
+        self._pending: dict[str, set[str]] = {}  # listed uids not put yet
+        self._release: Callable[[], None] | None = release
+
+    def handled(self, plural: str, uid: str) -> None:
+        """A handler has put (or dropped) the object `uid` of `plural`."""
+        with self._lock:
+            if self._release is None:
+                return
+            if plural in self._pending:
+                self._pending[plural].discard(uid)
+            elif plural in self._handled:
+                self._handled[plural].add(uid)
+        self._check()
+
+    def listed(self, plural: str, uids: set[str]) -> None:
+        """The first list of `plural` is over; it held `uids`."""
+        with self._lock:
+            if self._release is None or plural not in self._waiting:
+                return
+            self._waiting.discard(plural)
+            self._pending[plural] = uids - self._handled.pop(plural, set())
+        self._check()
+
+    def _check(self) -> None:
+        with self._lock:
+            release = self._release
+            if release is None or self._waiting or any(self._pending.values()):
+                return
+            self._release = None
+        log.info("every watch has listed: passes start")
+        release()
+
+
+FIRST_LISTS: FirstLists | None = None
+
+
+def _handled(body: Body) -> None:
+    if FIRST_LISTS is not None:
+        FIRST_LISTS.handled(PLURAL_OF_KIND.get(body.get("kind", ""), ""), body["metadata"].get("uid", ""))
+
+
+def _selected(plural: str, body: Body) -> bool:
+    """Whether the handlers see a listed object: a child only with its owner-uid label (the API server selects on
+    it; a client-side filter of Kopf's drops what a server that ignores the selector would send anyway)."""
+    return plural not in CHILD_PLURALS or LABEL_OWNER_UID in ((body.get("metadata") or {}).get("labels") or {})
+
+
+def on_listed(plural: str, uids: set[str]) -> None:
+    """A (re)list of `plural` is over: the first one may release the passes; every one drops the registry's ghosts
+    of that kind and wakes their owners."""
+    kind = KIND_OF_PLURAL.get(plural)
+    if kind is None:
+        return
+    gone, owners = REGISTRY.relisted(kind, uids)
+    for body in gone:
+        log.info("%s/%s is gone (not in the list after a watch restart)", kind, body["metadata"]["name"])
+        if DISPATCHER is not None:
+            DISPATCHER.forget(body["metadata"]["uid"])
+    for owner in owners:
+        _mark(owner)
+    if FIRST_LISTS is not None:
+        FIRST_LISTS.listed(plural, uids)
+
+
 def dependents(kind: str, namespace: str, name: str) -> list[str]:
     """Uids of the resources whose pass reads the LDM resource `kind/name`: PretrainJobs curating a sweep, sweeps
     and runs using a library (an applied EnvLibrary replaces the built-in one of that name)."""
@@ -99,10 +206,11 @@ async def on_resource(event: kopf.RawEvent, **_: Any) -> None:
         changed, old = True, body
     else:
         old = REGISTRY.put_resource(body)
-        changed = old is None or old.get("spec") != body.get("spec")
+        changed = old is None or old["metadata"].get("generation") != meta.get("generation")
         if changed:
             _mark(meta["uid"])
     owner = REGISTRY.drop_child(body) if event["type"] == "DELETED" else REGISTRY.put_child(body)[0]
+    _handled(body)
     if changed or _phase(old) != _phase(body):
         _mark_readers(body, owner)
     if body["kind"] == "EnvLibrary" and changed:
@@ -129,8 +237,10 @@ async def on_child(event: kopf.RawEvent, **_: Any) -> None:
     body = cast(Body, event["object"])
     if event["type"] == "DELETED":
         _mark(REGISTRY.drop_child(body))
+        _handled(body)
         return
     owner, changed = REGISTRY.put_child(body)
+    _handled(body)
     if owner and changed:  # a re-listed, unchanged child (after a watch reconnect) changes nothing
         _mark(owner)
 
@@ -161,14 +271,14 @@ def next_wake_s(
 def reconcile(uid: str) -> float | None:
     """One pass of the resource `uid` from the registry; writes status only when it changes."""
     body = REGISTRY.resource(uid)
-    if body is None or _phase(body) in TERMINAL:
+    if body is None or deleting(body):
         return None
 
     def event(type_: str, reason: str, message: str) -> None:
         kube.post_event(body, type_, reason, message)
 
     status = REGISTRY.status(body)
-    if status.get("phase") in TERMINAL:
+    if finished(body, status):
         return None
     created: list[Body] = []
 
@@ -189,9 +299,18 @@ def reconcile(uid: str) -> float | None:
         outcome.message,
     )
     if any(status.get(k) != v for k, v in new.items()):
-        updated = kube.patch_status(body, new)
+        try:
+            updated = kube.patch_status(body, new)
+        except kubernetes.client.ApiException as exc:
+            if exc.status != 404:
+                raise
+            log.info("%s/%s is gone (404 on its status): forgotten", body["kind"], body["metadata"]["name"])
+            REGISTRY.drop_resource(body)
+            return None
         REGISTRY.put_resource(updated)
         REGISTRY.wrote_status(uid, new)
+        if updated["metadata"].get("generation") != body["metadata"].get("generation"):
+            return 0.0  # the spec changed during this pass; its watch event will find the registry up to date
         if status.get("phase") != outcome.phase:
             _mark_readers(updated, REGISTRY.put_child(updated)[0])
             event("Warning" if outcome.phase == "Failed" else "Normal", outcome.phase, outcome.message or outcome.phase)
@@ -212,14 +331,24 @@ def reconcile(uid: str) -> float | None:
 @kopf.on.startup()
 def start(settings: kopf.OperatorSettings, **_: Any) -> None:
     """Server-side selectors on the child watches (only our children are listed and streamed), then the
-    dispatcher's workers."""
-    global DISPATCHER
+    dispatcher's workers, held until every watch has listed (`FirstLists`: the LDM kinds, and the child kinds the
+    API server serves — Kopf watches no kind whose CRD is not installed)."""
+    global DISPATCHER, FIRST_LISTS
     settings.batching.batch_window = 0.02  # Kopf's wait for more events of one object (default 0.1 s): latency
     for group, version, plural in CHILD_KINDS.values():
         settings.watching.label_selectors[group, version, plural] = LABEL_OWNER_UID
     DISPATCHER = Dispatcher(
-        reconcile, workers=SETTINGS.operator_workers, error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval)
+        reconcile,
+        workers=SETTINGS.operator_workers,
+        error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval),
+        held=True,
     )
+    plurals = {info.plural for info in KIND_INFO.values()}
+    plurals |= {plural for group, version, plural in CHILD_KINDS.values() if kube.served(group, version, plural)}
+    FIRST_LISTS = FirstLists(plurals, DISPATCHER.release)
+    streams.STREAMS.on_listed = on_listed
+    streams.STREAMS.selects = _selected
+    streams.install()
     DISPATCHER.start()
 
 

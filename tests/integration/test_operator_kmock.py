@@ -702,16 +702,6 @@ def test_deterministic_unit_failure_is_failed_with_the_reason_and_not_retried(
     assert len(children(cluster, "batch/v1", "Job", run)) == 1
 
 
-def test_unknown_library_is_an_invalid_spec(cluster: Cluster, operator: Operator, tmp_path: Path):
-    sweep = cluster.create(
-        resource("CandidateSweep", "no-lib", {"library": "no-such-lib", "storage": {"uri": str(tmp_path)}})
-    )
-    failed = wait_for("phase Failed", lambda: phase_of(cluster, sweep, "Failed"))
-    cond = {c["type"]: c for c in failed["status"]["conditions"]}["Failed"]
-    assert cond["reason"] == "InvalidSpec" and "no-such-lib" in cond["message"]
-    assert not children(cluster, "batch/v1", "Job", sweep)
-
-
 def test_api_server_rejection_is_failed_rejected_and_not_retried(cluster: Cluster, operator: Operator, tmp_path: Path):
     """A ResourceQuota refusing the unit's Job (403 on create, deterministic): the RefPolicyRun ends Failed with
     reason Rejected and the server's message; the operator does not create it again."""

@@ -146,14 +146,50 @@ def send(handler: Any, type_: str | None, body: dict[str, Any]) -> None:
     asyncio.run(handler(event={"type": type_, "object": body}))
 
 
-def test_only_spec_changes_of_a_resource_trigger_its_pass(events: Recorder):
+def test_only_a_new_generation_of_a_resource_triggers_its_pass(events: Recorder):
+    """Rule: the API server bumps metadata.generation on every spec change and on no status write."""
     sweep = _resource("CandidateSweep", "s", "u-s", {"library": "classic-control"})
+    sweep["metadata"]["generation"] = 1
     send(watch.on_resource, None, sweep)  # listed at start-up: a pass
     assert events.marked == ["u-s"]
     send(watch.on_resource, "MODIFIED", {**sweep, "status": {"phase": "Running", "progress": "trials 1/9"}})
     assert events.marked == ["u-s"]  # our own status patch coming back: nothing
-    send(watch.on_resource, "MODIFIED", {**sweep, "spec": {"library": "classic-control", "topN": 2}})
+    changed = {**sweep, "spec": {"library": "classic-control", "topN": 2}}
+    send(watch.on_resource, "MODIFIED", {**changed, "metadata": {**sweep["metadata"], "generation": 2}})
     assert events.marked == ["u-s", "u-s"]
+
+
+def test_passes_wait_for_every_first_list_and_every_listed_object():
+    """Rule: a controller acts only once its informers have synced — every kind listed, every listed object in its
+    cache (Kopf holds back only kinds with an index)."""
+    released: list[bool] = []
+    first = watch.FirstLists({"jobs", "envlibraries"}, lambda: released.append(True))
+    first.handled("jobs", "j1")  # a handler ran before its list's end reached us
+    first.listed("jobs", {"j1", "j2"})
+    first.listed("envlibraries", {"l1"})
+    first.handled("jobs", "j2")
+    assert not released  # l1 listed, not yet in the registry
+    first.handled("envlibraries", "l1")
+    assert released == [True]
+    first.listed("jobs", set())  # a later relist changes nothing
+    assert released == [True]
+
+
+def test_a_relist_drops_the_registrys_ghosts():
+    """Rule: after 410 Gone the client lists again; what was deleted in the gap gets no DELETED event."""
+    reg = Registry()
+    sweep = _resource("CandidateSweep", "s", "u-s", {})
+    run = _resource("RefPolicyRun", "r", "u-r", {}, owner="u-s")
+    for body in (sweep, run):
+        reg.put_resource(body)
+        reg.put_child(body)
+    job = {"kind": "Job", "metadata": {**run["metadata"], "name": "j", "uid": "u-j"}, "status": {}}
+    reg.put_child(job)
+    assert reg.relisted("Job", {"u-j"}) == ([], [])
+    assert reg.relisted("Job", set()) == ([], ["u-s"])  # the Job's owner is woken
+    gone, owners = reg.relisted("RefPolicyRun", set())
+    assert [b["metadata"]["uid"] for b in gone] == ["u-r"] and owners == ["u-s"]
+    assert reg.resource("u-r") is None and reg.children("RefPolicyRun", "u-s") == []
 
 
 def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(events: Recorder):

@@ -1,0 +1,164 @@
+"""The event-driven operator (the real `python -m ldm_operator` process) against the API emulator, on the rules of
+a real API server and garbage collector that its lifecycle depends on (issue 31). Each test names its rule; the
+real cluster's tier (tests/cluster/test_operator_lifecycle.py) shows the same on kube-apiserver.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+pytest.importorskip("kmock")
+pytest.importorskip("kopf")
+
+from test_operator_kmock import children, phase_of, resource
+
+from ldm_core.specs import GROUP_VERSION
+from ldm_core.testing.emulator import Cluster, Operator, wait_for
+
+QUIET_S = 3.0  # how long "nothing is created" is watched: the operator answers a child's event within a second
+
+
+def _run(cluster: Cluster, name: str, store: Path, library: str = "classic-control", **spec: Any) -> dict[str, Any]:
+    body = {
+        "library": library,
+        "envId": "CartPole-v1",
+        "candidate": "C1",
+        "budget": 64,
+        "storage": {"uri": str(store)},
+        **spec,
+    }
+    return cluster.create(resource("RefPolicyRun", name, body))
+
+
+def _jobs(cluster: Cluster, owner: dict[str, Any]) -> list[dict[str, Any]]:
+    return children(cluster, "batch/v1", "Job", owner)
+
+
+def _unit_library(job: dict[str, Any]) -> dict[str, Any]:
+    args = job["spec"]["template"]["spec"]["containers"][0]["args"]
+    return dict(json.loads(args[args.index("--unit") + 1])["args"]["library"])
+
+
+def _status(cluster: Cluster, obj: dict[str, Any]) -> dict[str, Any]:
+    return dict(cluster.get(obj["apiVersion"], obj["kind"], obj["metadata"]["name"]).get("status") or {})
+
+
+def _fresh_operator(cluster: Cluster, tmp_path: Path) -> Operator:
+    op = Operator(
+        cluster.kubeconfig(tmp_path / "kubeconfig.json"),
+        tmp_path / "operator.log",
+        {"LDM_STORAGE_URI": str(tmp_path / "store")},
+    )
+    op.start()
+    wait_for("the operator's liveness endpoint", op.alive)
+    return op
+
+
+def test_no_pass_before_every_watch_has_listed(cluster: Cluster, tmp_path: Path):
+    """Rule: a controller's informers are synced before it acts (Kopf holds back only kinds with an index). The
+    EnvLibrary list is slow here; a RefPolicyRun naming an applied library, and one naming an applied library that
+    shadows the built-in of that name, must each run with the applied definition — not Failed/InvalidSpec, not the
+    built-in."""
+    store = tmp_path / "store"
+    lib_spec = {"envIds": ["CartPole-v1"], "storage": {"uri": str(store)}}
+    cluster.create(resource("EnvLibrary", "user-only", lib_spec))
+    cluster.create(resource("EnvLibrary", "classic-control", {**lib_spec, "maxEnvs": 1}))
+    user = _run(cluster, "on-user-lib", store, library="user-only")
+    shadow = _run(cluster, "on-shadowing-lib", store)
+    cluster.emulator.list_delay["envlibraries"] = 3.0
+    op = _fresh_operator(cluster, tmp_path)
+    try:
+        (user_job,) = wait_for("the user library's run's Job", lambda: _jobs(cluster, user), timeout=60)
+        (shadow_job,) = wait_for("the shadowing library's run's Job", lambda: _jobs(cluster, shadow), timeout=60)
+        assert _status(cluster, user).get("phase") != "Failed", _status(cluster, user)
+        assert _unit_library(user_job)["spec"]["envIds"] == ["CartPole-v1"]
+        assert _unit_library(shadow_job)["spec"].get("maxEnvs") == 1  # the applied one, not the built-in
+    finally:
+        cluster.emulator.list_delay.clear()
+        op.stop()
+
+
+def test_a_library_not_found_leaves_the_resource_pending(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Rule: objects arrive in any order (`kubectl apply -f` of several files, a GitOps sync): a resource naming a
+    library not applied yet waits for it (Pending, reason LibraryNotFound) and runs once it is applied."""
+    store = tmp_path / "store"
+    run = _run(cluster, "waits-for-lib", store, library="applied-later")
+    waiting = wait_for("Pending, waiting for the library", lambda: _status(cluster, run).get("waiting"))
+    assert _status(cluster, run)["phase"] == "Pending" and waiting["reason"] == "LibraryNotFound", waiting
+    assert "applied-later" in waiting["message"]
+    cluster.create(resource("EnvLibrary", "applied-later", {"envIds": ["CartPole-v1"], "storage": {"uri": str(store)}}))
+    wait_for("the run's Job once its library is applied", lambda: _jobs(cluster, run))
+    wait_for("no longer waiting", lambda: "waiting" not in _status(cluster, run))
+
+
+def test_nothing_is_created_for_a_resource_being_deleted(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Rule: foreground deletion (`kubectl delete --cascade=foreground`, `ldmctl delete`) sets the owner's
+    deletionTimestamp and keeps it (finalizer foregroundDeletion) while the garbage collector deletes its
+    dependents; each dependent's DELETED wakes the owner, which must create nothing."""
+    run = _run(cluster, "deleted-fg", tmp_path / "store")
+    (job,) = wait_for("the run's Job", lambda: _jobs(cluster, run))
+    cluster.delete(job)  # the control: an owner not being deleted makes a child that vanished again
+    (again,) = wait_for(
+        "the Job made again", lambda: [j for j in _jobs(cluster, run) if j["metadata"]["uid"] != job["metadata"]["uid"]]
+    )
+    cluster.patch(run, {"metadata": {"finalizers": ["foregroundDeletion"]}})
+    cluster.delete(run)  # as the API server answers a foreground delete: deletionTimestamp set, object kept
+    assert cluster.get(GROUP_VERSION, "RefPolicyRun", "deleted-fg")["metadata"].get("deletionTimestamp")
+    cluster.delete(again)  # the garbage collector deletes the dependent
+    time.sleep(QUIET_S)
+    assert _jobs(cluster, run) == [], "a child was created for a resource being deleted"
+    cluster.patch(run, {"metadata": {"finalizers": []}})  # the GC is done: the owner goes
+
+
+def test_a_resource_created_again_under_its_name_gets_its_own_children(
+    cluster: Cluster, operator: Operator, tmp_path: Path
+):
+    """Rule: a name is not an identity — an object deleted and created again is a new object (a new uid), while the
+    old one's children stay until the garbage collector deletes them (for good with `--cascade=orphan`). The new
+    incarnation's children must not meet the old ones' (409) nor be filed under the old owner."""
+    first = _run(cluster, "reborn", tmp_path / "store")
+    (old_job,) = wait_for("the first incarnation's Job", lambda: _jobs(cluster, first))
+    cluster.delete(first)  # no garbage collector here: the old Job stays, as with --cascade=orphan
+    second = _run(cluster, "reborn", tmp_path / "store")
+    assert second["metadata"]["uid"] != first["metadata"]["uid"]
+    (new_job,) = wait_for("the second incarnation's own Job", lambda: _jobs(cluster, second))
+    assert new_job["metadata"]["name"] != old_job["metadata"]["name"]
+    cluster.delete(old_job)
+
+
+def test_a_relist_drops_what_was_deleted_while_the_watch_was_down(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Rule: after 410 Gone a client lists again and gets what is there now — never a DELETED for what was deleted in
+    the gap. A Job deleted then must be dropped from what the operator knows, and its unit planned again."""
+    run = _run(cluster, "ghost", tmp_path / "store")
+    (job,) = wait_for("the run's Job", lambda: _jobs(cluster, run))
+    cluster.on_loop(cluster.emulator.vanish("jobs", job["metadata"]["name"]))  # deleted, no event sent
+    cluster.on_loop(cluster.emulator.expire())  # the watches end with 410 Gone: the operator lists again
+    (again,) = wait_for(
+        "the unit's Job made again after the relist",
+        lambda: [j for j in _jobs(cluster, run) if j["metadata"]["uid"] != job["metadata"]["uid"]],
+        timeout=60,
+    )
+    assert again["metadata"]["name"] == job["metadata"]["name"]  # the same attempt: it never ran
+
+
+def test_a_spec_change_of_a_finished_resource_is_acted_on(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Rule: the API server bumps metadata.generation on every spec change (never on a status write); a controller
+    acts on generation != status.observedGeneration — also for a resource it had finished."""
+    run = _run(cluster, "changed", tmp_path / "store")
+    (job,) = wait_for("the run's Job", lambda: _jobs(cluster, run))
+    cluster.patch_status(job, {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
+    failed = wait_for("Failed (its Job wrote no result)", lambda: phase_of(cluster, run, "Failed"))
+    assert failed["metadata"]["generation"] == 1 and failed["status"]["observedGeneration"] == 1
+    changed = cluster.patch(run, {"spec": {"budget": 128}})
+    assert changed["metadata"]["generation"] == 2
+    wait_for(
+        "the new generation observed",
+        lambda: (
+            (cluster.get(GROUP_VERSION, "RefPolicyRun", "changed").get("status") or {}).get("observedGeneration") == 2
+        ),
+    )
