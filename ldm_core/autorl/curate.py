@@ -87,22 +87,7 @@ def curate(
         final_reason = final_fail[m.run_id]
         if final_reason:
             reasons.append(final_reason)
-        out.append(
-            DatasetRun(
-                run_id=m.run_id,
-                manifest_key=manifest_key(m.run_id),
-                library=m.library,
-                env_id=m.env_id,
-                candidate=m.candidate,
-                transitions=m.transitions,
-                included=not reasons,
-                reason="; ".join(reasons),
-                first10_mean=m.stats.first10_mean,
-                last10_mean=m.stats.last10_mean,
-                final_policy_mean=m.final_policy.mean if m.final_policy else None,
-                final_policy_dropped=final_fail[m.run_id] is not None,
-            )
-        )
+        out.append(DatasetRun.of(m, reasons, final_policy_dropped=final_fail[m.run_id] is not None))
     return out
 
 

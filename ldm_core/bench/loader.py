@@ -35,7 +35,6 @@ import shutil
 import tempfile
 import time
 from collections.abc import Iterator
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -43,13 +42,13 @@ import numpy as np
 
 from ldm_core.bench.paired import load_average, peak_rss_mb
 from ldm_core.data.cache import shard_source
-from ldm_core.data.schema import FORMAT_VERSION, RunManifest, RunStats, ShardInfo, StreamInfo
+from ldm_core.data.schema import FORMAT_VERSION, RunManifest, ShardInfo, StreamInfo
 from ldm_core.data.shards import DEFAULT_ROWS_PER_SHARD, StreamArrays, StreamWriter
 from ldm_core.data.streaming import BatchPrefetcher, Catalog, StreamingWindows
 from ldm_core.data.windows import WindowDataset, WindowSampler, open_manifest, read_runs
-from ldm_core.layout import dataset_key, manifest_key, run_prefix, run_returns_key, shard_key
+from ldm_core.layout import dataset_key, manifest_key, run_prefix, shard_key
 from ldm_core.storage import Store, open_store
-from ldm_core.testing.sample_data import synthetic_stream, write_dataset_manifest
+from ldm_core.testing.sample_data import run_manifest, synthetic_stream, write_dataset_manifest
 from ldm_core.transition import Layout
 
 GB = 2**30
@@ -88,7 +87,6 @@ def write_bench_dataset(
     obs_l = Layout(sizes=[0] * obs_dims, low=[-10.0] * obs_dims, high=[10.0] * obs_dims, image=image)
     act_l = Layout(sizes=[0] * ACT_DIMS, low=[-1.0] * ACT_DIMS, high=[1.0] * ACT_DIMS)
     manifests: list[RunManifest] = []
-    now = datetime.now(UTC).isoformat()
     shards_per_stream = 1
     for r in range(runs):
         run_id = f"{name}-{r}"
@@ -114,25 +112,8 @@ def write_bench_dataset(
                 shards.append(ShardInfo(key=key, rows=rows_per_shard, sha256=head.sha256))
             n = rows_per_shard * shards_per_stream
             infos.append(StreamInfo(index=k, transitions=n, episodes=math.ceil(n / 1000), shards=shards))
-        total = sum(s.transitions for s in infos)
-        m = RunManifest(
-            run_id=run_id,
-            library="bench",
-            env_id=f"{name.capitalize()}{r}-v0",
-            candidate="synthetic",
-            seed=0,
-            budget=total,
-            num_envs=streams,
-            observation_space={},
-            action_space={},
-            obs_layout=obs_l.to_json(),
-            action_layout=act_l.to_json(),
-            transitions=total,
-            streams=infos,
-            stats=RunStats(episodes=sum(s.episodes for s in infos), first10_mean=0.0, last10_mean=1.0),
-            episode_returns_key=run_returns_key(run_id),
-            created=now,
-            format_version=version,
+        m = run_manifest(
+            run_id, f"{name.capitalize()}{r}-v0", "bench", obs_l, act_l, infos, 0, {}, {}, "synthetic", version
         )
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)

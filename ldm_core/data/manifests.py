@@ -8,9 +8,12 @@ final-policy check of finished reference runs — stays light.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from ldm_core.layout import manifest_key
 
 FORMAT_VERSION = 2  # what writers write; readers accept every version in FORMAT_VERSIONS
 FORMAT_VERSIONS = (1, 2)
@@ -104,6 +107,24 @@ class DatasetRun(_Model):
     last10_mean: float
     final_policy_mean: float | None = Field(default=None, description="the teacher's own protocol return")
     final_policy_dropped: bool = Field(default=False, description="dropped by the final-policy check")
+
+    @classmethod
+    def of(cls, run: RunManifest, reasons: Sequence[str] = (), final_policy_dropped: bool = False) -> DatasetRun:
+        """The dataset's row of `run`: included unless there are `reasons` to drop it (joined into `reason`)."""
+        return cls(
+            run_id=run.run_id,
+            manifest_key=manifest_key(run.run_id),
+            library=run.library,
+            env_id=run.env_id,
+            candidate=run.candidate,
+            transitions=run.transitions,
+            included=not reasons,
+            reason="; ".join(reasons),
+            first10_mean=run.stats.first10_mean,
+            last10_mean=run.stats.last10_mean,
+            final_policy_mean=run.final_policy.mean if run.final_policy else None,
+            final_policy_dropped=final_policy_dropped,
+        )
 
 
 class DatasetManifest(_Model):

@@ -20,7 +20,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
-import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -44,15 +43,6 @@ from ldm_core.storage import ObjectNotFound, StorageError, Store
 console = Console(stderr=True)
 
 
-def record_failure(storage: dict[str, Any], key: str, exc: BaseException) -> None:
-    """Write why a worker failed (error line and traceback) at `key`."""
-    record = {
-        "error": f"{type(exc).__name__}: {exc}",
-        "traceback": "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)),
-    }
-    store_of(StorageRef.model_validate(storage)).put_json(key, record)
-
-
 # --- the process pool -------------------------------------------------------------------------------------
 def _end_worker(exc: BaseException, report: Connection) -> NoReturn:
     """End a worker on `exc`: its error line goes to the parent through `report` first (a store that cannot take
@@ -66,48 +56,18 @@ def _end_worker(exc: BaseException, report: Connection) -> NoReturn:
     raise SystemExit(exit_code(exc)) from exc
 
 
-def _child(
-    target: Callable[..., None],
-    args: tuple,
-    failure: tuple[dict[str, Any], str] | None,
-    report: Connection,
-    cpus: set[int] | None,
-) -> None:
-    procs.worker_setup()  # dies with its parent, SIGTERM runs cleanup (ldm_core.procs)
+def worker_main(target: Callable[..., object], args: tuple, report: Connection, cpus: set[int] | None) -> None:
+    """The pool's worker process: run `target(*args)` on the CPUs `cpus`; on an error, its line goes to the
+    parent through `report` and the exit status says whether a retry can help (`_end_worker`). The executor's
+    target is `run_unit`, which records the unit's own failure."""
+    procs.worker_setup()  # dies with its parent, SIGTERM runs cleanup: a unit's lease is released (ldm_core.procs)
     if cpus is not None:
         os.sched_setaffinity(0, cpus)
     try:
         target(*args)
         procs.work_done()
     except BaseException as exc:
-        if failure is not None:
-            try:
-                record_failure(*failure, exc)
-            except Exception:  # best effort: the parent hears the first error through `report`
-                pass
         _end_worker(exc, report)
-
-
-def _unit_child(unit: dict[str, Any], report: Connection, cpus: set[int] | None) -> None:
-    """A worker running one unit (`run_unit` records its own failure)."""
-    procs.worker_setup()  # dies with its parent, SIGTERM releases the unit's lease (ldm_core.procs)
-    if cpus is not None:
-        os.sched_setaffinity(0, cpus)
-    try:
-        run_unit(unit)
-        procs.work_done()
-    except BaseException as exc:
-        _end_worker(exc, report)
-
-
-@dataclass
-class Job:
-    """A work unit for the pool: a label, the function and its arguments, where a failure is recorded."""
-
-    label: str
-    target: Callable[..., None]
-    args: tuple
-    failure: tuple[dict[str, Any], str] | None = None
 
 
 def cpu_shares(width: int) -> list[set[int]] | None:
@@ -136,14 +96,13 @@ class Pool:
         """Whether a slot is free."""
         return len(self.running) < self.width
 
-    def spawn(self, tag: Any, target: Callable[..., None], args: tuple) -> None:
-        """Start `target(*args, report, cpus)` in a new process on a free slot (`report`: where it sends its error
-        line, `_end_worker`)."""
+    def spawn(self, tag: Any, target: Callable[..., object], args: tuple) -> None:
+        """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share."""
         slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
         reader, report = self.ctx.Pipe(duplex=False)
         proc = self.ctx.Process(
-            target=target,
-            args=(*args, report, self.shares[slot] if self.shares else None),
+            target=worker_main,
+            args=(target, args, report, self.shares[slot] if self.shares else None),
             daemon=False,
             name=procs.describe(tag),
         )
@@ -166,35 +125,7 @@ class Pool:
         return out
 
 
-def run_jobs(jobs: Sequence[Job], parallelism: int | None, title: str) -> dict[str, str]:
-    """Run `jobs`, at most `parallelism` processes at once (each on its CPU share), with a progress bar →
-    {label: error} of failures."""
-    pool = Pool(min(parallelism or os.cpu_count() or 1, max(len(jobs), 1)))
-    queue, failed = list(jobs), {}
-    with Progress(
-        TextColumn(f"[bold]{title}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.description}"),
-        console=console,
-        transient=False,
-    ) as progress:
-        task = progress.add_task("", total=len(jobs))
-        while queue or pool.running:
-            while queue and pool.free():
-                job = queue.pop(0)
-                pool.spawn(job, _child, (job.target, job.args, job.failure))
-            for job, code, reported in pool.finished():
-                if code != 0:
-                    failed[job.label] = _failure_reason(job.failure, code, reported)
-                    console.print(f"[red]failed[/] {job.label}: {failed[job.label]}", highlight=False)
-                progress.update(task, advance=1, description=job.label)
-            time.sleep(0.05)
-    return failed
-
-
-def _failure_reason(failure: tuple[dict[str, Any], str] | None, exitcode: int | None, reported: str | None) -> str:
+def failure_reason(failure: tuple[dict[str, Any], str] | None, exitcode: int | None, reported: str | None) -> str:
     """Why a worker failed: the error line it reported (its first error, also where the store could not take
     the failure record), else the one recorded; a worker that died without a word gets that recorded now (best
     effort: a store that cannot take it must not hide why the worker died)."""
@@ -329,7 +260,7 @@ class LocalExecutor:
         self.in_flight.discard(tag)
         if code == 0:
             return
-        reason = _failure_reason((unit.args["storage"], unit.failure_key), code, reported)
+        reason = failure_reason((unit.args["storage"], unit.failure_key), code, reported)
         a = self.attempts[tag]
         a.count += 1
         if code == EXIT_PERMANENT or a.count > self.max_retries:
@@ -372,7 +303,7 @@ class LocalExecutor:
                     self.on_pass(self.steps)
                 while self.queue and self.pool.free():
                     owner, unit = self.queue.pop(0)
-                    self.pool.spawn((owner, unit), _unit_child, (unit.to_json(),))
+                    self.pool.spawn((owner, unit), run_unit, (unit.to_json(),))
                 for (owner, unit), code, reported in self.pool.finished():
                     self._finish(owner, unit, code, reported)
                     moved = True

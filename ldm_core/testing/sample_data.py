@@ -14,7 +14,7 @@ from datetime import UTC, datetime
 import gymnasium as gym
 import numpy as np
 
-from ldm_core.data.schema import DatasetManifest, DatasetRun, RunManifest, RunStats, StreamInfo
+from ldm_core.data.schema import FORMAT_VERSION, DatasetManifest, DatasetRun, RunManifest, RunStats, StreamInfo
 from ldm_core.data.shards import StreamArrays, manifest_key, write_stream
 from ldm_core.envs.spaces import action_layout, flatten_action, flatten_obs, obs_layout, unflatten_action
 from ldm_core.envs.wire import space_to_json
@@ -90,7 +90,7 @@ def _record(env: gym.Env, policy: LinearReference, steps: int, seed: int, epsilo
     )
 
 
-def _run_manifest(
+def run_manifest(
     run_id: str,
     env_id: str,
     library: str,
@@ -100,13 +100,17 @@ def _run_manifest(
     seed: int,
     obs_space: dict,
     act_space: dict,
+    candidate: str = "linear-reference",
+    format_version: int = FORMAT_VERSION,
 ) -> RunManifest:
+    """The manifest of a sample or bench run of `streams` (no curation: first/last-10% means 0 and 1)."""
     total = sum(s.transitions for s in streams)
     return RunManifest(
         run_id=run_id,
         library=library,
         env_id=env_id,
-        candidate="linear-reference",
+        candidate=candidate,
+        format_version=format_version,
         seed=seed,
         budget=total,
         num_envs=len(streams),
@@ -125,20 +129,7 @@ def _run_manifest(
 def write_dataset_manifest(store: Store, name: str, manifests: list[RunManifest]) -> str:
     """A dataset manifest `name` that includes every one of `manifests` (sample and bench data: no curation);
     returns its URI."""
-    runs = [
-        DatasetRun(
-            run_id=m.run_id,
-            manifest_key=manifest_key(m.run_id),
-            library=m.library,
-            env_id=m.env_id,
-            candidate=m.candidate,
-            transitions=m.transitions,
-            included=True,
-            first10_mean=0.0,
-            last10_mean=1.0,
-        )
-        for m in manifests
-    ]
+    runs = [DatasetRun.of(m) for m in manifests]
     key = dataset_key(name)
     store.put_json(key, DatasetManifest(name=name, store=store.uri, runs=runs, created=_now()).model_dump())
     return store.url(key)
@@ -167,7 +158,7 @@ def write_rollout_dataset(
             arrays = _record(env, policy, steps, seed * 1000 + e * 100 + k, epsilon)
             infos.append(write_stream(store, run_id, k, arrays, obs_l.dims, act_l.dims, rows_per_shard=rows_per_shard))
         env.close()
-        m = _run_manifest(
+        m = run_manifest(
             run_id,
             env_id,
             "gymnasium",
@@ -221,7 +212,7 @@ def write_synthetic_dataset(
         for k in range(streams):
             arrays = synthetic_stream(rng, steps, obs_dims, act_dims, image)
             infos.append(write_stream(store, run_id, k, arrays, obs_dims, act_dims))
-        m = _run_manifest(run_id, f"Synthetic{r}-v0", "synthetic", obs_l, act_l, infos, seed, {}, {})
+        m = run_manifest(run_id, f"Synthetic{r}-v0", "synthetic", obs_l, act_l, infos, seed, {}, {})
         store.put_json(manifest_key(run_id), m.model_dump())
         manifests.append(m)
     return write_dataset_manifest(store, name, manifests)
