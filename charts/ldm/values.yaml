@@ -26,7 +26,7 @@ imagePullSecrets: []
 serviceAccount:
   annotations: {}
 
-# Work-unit pods (probe, trial, reference-run Jobs, PyTorchJobs).
+# Work-unit pods (probe, trial, reference-run Jobs, TrainJobs / PyTorchJobs).
 workUnits:
   # An existing ServiceAccount in each namespace the units run in (e.g. one annotated for IRSA / Workload
   # Identity); "" = the namespace's default. Units never get an API token either way.
@@ -64,6 +64,13 @@ resources:
 # Kueue LocalQueue set as kueue.x-k8s.io/queue-name on every child (a resource's scheduling.queueName wins).
 kueue:
   queueName: ""
+
+# Distributed training of PretrainJobs: trainjob (Kubeflow Trainer v2's TrainJob on the torch-distributed
+# ClusterTrainingRuntime), pytorchjob (the legacy training operator's kubeflow.org/v1 PyTorchJob), or "": the
+# operator picks from the APIs the cluster serves (TrainJob when both or neither are). Its choice is in each
+# PretrainJob's status.backend.
+pretrain:
+  backend: ""
 
 operator:
   # The operator is event-driven; this is how often it re-reads a Running PretrainJob's progress from storage

@@ -1,4 +1,4 @@
-"""Pure decisions about children: what state a Job/PyTorchJob is in, whether to create, wait, retry or fail.
+"""Pure decisions about children: what state a Job/TrainJob/PyTorchJob is in, whether to create, wait, retry or fail.
 
 A unit's attempts are its children carrying the same unit label; attempt n+1 is created only after
 attempt n failed and its backoff (`backoff_s · 2^(n)`) has elapsed, up to `max_retries` retries.
@@ -22,7 +22,8 @@ def _true_conditions(obj: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 
 def child_state(obj: dict[str, Any]) -> ChildState:
-    """The phase of a batch/v1 Job or a Kubeflow PyTorchJob from its status conditions."""
+    """The phase of a batch/v1 Job, a Kubeflow TrainJob or PyTorchJob from its status (conditions; a TrainJob's
+    `jobsStatus`: active pods in one of its jobs)."""
     conds = _true_conditions(obj)
     if "Complete" in conds or "Succeeded" in conds:
         return "Succeeded"
@@ -30,6 +31,8 @@ def child_state(obj: dict[str, Any]) -> ChildState:
         return "Failed"
     status = obj.get("status") or {}
     if status.get("active") or "Running" in conds or "Restarting" in conds:
+        return "Running"
+    if any(js.get("active") for js in status.get("jobsStatus") or []):
         return "Running"
     return "Pending"
 

@@ -1,4 +1,5 @@
-"""Child manifests as pure functions of (custom resource, cluster settings): Jobs, PyTorchJobs, RefPolicyRuns.
+"""Child manifests as pure functions of (custom resource, cluster settings): Jobs, TrainJobs / PyTorchJobs,
+RefPolicyRuns.
 
 The operator calls these to decide *where* each work unit runs; `ldmctl … --dry-run -o yaml` calls them to
 show what would be created. Names are deterministic (parent, unit key, attempt), so an operator that
@@ -35,9 +36,19 @@ DEFAULT_STORE = StorageRef().uri
 # name never make the same child (and the name starts with a letter, as DNS-1035 requires).
 KIND_PREFIX = {"EnvLibrary": "envlib", "CandidateSweep": "sweep", "RefPolicyRun": "refrun", "PretrainJob": "ptjob"}
 NAME_LIMIT = 63
-# The training operator names each replica's pod and headless Service `<job>-<replica type>-<index>` (a
-# DNS-1035 label, ≤ 63): keep room for "-worker-" and a 4-digit index.
-PYTORCHJOB_NAME_LIMIT = NAME_LIMIT - len("-worker-") - 4
+# The training operator names each replica's pod and headless Service `<job>-<replica type>-<index>`, Trainer v2
+# (through JobSet) each pod's hostname `<job>-node-0-<index>` (DNS-1035 labels, ≤ 63): keep room for "-worker-"
+# and a 4-digit index.
+DISTRIBUTED_NAME_LIMIT = NAME_LIMIT - len("-worker-") - 4
+# The distributed-training backends a PretrainJob runs on (chart value pretrain.backend; "auto": the operator picks
+# from the installed CRDs, `ldmctl --dry-run` shows the default, a TrainJob).
+TRAINJOB, PYTORCHJOB = "trainjob", "pytorchjob"
+BACKEND_KINDS = {TRAINJOB: "TrainJob", PYTORCHJOB: "PyTorchJob"}
+# Trainer v2: the runtime a TrainJob refers to, its trainer's replicated job and container, and the label JobSet
+# puts on every pod of a job set (named after the TrainJob).
+TRAINJOB_RUNTIME = "torch-distributed"
+TRAINJOB_NODE = "node"
+JOBSET_NAME_LABEL = "jobset.sigs.k8s.io/jobset-name"
 # NCCL: a collective whose peer died times out (torch's process-group default, 10 minutes) and the watchdog
 # aborts the process instead of hanging; then the attempt fails, its pods are cleaned up and the operator starts
 # the next attempt, which resumes from the last checkpoint.
@@ -94,7 +105,10 @@ def child_resource_name(owner: dict[str, Any], name: str) -> str:
 
 def pod_selector(child: dict[str, Any]) -> str:
     """Label selector of the pods of one child (a Job or PyTorchJob attempt): its owner, unit and attempt labels,
-    which the pod templates carry."""
+    which the pod templates carry; a TrainJob's pods, made by JobSet from the runtime's template, by the job set's
+    name (the TrainJob's)."""
+    if child.get("kind") == "TrainJob":
+        return f"{JOBSET_NAME_LABEL}={child['metadata']['name']}"
     labels = child.get("metadata", {}).get("labels", {})
     return ",".join(f"{k}={labels[k]}" for k in (LABEL_KIND, LABEL_OWNER, LABEL_UNIT, LABEL_ATTEMPT) if k in labels)
 
@@ -426,12 +440,15 @@ def batch_job(
 def unit_manifest(
     owner: dict[str, Any], resource: Resource, unit: Any, attempt: int, settings: ClusterSettings
 ) -> dict[str, Any]:
-    """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): for pretraining a PyTorchJob (on
-    more than one node) or a Job (one node: no distributed-training controller needed), else a Job running `ldmctl
-    internal unit <kind> --unit <json>`, with the unit's library's env server as its sidecar."""
+    """The child that runs one planned unit (`ldm_core.pipeline.units.Unit`): for pretraining a Job on one node (no
+    distributed-training controller needed), on more a TrainJob (or, with the `pytorchjob` backend, a PyTorchJob);
+    else a Job running `ldmctl internal unit <kind> --unit <json>`, with the unit's library's env server as its
+    sidecar."""
     if unit.kind == "pretrain":
         job = cast(PretrainJob, resource)
-        return (pytorchjob if job.spec.nodes > 1 else pretrain_job)(owner, job, attempt, settings)
+        if job.spec.nodes == 1:
+            return pretrain_job(owner, job, attempt, settings)
+        return (pytorchjob if settings.pretrain_backend == PYTORCHJOB else trainjob)(owner, job, attempt, settings)
     lib_doc = unit.args.get("library")
     library = EnvLibrary.model_validate(lib_doc) if lib_doc else None
     return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings, library=library)
@@ -446,9 +463,9 @@ def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings
 
 
 def _training_container(job: PretrainJob, settings: ClusterSettings, name: str) -> dict[str, Any]:
-    """The container every node of a PretrainJob runs: `torchrun --no-python ldmctl internal pretrain` (torchrun
-    reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* that the training controller sets; each
-    process runs ldmctl itself), GPUs per node as requests = limits."""
+    """The container every node of a distributed PretrainJob runs, on either backend: `torchrun --no-python ldmctl
+    internal pretrain` (torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* that the
+    training controller sets; each process runs ldmctl itself), GPUs per node as requests = limits."""
     spec = job.spec
     resources = {k: dict(v) for k, v in _resources(spec.scheduling, settings.pretrain_resources).items()}
     if spec.gpusPerNode:
@@ -499,12 +516,10 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     """
     job = for_cluster(job, settings)
     spec = job.spec
-    gpus = spec.gpusPerNode
     container = _training_container(job, settings, "pytorch")  # the training operator requires this name
     container["ports"] = [{"name": "pytorchjob-port", "containerPort": 23456, "protocol": "TCP"}]
-    meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, PYTORCHJOB_NAME_LIMIT)
+    meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, DISTRIBUTED_NAME_LIMIT)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
-    shm = [SHM_VOLUME]
 
     def replica(count: int) -> dict[str, Any]:
         # Each replica its own copy: no object shared between the two (nor YAML aliases when printed).
@@ -514,7 +529,9 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
                 "restartPolicy": "Never",
                 "template": {
                     "metadata": {"labels": template_labels},
-                    "spec": pod_spec([container], spec.scheduling, settings, restart_policy="Never", extra_volumes=shm),
+                    "spec": pod_spec(
+                        [container], spec.scheduling, settings, restart_policy="Never", extra_volumes=[SHM_VOLUME]
+                    ),
                 },
             }
         )
@@ -527,9 +544,64 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
         "kind": "PyTorchJob",
         "metadata": meta,
         "spec": {
-            "nprocPerNode": str(gpus) if gpus else "1",
+            "nprocPerNode": str(spec.gpusPerNode) if spec.gpusPerNode else "1",
             "pytorchReplicaSpecs": replicas,
             "runPolicy": {"backoffLimit": 0, "cleanPodPolicy": "Running"},
+        },
+    }
+
+
+def trainjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
+    """A Kubeflow Trainer v2 TrainJob (trainer.kubeflow.org/v1alpha1) on the `torch-distributed`
+    ClusterTrainingRuntime: `trainer.numNodes` nodes × `numProcPerNode` processes (the GPUs per node, 1 on CPU),
+    the same container, volumes and environment as the PyTorchJob backend.
+
+    A TrainJob sets only the trainer's image, command, args, env and resources and, through `podSpecOverrides`,
+    volumes, mounts, node selector, tolerations and ServiceAccount; the rest of the pod comes from the runtime's
+    template — so the whole-job failure handling (restartPolicy Never, backoffLimit 0, disruptions ignored) and
+    the restricted securityContext are the runtime's (docs/kubernetes.md, infra/cluster/controllers/runtime). The
+    storage Secret's keys are single `secretKeyRef` variables: a TrainJob has no `envFrom`.
+    """
+    job = for_cluster(job, settings)
+    spec = job.spec
+    container = _training_container(job, settings, TRAINJOB_NODE)
+    meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, DISTRIBUTED_NAME_LIMIT)
+    env = list(container["env"])
+    for source in container.get("envFrom", []):
+        secret = source["secretRef"]["name"]
+        env += [
+            {"name": key, "valueFrom": {"secretKeyRef": {"name": secret, "key": key}}}
+            for key in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")
+        ]
+    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=[copy.deepcopy(SHM_VOLUME)])
+    override: dict[str, Any] = {
+        "targetJobs": [{"name": TRAINJOB_NODE}],
+        "volumes": pod["volumes"],
+        "containers": [{"name": TRAINJOB_NODE, "volumeMounts": container["volumeMounts"]}],
+    }
+    for key in ("serviceAccountName", "nodeSelector", "tolerations"):
+        if key in pod:
+            override[key] = pod[key]
+    return {
+        "apiVersion": "trainer.kubeflow.org/v1alpha1",
+        "kind": "TrainJob",
+        "metadata": meta,
+        "spec": {
+            "runtimeRef": {
+                "name": TRAINJOB_RUNTIME,
+                "apiGroup": "trainer.kubeflow.org",
+                "kind": "ClusterTrainingRuntime",
+            },
+            "trainer": {
+                "image": container["image"],
+                "command": container["command"],
+                "args": container["args"],
+                "env": env,
+                "numNodes": spec.nodes,
+                "numProcPerNode": spec.gpusPerNode or 1,
+                "resourcesPerNode": container["resources"],
+            },
+            "podSpecOverrides": [override],
         },
     }
 

@@ -48,6 +48,10 @@ class ClusterSettings(BaseSettings):
         default_factory=lambda: {"requests": {"cpu": "500m", "memory": "1Gi"}, "limits": {"memory": "2Gi"}}
     )
     pretrain_resources: dict[str, Any] = Field(default_factory=lambda: {"requests": {"cpu": "8", "memory": "64Gi"}})
+    # The distributed-training backend of PretrainJobs (chart value pretrain.backend): Kubeflow Trainer v2's TrainJob,
+    # the legacy training operator's PyTorchJob, or "auto": the operator picks from the installed CRDs (TrainJob
+    # when its API is served or neither is; ldm_operator.kube.pretrain_backend).
+    pretrain_backend: Literal["auto", "trainjob", "pytorchjob"] = "auto"
     max_retries: int = 2
     retry_backoff_s: float = 30.0
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).

@@ -5,7 +5,10 @@
 - LDM custom resources against the CRDs generated in `ldm_core.kube.crds` (as the API server's strict
   field validation would);
 - Kubeflow PyTorchJobs against the schema subset in `schemas/kubeflow.org_v1_pytorchjob.json`, and their
-  pod templates against the official PodTemplateSpec.
+  pod templates against the official PodTemplateSpec;
+- Kubeflow Trainer v2 TrainJobs against the CRD schema of `github.com/kubeflow/trainer/v2` (the module
+  infra/cluster/controllers/trainer builds; descriptions left out):
+  `schemas/trainer.kubeflow.org_v1alpha1_trainjob.json`.
 """
 
 from __future__ import annotations
@@ -48,8 +51,11 @@ def _jsonschema_of(node: dict[str, Any]) -> dict[str, Any]:
         out["items"] = _jsonschema_of(node["items"])
     for rule in node.get("x-kubernetes-validations", []):
         # Our generator emits only "one of these is set and non-empty" rules (see crds.ANY_OF_REQUIRED):
-        # `has(self.a)` or `(has(self.a) && size(self.a) > 0)` joined by `||`.
+        # `has(self.a)` or `(has(self.a) && size(self.a) > 0)` joined by `||`. Other CEL rules of a foreign CRD
+        # (transition rules such as `self == oldSelf`) are the API server's to check.
         fields = re.findall(r"has\(self\.(\w+)\)", rule["rule"])
+        if not fields:
+            continue
         out.setdefault("allOf", []).append({"anyOf": [_set_and_not_empty(f, node["properties"][f]) for f in fields]})
     return out
 
@@ -67,6 +73,14 @@ def _crd_validator(kind: str) -> Any:
     from ldm_core.kube.crds import crd
 
     schema = crd(kind)["spec"]["versions"][0]["schema"]["openAPIV3Schema"]
+    return jsonschema.Draft4Validator(_jsonschema_of(schema))
+
+
+@cache
+def _trainjob_validator() -> Any:
+    import jsonschema
+
+    schema = json.loads((SCHEMAS / "trainer.kubeflow.org_v1alpha1_trainjob.json").read_text())
     return jsonschema.Draft4Validator(_jsonschema_of(schema))
 
 
@@ -111,6 +125,8 @@ def manifest_errors(obj: dict[str, Any]) -> list[str]:
     api_version = obj.get("apiVersion", "")
     if api_version == GROUP_VERSION:
         return _errors(_crd_validator(obj.get("kind", "")), obj)
+    if api_version == "trainer.kubeflow.org/v1alpha1" and obj.get("kind") == "TrainJob":
+        return _errors(_trainjob_validator(), obj)
     if api_version == "kubeflow.org/v1" and obj.get("kind") == "PyTorchJob":
         errors = _errors(_pytorchjob_validator(), obj)
         for rtype, rspec in obj.get("spec", {}).get("pytorchReplicaSpecs", {}).items():

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import posixpath
+import sys
 import time
 from pathlib import Path
 from typing import Any, cast
@@ -172,6 +173,8 @@ class Trainer:
                 self.data.restore(ranks[self.ctx.rank])
             except LoaderStateMismatch as exc:
                 raise ResumeMismatch(f"{self.store.url('checkpoints')}: {exc}") from exc
+        if self.ctx.is_main:  # a new attempt (a pod replaced, a job retried) says where it picked up
+            print(f"resumed from step {self.step} of {self.store.url('checkpoints')}", file=sys.stderr, flush=True)
 
     def _loader_states(self) -> list[dict[str, Any]]:
         """Every rank's loader position (gathered to all ranks; rank 0 saves it)."""

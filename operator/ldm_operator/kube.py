@@ -20,7 +20,7 @@ import kubernetes
 
 from ldm_core.kube.crds import KIND_INFO
 from ldm_core.kube.lifecycle import pod_problem, waiting_unready
-from ldm_core.kube.manifests import LABEL_OWNER_UID, controlled_by, pod_selector
+from ldm_core.kube.manifests import BACKEND_KINDS, LABEL_OWNER_UID, TRAINJOB, controlled_by, pod_selector
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
 
@@ -35,6 +35,7 @@ _timeout: float | None = None
 PLURALS = {
     "Job": ("batch", "v1", "jobs"),
     "PyTorchJob": ("kubeflow.org", "v1", "pytorchjobs"),
+    "TrainJob": ("trainer.kubeflow.org", "v1alpha1", "trainjobs"),
     **{kind: (API_GROUP, API_VERSION, info.plural) for kind, info in KIND_INFO.items()},
 }
 
@@ -71,6 +72,37 @@ def _batch() -> kubernetes.client.BatchV1Api:
 def _job_dict(job: Any) -> dict[str, Any]:
     """A batch/v1 Job as the client returns it (a V1Job model, without kind and apiVersion) → its JSON dict."""
     return {"kind": "Job", "apiVersion": "batch/v1", **api_client().sanitize_for_serialization(job)}
+
+
+_backend: str | None = None
+
+
+def pretrain_backend(settings: ClusterSettings) -> str:
+    """The distributed-training backend PretrainJobs run on: the chart's `pretrain.backend`, else (`auto`) the one
+    whose API the cluster serves — TrainJob (Kubeflow Trainer v2) when both or neither are, PyTorchJob when only
+    the legacy training operator's is. Discovered once (a GET of each API's resource list) and kept, except while
+    neither is served (a controller installed after the operator is found by a later pass)."""
+    global _backend
+    if settings.pretrain_backend != "auto":
+        return settings.pretrain_backend
+    if _backend is None:
+        served = [backend for backend, kind in BACKEND_KINDS.items() if _served(kind)]
+        if served:
+            _backend = served[0]  # BACKEND_KINDS lists TrainJob first
+            log.info("PretrainJobs run as %s (served: %s)", BACKEND_KINDS[_backend], served)
+    return _backend or TRAINJOB
+
+
+def _served(kind: str) -> bool:
+    """Whether the API server serves `kind` (its group/version's discovery document lists its plural)."""
+    group, version, plural = PLURALS[kind]
+    try:
+        listed = _objects().get_api_resources(group, version, _request_timeout=timeout())
+    except kubernetes.client.ApiException as exc:
+        if exc.status == 404:
+            return False
+        raise
+    return any(r.name == plural for r in listed.resources or [])
 
 
 def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:

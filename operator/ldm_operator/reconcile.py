@@ -140,8 +140,11 @@ def run_pass(
     try:
         resource = manifests.for_cluster(_parse(body), settings)
         namespace = body["metadata"]["namespace"]
-        pytorchjobs = lookup.children("PyTorchJob", body) if isinstance(resource, PretrainJob) else []
-        children = lookup.children("Job", body) + pytorchjobs
+        training: list[dict[str, Any]] = []
+        if isinstance(resource, PretrainJob):
+            settings = settings.model_copy(update={"pretrain_backend": kube.pretrain_backend(settings)})
+            training = lookup.children(manifests.BACKEND_KINDS[settings.pretrain_backend], body)
+        children = lookup.children("Job", body) + training
         states = planning.UnitStates(children, settings)
         phases, related = _related(body, resource, lookup)
         obs = machine.Observed(
@@ -182,10 +185,14 @@ def run_pass(
             event("Warning", "LeasesNotCleared", f"dead leases of done units stay: {exc}")
     extra = dict(step.status)
     if isinstance(resource, PretrainJob):
-        if pytorchjobs:
-            latest = max(pytorchjobs, key=attempt_of)
-            extra["pytorchJob"] = latest["metadata"]["name"]
-            extra["replicaStatuses"] = (latest.get("status") or {}).get("replicaStatuses", {})
+        extra["backend"] = settings.pretrain_backend
+        if training:
+            latest = max(training, key=attempt_of)
+            extra["trainingJob"] = latest["metadata"]["name"]
+            observed = latest.get("status") or {}
+            extra["replicaStatuses"] = observed.get("replicaStatuses") or {
+                js["name"]: {k: v for k, v in js.items() if k != "name"} for js in observed.get("jobsStatus") or []
+            }
         extra.update(planning.training_progress(resource))
         step.progress = f"step {extra.get('step', 0)}/{resource.spec.steps}" + (
             f", {step.progress}" if step.progress and "pretrain" not in step.progress else ""

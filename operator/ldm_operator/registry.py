@@ -1,8 +1,8 @@
 """What the operator's watches have seen: the in-memory indexes a reconcile pass reads instead of the API.
 
 Kopf's watch handlers (`ldm_operator.watch`) put every event's body here: the LDM resources by uid and by
-(kind, namespace, name), and their children (Jobs, PyTorchJobs, owned RefPolicyRuns) by the owner's uid. A pass
-then finds a resource's children and the resources it refers to in O(its own children), with no LIST and no GET.
+(kind, namespace, name), and their children (Jobs, TrainJobs, PyTorchJobs, owned RefPolicyRuns) by the owner's uid.
+A pass then finds a resource's children and the resources it refers to in O(its own children), with no LIST and no GET.
 
 Thread-safe: the watch handlers run on Kopf's event loop, the passes in the dispatcher's worker threads. The
 bodies are stored as the watch delivered them and must not be mutated by readers.

@@ -1,6 +1,6 @@
 """The event-driven operator (`LDM_OPERATOR_MODE=events`, the default): watches feed indexes, events trigger passes.
 
-Kopf watches the LDM kinds and the children the operator creates (Jobs and PyTorchJobs carrying the
+Kopf watches the LDM kinds and the children the operator creates (Jobs, TrainJobs and PyTorchJobs carrying the
 `ldm.dev/owner-uid` label; RefPolicyRuns are an LDM kind and watched anyway). Each event updates the
 `registry` and marks the resources it concerns dirty in the `dispatcher`:
 
@@ -54,7 +54,7 @@ from ldm_operator.reconcile import Outcome, run_pass, status_of
 from ldm_operator.registry import REGISTRY, Body
 
 log = logging.getLogger("ldm_operator.watch")
-CHILD_KINDS = {kind: kube.PLURALS[kind] for kind in ("Job", "PyTorchJob")}
+CHILD_KINDS = {kind: kube.PLURALS[kind] for kind in ("Job", "TrainJob", "PyTorchJob")}
 KIND_OF_PLURAL = {plural: kind for kind, (_, _, plural) in kube.PLURALS.items()}
 PLURAL_OF_KIND = {kind: plural for plural, kind in KIND_OF_PLURAL.items()}
 CHILD_PLURALS = {plural for _, _, plural in CHILD_KINDS.values()}
@@ -233,7 +233,8 @@ def _mark_readers(body: Body, owner: str) -> None:
 
 
 async def on_child(event: kopf.RawEvent, **_: Any) -> None:
-    """A Job or PyTorchJob of an LDM resource was listed, added, changed or deleted: its owner needs a pass."""
+    """A Job, TrainJob or PyTorchJob of an LDM resource was listed, added, changed or deleted: its owner needs a
+    pass."""
     body = cast(Body, event["object"])
     if event["type"] == "DELETED":
         _mark(REGISTRY.drop_child(body))

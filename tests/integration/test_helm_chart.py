@@ -35,6 +35,7 @@ CUSTOM = {
         "secretName": "ldm-s3",
     },
     "kueue": {"queueName": "cpu-queue"},
+    "pretrain": {"backend": "pytorchjob"},
     "operator": {"maxRetries": 5, "verbose": True, "nodeSelector": {"pool": "system"}, "runAsUser": None},
 }
 
@@ -116,6 +117,7 @@ def test_chart_ships_the_generated_crds() -> None:
         ({}, "/storage/uri"),  # required: a local default store would land on a pod's throwaway filesystem
         ({"storage": {"uri": "./ldm-store"}}, "/storage/uri"),
         ({"images": {"operator": {"repository": "r", "digest": "md5:00"}}}, "/images/operator/digest"),
+        ({"pretrain": {"backend": "mpijob"}}, "/pretrain/backend"),
     ],
 )
 def test_wrong_values_rejected_by_schema(bad: dict, where: str) -> None:
@@ -142,6 +144,8 @@ def test_deployment_env_configures_the_operator_settings() -> None:
     assert settings.queue_name == "cpu-queue" and settings.max_retries == 5 and settings.image_pull_policy == "Always"
     assert settings.trainer_resources == {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}
     assert settings.env_read_only_root is True and settings.env_server_port == 5555
+    assert settings.pretrain_backend == "pytorchjob"
+    assert ClusterSettings.from_env(operator_env(MINIMAL)).pretrain_backend == "auto"  # "": the installed CRDs decide
 
 
 def test_empty_envlib_registry_means_local_images() -> None:
@@ -190,15 +194,16 @@ def _verbs(rules: list[dict], resource: str, group: str) -> set[str]:
 def test_rbac_grants_exactly_what_the_code_uses() -> None:
     """OwnerReferencesPermissionEnforcement (admission plugin, on in OpenShift and many hardened clusters): setting
     blockOwnerDeletion on a child's ownerReference needs `update` on the owner's `finalizers` subresource; every
-    LDM kind owns children. And no verb the operator never calls (Jobs and PyTorchJobs are listed and watched by
-    the event-driven operator, patched only to label an older operator's children; events are created through
-    the core API only)."""
+    LDM kind owns children. And no verb the operator never calls (Jobs, TrainJobs and PyTorchJobs are listed and
+    watched by the event-driven operator, patched only to label an older operator's children; events are created
+    through the core API only)."""
     rules = _operator_rules(MINIMAL)
     for plural in ("envlibraries", "candidatesweeps", "refpolicyruns", "pretrainjobs"):
         assert _verbs(rules, f"{plural}/finalizers", "ldm.dev") == {"update"}
         assert _verbs(rules, f"{plural}/status", "ldm.dev") == {"patch"}
     assert _verbs(rules, "jobs", "batch") == {"get", "list", "watch", "create", "patch"}
     assert _verbs(rules, "pytorchjobs", "kubeflow.org") == {"get", "list", "watch", "create", "patch"}
+    assert _verbs(rules, "trainjobs", "trainer.kubeflow.org") == {"get", "list", "watch", "create", "patch"}
     assert _verbs(rules, "events", "") == {"create"} and not _verbs(rules, "events", "events.k8s.io")
     assert _verbs(rules, "pods", "") == {"list"}
     assert _verbs(rules, "refpolicyruns", "ldm.dev") == {"get", "list", "watch", "patch", "create"}

@@ -1,6 +1,6 @@
-"""`ldmctl internal …`: every command line the operator renders into a Job or PyTorchJob, and the one the trainer
-starts for evaluation during training, names a hidden command of the one Typer app and parses there; `internal`
-stays out of `ldmctl --help` (a unit of the wrong kind: tests/unit/test_pipeline_machine.py)."""
+"""`ldmctl internal …`: every command line the operator renders into a Job, TrainJob or PyTorchJob, and the one the
+trainer starts for evaluation during training, names a hidden command of the one Typer app and parses there;
+`internal` stays out of `ldmctl --help` (a unit of the wrong kind: tests/unit/test_pipeline_machine.py)."""
 
 from __future__ import annotations
 
@@ -41,7 +41,9 @@ def resolve(argv: list[str]) -> tuple[list[Any], typer.Context]:
 
 
 def containers(obj: dict[str, Any]) -> list[dict[str, Any]]:
-    """The LDM containers of a Job or PyTorchJob (not the env-server sidecar)."""
+    """The LDM containers of a Job, TrainJob or PyTorchJob (not the env-server sidecar)."""
+    if obj["kind"] == "TrainJob":
+        return [obj["spec"]["trainer"]]
     if obj["kind"] == "PyTorchJob":
         return [r["template"]["spec"]["containers"][0] for r in obj["spec"]["pytorchReplicaSpecs"].values()]
     return obj["spec"]["template"]["spec"]["containers"]
@@ -53,8 +55,10 @@ def rendered() -> list[tuple[str, list[str], list[str]]]:
     storage = {"uri": "s3://ldm/store"}
     for kind in UNIT_KINDS:
         unit = Unit(kind, f"{kind}-1", {"storage": storage}, f"done/{kind}", f"failed/{kind}")
-        for c in containers(unit_manifest(OWNER, JOB, unit, 0, S)):
-            out.append((f"unit {kind}", c["command"], c["args"]))
+        for backend in ("trainjob", "pytorchjob") if kind == "pretrain" else ("trainjob",):
+            settings = S.model_copy(update={"pretrain_backend": backend})
+            for c in containers(unit_manifest(OWNER, JOB, unit, 0, settings)):
+                out.append((f"unit {kind}" + (f" ({backend})" if kind == "pretrain" else ""), c["command"], c["args"]))
     for c in containers(probe_job({**OWNER, "kind": "EnvLibrary"}, LIB, 0, S)):
         out.append(("probe_job", c["command"], c["args"]))
     return out

@@ -1,4 +1,4 @@
-"""`ldmctl … --dry-run -o yaml` prints what would be created (resource + the operator's PyTorchJob), all valid."""
+"""`ldmctl … --dry-run -o yaml` prints what would be created (resource + the operator's TrainJob), all valid."""
 
 from __future__ import annotations
 
@@ -20,27 +20,17 @@ def _docs(args: list[str]) -> list[dict]:
     return [d for d in yaml.safe_load_all(out) if d]
 
 
-def test_pretrain_dry_run_shows_the_pytorchjob() -> None:
-    docs = _docs(
-        [
-            "pretrain",
-            "--nodes",
-            "2",
-            "--gpus",
-            "8",
-            "--dataset",
-            "s3://b/datasets/d/manifest.json",
-            "--dry-run",
-            "-o",
-            "yaml",
-        ]
-    )
-    assert [d["kind"] for d in docs] == ["PretrainJob", "PyTorchJob"]
+PRETRAIN_2X8 = ["pretrain", "--nodes", "2", "--gpus", "8", "--dataset", "s3://b/datasets/d/manifest.json"]
+
+
+def test_pretrain_dry_run_shows_a_trainjob_by_default() -> None:
+    docs = _docs([*PRETRAIN_2X8, "--dry-run", "-o", "yaml"])
+    assert [d["kind"] for d in docs] == ["PretrainJob", "TrainJob"]
     for d in docs:
         assert manifest_errors(d) == []
-    replicas = docs[1]["spec"]["pytorchReplicaSpecs"]
-    assert (replicas["Master"]["replicas"], replicas["Worker"]["replicas"]) == (1, 1)
-    assert docs[1]["spec"]["nprocPerNode"] == "8"
+    trainer = docs[1]["spec"]["trainer"]
+    assert (trainer["numNodes"], trainer["numProcPerNode"]) == (2, 8)
+    assert docs[1]["spec"]["runtimeRef"]["name"] == "torch-distributed"
 
 
 def test_apply_dry_run_validates_without_a_cluster() -> None:
@@ -92,11 +82,11 @@ def _files(tmp_path: Path) -> tuple[Path, Path]:
 
 def test_apply_dry_run_children_renders_what_the_operator_creates_first(tmp_path: Path) -> None:
     """The children under a Helm install with these values: the library's and the sweep's probe Jobs (distinct
-    names, the env server sidecar listening where the kubelet probes) and the PyTorchJob (DNS-1035 name, output
+    names, the env server sidecar listening where the kubelet probes) and the TrainJob (DNS-1035 name, output
     rebased onto the chart's store); all valid."""
     spec, values = _files(tmp_path)
     docs = _docs(["apply", "-f", str(spec), "--dry-run", "-o", "yaml", "--children", "--values", str(values)])
-    assert [d["kind"] for d in docs] == ["EnvLibrary", "CandidateSweep", "PretrainJob", "Job", "Job", "PyTorchJob"]
+    assert [d["kind"] for d in docs] == ["EnvLibrary", "CandidateSweep", "PretrainJob", "Job", "Job", "TrainJob"]
     for d in docs:
         assert manifest_errors(d) == [], d["metadata"]["name"]
     lib_job, sweep_job, ptjob = docs[3:]
@@ -112,8 +102,8 @@ def test_apply_dry_run_children_renders_what_the_operator_creates_first(tmp_path
     assert sidecar["args"][:2] == ["--listen", "tcp://0.0.0.0:5555"]
     assert pod["containers"][0]["envFrom"] == [{"secretRef": {"name": "ldm-s3"}}]
     assert ptjob["metadata"]["name"][0].isalpha()
-    master = ptjob["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]["containers"][0]
-    resource = json.loads(master["args"][master["args"].index("--resource") + 1])
+    trainer = ptjob["spec"]["trainer"]
+    resource = json.loads(trainer["args"][trainer["args"].index("--resource") + 1])
     assert resource["spec"]["output"] == "s3://ldm/store/models/ldm"
 
 
@@ -171,3 +161,14 @@ def test_apply_dry_run_bad_values_is_a_clear_error(tmp_path: Path) -> None:
         cwd=ROOT,
     )
     assert proc.returncode != 0 and "/storage/uri" in proc.stderr
+
+
+def test_apply_dry_run_children_with_the_pytorchjob_backend(tmp_path: Path) -> None:
+    """The chart's `pretrain.backend: pytorchjob` (older clusters): the PretrainJob's child is a PyTorchJob."""
+    spec, values = _files(tmp_path)
+    values.write_text(yaml.safe_dump({**VALUES, "pretrain": {"backend": "pytorchjob"}}))
+    docs = _docs(["apply", "-f", str(spec), "--dry-run", "-o", "yaml", "--children", "--values", str(values)])
+    (ptjob,) = [d for d in docs if d["kind"] == "PyTorchJob"]
+    assert manifest_errors(ptjob) == []
+    replicas = ptjob["spec"]["pytorchReplicaSpecs"]
+    assert (replicas["Master"]["replicas"], replicas["Worker"]["replicas"]) == (1, 1)

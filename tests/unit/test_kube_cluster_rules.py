@@ -13,11 +13,12 @@ import pytest
 
 from ldm_core.kube.lifecycle import pod_problem, waiting_unready
 from ldm_core.kube.manifests import (
-    PYTORCHJOB_NAME_LIMIT,
+    DISTRIBUTED_NAME_LIMIT,
     owned_resource,
     pod_selector,
     probe_job,
     pytorchjob,
+    trainjob,
     unit_job,
 )
 from ldm_core.kube.settings import ClusterSettings
@@ -129,8 +130,26 @@ def test_pytorchjob_names_are_dns_1035_with_room_for_replica_names(name: str) ->
     obj = pytorchjob(owner("PretrainJob", name), job, 20, S)
     job_name = obj["metadata"]["name"]
     assert DNS_1035_LABEL.match(job_name), job_name
-    assert len(job_name) <= PYTORCHJOB_NAME_LIMIT
+    assert len(job_name) <= DISTRIBUTED_NAME_LIMIT
     assert len(f"{job_name}-worker-{job.spec.nodes - 2}") <= 63
+
+
+@pytest.mark.parametrize("name", ["308m", "736m-run", "a" * 63])
+def test_trainjob_names_are_dns_1035_with_room_for_the_pod_hostnames(name: str) -> None:
+    """Kubeflow Trainer v2: its webhook requires the TrainJob name to be a DNS-1035 label; JobSet makes each node's
+    pod hostname `<job>-node-0-<index>` (a DNS label, at most 63 characters), and rank 0's is the torchrun
+    master address (`<job>-node-0-0.<job>`, under the job set's headless Service)."""
+    job = PretrainJob(metadata={"name": name}, spec={"dataset": "s3://b/d.json", "output": "s3://b/m", "nodes": 64})
+    job_name = trainjob(owner("PretrainJob", name), job, 20, S)["metadata"]["name"]
+    assert DNS_1035_LABEL.match(job_name) and len(f"{job_name}-node-0-{job.spec.nodes - 1}") <= 63, job_name
+
+
+def test_trainjob_pods_are_selected_by_their_job_set() -> None:
+    """JobSet labels the pods it makes from the runtime's template with the job set's name (the TrainJob's); they
+    carry none of the TrainJob's own labels."""
+    job = PretrainJob(metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "output": "s3://b/m", "nodes": 2})
+    obj = trainjob(owner("PretrainJob", "pt"), job, 0, S)
+    assert pod_selector(obj) == f"jobset.sigs.k8s.io/jobset-name={obj['metadata']['name']}"
 
 
 # --- PyTorchJob failure handling ----------------------------------------------------------------------------

@@ -8,7 +8,15 @@ import pytest
 
 from ldm_core.images import envlib_image_ref
 from ldm_core.kube.lifecycle import child_state, decide, phase_conditions
-from ldm_core.kube.manifests import child_name, effective_storage, probe_job, pytorchjob, unit_job
+from ldm_core.kube.manifests import (
+    child_name,
+    effective_storage,
+    probe_job,
+    pytorchjob,
+    trainjob,
+    unit_job,
+    unit_manifest,
+)
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.kube.validate import manifest_errors
 from ldm_core.specs import EnvLibrary, PretrainJob, RefPolicyRun, StorageRef
@@ -34,6 +42,58 @@ def test_pytorchjob_shape(nodes: int, gpus: int) -> None:
     limits = replicas["Master"]["template"]["spec"]["containers"][0]["resources"].get("limits", {})
     assert limits.get("nvidia.com/gpu") == (str(gpus) if gpus else None)
     assert obj["metadata"]["labels"]["kueue.x-k8s.io/queue-name"] == "default-q"
+
+
+@pytest.mark.parametrize("nodes,gpus", [(1, 0), (2, 0), (2, 8), (4, 4)])
+def test_trainjob_shape(nodes: int, gpus: int) -> None:
+    """Trainer v2: nodes × processes per node on the torch-distributed runtime, the PyTorchJob backend's container
+    (command, env, volumes, GPUs), valid against the TrainJob CRD of the trainer module."""
+    job = PretrainJob(metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "nodes": nodes, "gpusPerNode": gpus})
+    obj = trainjob(owner("PretrainJob", "pt"), job, 0, S)
+    assert manifest_errors(obj) == []
+    assert obj["spec"]["runtimeRef"] == {
+        "name": "torch-distributed",
+        "apiGroup": "trainer.kubeflow.org",
+        "kind": "ClusterTrainingRuntime",
+    }
+    trainer = obj["spec"]["trainer"]
+    assert (trainer["numNodes"], trainer["numProcPerNode"]) == (nodes, gpus or 1)
+    assert trainer["resourcesPerNode"].get("limits", {}).get("nvidia.com/gpu") == (str(gpus) if gpus else None)
+    assert obj["metadata"]["labels"]["kueue.x-k8s.io/queue-name"] == "default-q"
+    # the same training as on the PyTorchJob backend: command, arguments, environment and mounts of its container
+    legacy = pytorchjob(owner("PretrainJob", "pt"), job, 0, S)["spec"]["pytorchReplicaSpecs"]["Master"]["template"]
+    container = legacy["spec"]["containers"][0]
+    assert (trainer["command"], trainer["args"], trainer["image"]) == (
+        container["command"],
+        container["args"],
+        container["image"],
+    )
+    assert [e for e in trainer["env"] if "value" in e] == container["env"]
+    (override,) = obj["spec"]["podSpecOverrides"]
+    assert override["containers"] == [{"name": "node", "volumeMounts": container["volumeMounts"]}]
+    assert override["volumes"] == legacy["spec"]["volumes"]
+    # no envFrom on a TrainJob: the storage Secret's two keys one by one
+    secret_refs = {e["name"]: e["valueFrom"]["secretKeyRef"] for e in trainer["env"] if "valueFrom" in e}
+    assert container["envFrom"] == [{"secretRef": {"name": "ldm-s3"}}]
+    assert secret_refs == {k: {"name": "ldm-s3", "key": k} for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")}
+
+
+def test_trainjob_schema_rejects_what_the_crd_does() -> None:
+    job = PretrainJob(metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "nodes": 2})
+    obj = trainjob(owner("PretrainJob", "pt"), job, 0, S)
+    obj["spec"]["trainer"]["replicas"] = 2  # not a TrainJob field (numNodes is)
+    del obj["spec"]["runtimeRef"]["name"]
+    errors = manifest_errors(obj)
+    assert any("'replicas' was unexpected" in e for e in errors) and any("'name' is a required" in e for e in errors)
+
+
+@pytest.mark.parametrize("backend,kind", [("auto", "TrainJob"), ("trainjob", "TrainJob"), ("pytorchjob", "PyTorchJob")])
+def test_pretrain_backend_picks_the_kind(backend: str, kind: str) -> None:
+    from ldm_core.pipeline.units import pretrain_unit
+
+    job = PretrainJob(metadata={"name": "pt"}, spec={"dataset": "s3://b/d.json", "nodes": 2})
+    settings = S.model_copy(update={"pretrain_backend": backend})
+    assert unit_manifest(owner("PretrainJob", "pt"), job, pretrain_unit(job), 0, settings)["kind"] == kind
 
 
 def test_unit_job_security_and_storage() -> None:
@@ -115,9 +175,59 @@ def test_child_state_of_pytorchjob() -> None:
     assert child_state({"status": {"conditions": [{"type": "Succeeded", "status": "True"}]}}) == "Succeeded"
 
 
+def test_child_state_of_trainjob() -> None:
+    """Trainer v2 reports Complete / Failed conditions and, while it runs, its jobs' active pods."""
+    active = {"jobsStatus": [{"name": "node", "active": 2, "ready": 2, "succeeded": 0, "failed": 0, "suspended": 0}]}
+    assert child_state({"kind": "TrainJob", "status": active}) == "Running"
+    assert child_state({"kind": "TrainJob", "status": {"jobsStatus": [{"name": "node", "active": 0}]}}) == "Pending"
+    assert child_state({"status": {"conditions": [{"type": "Complete", "status": "True"}]}}) == "Succeeded"
+    failed = {"conditions": [{"type": "Failed", "status": "True", "reason": "JobSetFailed"}]}
+    assert child_state({"kind": "TrainJob", "status": failed}) == "Failed"
+
+
 def test_phase_conditions_keep_transition_time() -> None:
     first = phase_conditions([], "Running", "Started")
     again = phase_conditions(first, "Running", "Started")
     assert [c["lastTransitionTime"] for c in again] == [c["lastTransitionTime"] for c in first]
     done = {c["type"]: c["status"] for c in phase_conditions(again, "Succeeded", "Done")}
     assert done == {"Running": "False", "Succeeded": "True", "Failed": "False"}
+
+
+def test_the_trainjob_schema_is_the_trainer_modules_crd() -> None:
+    """ldm_core/kube/schemas/trainer.kubeflow.org_v1alpha1_trainjob.json is the TrainJob CRD's schema in the Kubeflow
+    Trainer module that infra/cluster/controllers/trainer pins (and the cluster tier installs), descriptions left
+    out."""
+    import json
+    import re
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    import yaml
+
+    go = shutil.which("go") or "/usr/local/go/bin/go"
+    if not Path(go).exists():
+        pytest.skip("no Go toolchain to read the trainer module with")
+    here = Path(__file__).resolve().parents[2] / "infra" / "cluster" / "controllers" / "trainer"
+    version = re.search(r"github\.com/kubeflow/trainer/v2 (v\S+)", (here / "go.mod").read_text())
+    assert version
+    out = subprocess.run(
+        [go, "mod", "download", "-json", f"github.com/kubeflow/trainer/v2@{version[1]}"],
+        cwd=here,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    crd_file = Path(json.loads(out.stdout)["Dir"]) / "manifests/base/crds/trainer.kubeflow.org_trainjobs.yaml"
+    crd = yaml.safe_load(crd_file.read_text())
+
+    def strip(node: object) -> object:
+        if isinstance(node, dict):
+            return {k: strip(v) for k, v in node.items() if k != "description"}
+        return [strip(v) for v in node] if isinstance(node, list) else node
+
+    (served,) = crd["spec"]["versions"]
+    shipped = Path(__file__).resolve().parents[2] / "ldm_core/kube/schemas/trainer.kubeflow.org_v1alpha1_trainjob.json"
+    assert served["name"] == "v1alpha1" and strip(served["schema"]["openAPIV3Schema"]) == json.loads(
+        shipped.read_text()
+    )

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 from ldm_core import layout
 from ldm_core.envs.libraries import builtin_libraries
 from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV
-from ldm_core.kube.manifests import pytorchjob, unit_manifest
+from ldm_core.kube.manifests import pytorchjob, trainjob, unit_manifest
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.kube.validate import manifest_errors
 from ldm_core.pipeline import machine, units
@@ -231,9 +231,11 @@ def test_a_progress_unit_renders_as_the_final_evaluations_job(tmp_path: Path) ->
         != unit_manifest(body(pj), pj, units.progress_unit(pj, 6, libs), 0, S)["metadata"]["name"]
     )  # one Job per snapshot
     assert {e["name"]: e["value"] for e in container["env"]}.get(SNAPSHOTS_ONLY_ENV) is None
-    # the trainer of the PyTorchJob only saves the snapshots: each is evaluated by a Job like the one above
+    # the trainer of the TrainJob / PyTorchJob only saves the snapshots: each is evaluated by a Job like the one above
     master = pytorchjob(body(pj), pj, 0, S)["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]
     assert {e["name"]: e.get("value") for e in master["containers"][0]["env"]}[SNAPSHOTS_ONLY_ENV] == "1"
+    node = trainjob(body(pj), pj, 0, S)["spec"]["trainer"]
+    assert {e["name"]: e.get("value") for e in node["env"]}[SNAPSHOTS_ONLY_ENV] == "1"
 
 
 def test_dry_run_children_of_a_job_with_evaluate_every(tmp_path: Path) -> None:

@@ -75,6 +75,7 @@ spec:
             - {name: AWS_DEFAULT_REGION, value: {{ . | quote }}}
             {{- end }}
             - {name: LDM_QUEUE_NAME, value: {{ .Values.kueue.queueName | quote }}}
+            - {name: LDM_PRETRAIN_BACKEND, value: {{ .Values.pretrain.backend | quote }}}
             - {name: LDM_ENV_SERVER_PORT, value: {{ .Values.operator.envServerPort | quote }}}
             - {name: LDM_ENV_READ_ONLY_ROOT, value: {{ .Values.operator.envReadOnlyRootFilesystem | quote }}}
             - {name: LDM_MAX_RETRIES, value: {{ .Values.operator.maxRetries | quote }}}
