@@ -25,17 +25,17 @@ from typing import TypeVar
 
 from ldm_core.layout import LEASES, lease_key, unit_key_of_lease
 from ldm_core.procs import stop_held_off
+from ldm_core.settings import runtime
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 T = TypeVar("T")
 
-DEFAULT_TTL_S = 60.0
 POLL_S = 2.0
 
 
 def default_ttl() -> float:
     """Seconds a lease lasts without renewal (`LDM_LEASE_TTL`, default 60): how long a dead run's unit waits."""
-    return float(os.environ.get("LDM_LEASE_TTL") or DEFAULT_TTL_S)
+    return runtime().lease_ttl
 
 
 def owner_id() -> str:

@@ -29,14 +29,13 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from ldm_core.layout import is_failure_record
+from ldm_core.settings import runtime
 from ldm_core.storage import ObjectNotFound, StorageError, Store
 
 T = TypeVar("T")
 
 DEFAULT_MULTIPART_THRESHOLD = 64 * 1024 * 1024
 MIN_PART_SIZE = 5 * 1024 * 1024
-DEFAULT_RETRY_WINDOW_S = 300.0
-DEFAULT_MAX_ATTEMPTS = 5
 PAUSE_BETWEEN_ROUNDS_S = 2.0  # between two rounds of botocore's retries inside the window
 _RETRYABLE_CODES = {
     "500",
@@ -73,17 +72,9 @@ def is_transient(exc: BaseException) -> bool:
     return False
 
 
-def _env_float(name: str, default: float) -> float:
-    value = os.environ.get(name)
-    try:
-        return float(value) if value else default
-    except ValueError:
-        raise StorageError(f"{name}={value!r} is not a number") from None
-
-
 def spool_dir() -> Path:
     """Where writes that failed for good wait to be published (`LDM_SPOOL_DIR`)."""
-    return Path(os.environ.get("LDM_SPOOL_DIR") or Path.home() / ".cache" / "ldm" / "spool")
+    return runtime().spool_dir
 
 
 class S3Store(Store):
@@ -110,14 +101,10 @@ class S3Store(Store):
         self.uri = f"s3://{bucket}/{self.prefix}".rstrip("/")
         self.endpoint = endpoint or os.environ.get("AWS_ENDPOINT_URL") or os.environ.get("S3_ENDPOINT_URL")
         self.region = region or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
-        self.retry_window = max(
-            0.0, retry_window if retry_window is not None else _env_float("LDM_S3_RETRY_WINDOW", DEFAULT_RETRY_WINDOW_S)
-        )
-        self.max_attempts = max(
-            1,
-            max_attempts if max_attempts is not None else int(_env_float("LDM_S3_MAX_ATTEMPTS", DEFAULT_MAX_ATTEMPTS)),
-        )
-        self.retry_mode = retry_mode or os.environ.get("LDM_S3_RETRY_MODE") or "standard"
+        settings = runtime()
+        self.retry_window = max(0.0, retry_window if retry_window is not None else settings.s3_retry_window)
+        self.max_attempts = max(1, max_attempts if max_attempts is not None else settings.s3_max_attempts)
+        self.retry_mode = retry_mode or settings.s3_retry_mode
         if self.retry_mode not in ("standard", "adaptive", "legacy"):
             raise StorageError(f"retry mode {self.retry_mode!r}: expected standard, adaptive or legacy")
         self.multipart_threshold = max(multipart_threshold, MIN_PART_SIZE)

@@ -56,6 +56,17 @@ def start_tcp_server() -> Iterator[Callable[..., tuple[str, subprocess.Popen]]]:
         proc.wait()
 
 
+@pytest.fixture(autouse=True)
+def _fresh_runtime_settings() -> Iterator[None]:
+    """Each test reads the `LDM_*` runtime settings afresh (a process reads them once: ldm_core.settings.runtime),
+    so that a variable a test sets is what the code it runs sees."""
+    from ldm_core.settings import runtime
+
+    runtime.cache_clear()
+    yield
+    runtime.cache_clear()
+
+
 @pytest.fixture(scope="module")
 def moto_s3(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Callable[[str], tuple[tuple[str, int], str]]]:
     """Start a real S3-protocol server (moto) on loopback with test credentials in the environment and a

@@ -30,15 +30,15 @@ from typing import Protocol
 
 from ldm_core.data.schema import ShardInfo
 from ldm_core.data.shards import ShardError, check_digest, check_sha256
+from ldm_core.settings import runtime
 from ldm_core.storage import LocalStore, ObjectNotFound, Store
 
 DEFAULT_CACHE_GB = 100.0
-CACHE_ENV = "LDM_CACHE_DIR"
 
 
 def default_cache_dir() -> Path:
     """`$LDM_CACHE_DIR`, or `<tmp>/ldm-shard-cache` (node-local on a Kubernetes node: an emptyDir / hostPath)."""
-    return Path(os.environ.get(CACHE_ENV) or Path(tempfile.gettempdir()) / "ldm-shard-cache")
+    return runtime().cache_dir
 
 
 @dataclass

@@ -14,6 +14,8 @@ from typing import Any, Literal
 from pydantic import Field
 from pydantic_settings import BaseSettings, EnvSettingsSource, PydanticBaseSettingsSource, SettingsConfigDict
 
+from ldm_core.settings import RuntimeSettings
+
 ENV_PREFIX = "LDM_"
 # Fields whose empty variable is a value, not "unset": envlib_registry "" = local env-library images, named without
 # a registry prefix (`ldm_core.images.envlib_image_ref`). The chart always sets the variable, so without this an
@@ -52,8 +54,9 @@ class ClusterSettings(BaseSettings):
     # the legacy training operator's PyTorchJob, or "auto": the operator picks from the installed CRDs (TrainJob
     # when its API is served or neither is; ldm_operator.kube.pretrain_backend).
     pretrain_backend: Literal["auto", "trainjob", "pytorchjob"] = "auto"
-    max_retries: int = 2
-    retry_backoff_s: float = 30.0
+    # one default with the local executor's (ldm_core.settings); the chart sets the operator's own (30 s)
+    max_retries: int = RuntimeSettings.model_fields["max_retries"].default
+    retry_backoff_s: float = RuntimeSettings.model_fields["retry_backoff_s"].default
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).
     run_as_user: int | None = None
     unit_deadline_s: int = 0  # activeDeadlineSeconds of every work-unit Job; 0 = none

@@ -34,6 +34,7 @@ from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import Unit, store_of
 from ldm_core.pipeline.worker import run_unit
+from ldm_core.settings import runtime
 from ldm_core.specs import EnvLibrary, Resource, SpecError
 from ldm_core.specs.common import StorageRef
 from ldm_core.specs.refpolicy import RefPolicyRun
@@ -190,8 +191,8 @@ class LocalExecutor:
 
     resources: list[Resource]
     parallelism: int | None = None
-    max_retries: int = int(os.environ.get("LDM_MAX_RETRIES", "2"))
-    backoff_s: float = float(os.environ.get("LDM_RETRY_BACKOFF_S", "1"))
+    max_retries: int = field(default_factory=lambda: runtime().max_retries)
+    backoff_s: float = field(default_factory=lambda: runtime().retry_backoff_s)
     steps: dict[tuple[str, str], machine.Step] = field(default_factory=dict)
     libraries: Sequence[EnvLibrary] = ()  # resolvable by name like the file's EnvLibraries, but not stepped
     on_pass: Callable[[dict[tuple[str, str], machine.Step]], None] | None = None  # after every pass (progress)
