@@ -79,6 +79,24 @@ def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
     return out
 
 
+STORAGE_ERROR = "StorageError"
+
+
+def storage_outcome(body: dict[str, Any], exc: Exception) -> Outcome:
+    """A pass that could not read or write the resource's store: its phase as it was (a passing outage is not a
+    verdict), with reason StorageError and what failed, so that `kubectl get`/`describe` show it (the pass is
+    retried, `watch.next_wake_s`). The operator reaches every store with its own credentials (the chart's
+    `storage.secretName`), not the resource's `spec.storage.secretName`, which only its units' pods get."""
+    phase = (body.get("status") or {}).get("phase") or "Pending"
+    phase = "Pending" if phase in machine.TERMINAL else phase
+    return Outcome(
+        phase,
+        (body.get("status") or {}).get("progress", ""),
+        STORAGE_ERROR,
+        f"the operator's storage access failed: {exc}",
+    )
+
+
 class Rejected(PermanentError):
     """The API server refused to create a child (4xx other than 409): deterministic."""
 
@@ -178,6 +196,8 @@ def run_pass(
         return Outcome("Failed", "", "InvalidSpec", str(exc))
     except Rejected as exc:
         return Outcome("Failed", "", "Rejected", str(exc))
+    except StorageError as exc:
+        return storage_outcome(body, exc)
     if step.phase == "Succeeded" and (body.get("status") or {}).get("phase") != "Succeeded":
         try:  # the dead leases of its done units (a worker killed with -9), which no later pass visits
             clear_dead(store_of(resource.spec.storage))
@@ -193,7 +213,10 @@ def run_pass(
             extra["replicaStatuses"] = observed.get("replicaStatuses") or {
                 js["name"]: {k: v for k, v in js.items() if k != "name"} for js in observed.get("jobsStatus") or []
             }
-        extra.update(planning.training_progress(resource))
+        try:
+            extra.update(planning.training_progress(resource))
+        except StorageError as exc:
+            return storage_outcome(body, exc)
         step.progress = f"step {extra.get('step', 0)}/{resource.spec.steps}" + (
             f", {step.progress}" if step.progress and "pretrain" not in step.progress else ""
         )

@@ -50,7 +50,7 @@ from ldm_core.specs import API_GROUP, API_VERSION
 from ldm_operator import kube, streams
 from ldm_operator.dispatcher import Dispatcher
 from ldm_operator.planning import UnitStates
-from ldm_operator.reconcile import Outcome, run_pass, status_of
+from ldm_operator.reconcile import STORAGE_ERROR, Outcome, run_pass, status_of
 from ldm_operator.registry import REGISTRY, Body
 
 log = logging.getLogger("ldm_operator.watch")
@@ -255,6 +255,8 @@ def next_wake_s(
         return None
     now = now or dt.datetime.now(dt.UTC)
     wakes = [settings.operator_resync_s]
+    if outcome.reason == STORAGE_ERROR:
+        wakes.append(max(1.0, 3 * settings.operator_interval))  # the store may be back: as a failed pass is retried
     if body["kind"] == "PretrainJob" and outcome.phase == "Running":
         wakes.append(settings.operator_interval)  # training progress is in storage, not in any watched object
     for attempts in UnitStates(children, settings).by_label.values():

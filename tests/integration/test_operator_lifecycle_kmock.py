@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ from test_operator_kmock import children, phase_of, resource
 
 from ldm_core.specs import GROUP_VERSION
 from ldm_core.testing.emulator import Cluster, Operator, wait_for
+from ldm_core.train.distributed import free_port
 
 QUIET_S = 3.0  # how long "nothing is created" is watched: the operator answers a child's event within a second
 
@@ -48,15 +50,32 @@ def _status(cluster: Cluster, obj: dict[str, Any]) -> dict[str, Any]:
     return dict(cluster.get(obj["apiVersion"], obj["kind"], obj["metadata"]["name"]).get("status") or {})
 
 
+# An S3 store that is down is given up on at once (no retry window), with credentials that are never checked.
+S3_ENV = {
+    "LDM_S3_RETRY_WINDOW": "0",
+    "LDM_S3_MAX_ATTEMPTS": "1",
+    "AWS_ACCESS_KEY_ID": "k",
+    "AWS_SECRET_ACCESS_KEY": "s",
+}
+
+
 def _fresh_operator(cluster: Cluster, tmp_path: Path) -> Operator:
     op = Operator(
         cluster.kubeconfig(tmp_path / "kubeconfig.json"),
         tmp_path / "operator.log",
-        {"LDM_STORAGE_URI": str(tmp_path / "store")},
+        {"LDM_STORAGE_URI": str(tmp_path / "store"), **S3_ENV},
     )
     op.start()
     wait_for("the operator's liveness endpoint", op.alive)
     return op
+
+
+@pytest.fixture(scope="module")
+def operator(cluster: Cluster, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Operator]:
+    """This module's one operator process (after the start-up test's own)."""
+    op = _fresh_operator(cluster, tmp_path_factory.mktemp("operator"))
+    yield op
+    op.stop()
 
 
 def test_no_pass_before_every_watch_has_listed(cluster: Cluster, tmp_path: Path):
@@ -162,3 +181,14 @@ def test_a_spec_change_of_a_finished_resource_is_acted_on(cluster: Cluster, oper
             (cluster.get(GROUP_VERSION, "RefPolicyRun", "changed").get("status") or {}).get("observedGeneration") == 2
         ),
     )
+
+
+def test_a_store_the_operator_cannot_reach_is_shown_in_status(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Rule: what a controller cannot do is reported on the object (a condition `kubectl describe` shows), not only
+    in its own log. The operator reads the run's store with its own identity; when that fails the run keeps its
+    phase with reason StorageError and the store's error, and the pass is retried."""
+    down = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    run = _run(cluster, "store-down", tmp_path, storage={"uri": "s3://ldm-test/down", "endpoint": down})
+    waiting = wait_for("the storage error in status", lambda: _status(cluster, run).get("waiting"))
+    assert waiting["reason"] == "StorageError" and "s3://ldm-test/down" in waiting["message"], waiting
+    assert _status(cluster, run)["phase"] == "Pending"
