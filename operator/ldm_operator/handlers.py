@@ -43,6 +43,9 @@ def configure(settings: kopf.OperatorSettings, **_: Any) -> None:
     settings.watching.server_timeout = int(os.environ.get("LDM_WATCH_TIMEOUT", "300"))
     settings.watching.client_timeout = settings.watching.server_timeout + SETTINGS.api_timeout_s
     settings.watching.connect_timeout = SETTINGS.api_timeout_s
+    # A stream that delivers nothing (not even the API server's bookmark, about one a minute) for this long is
+    # dead, whatever its connection says (Kopf's issues #1276, #996): Kopf reconnects it from its resourceVersion.
+    settings.watching.inactivity_timeout = float(os.environ.get("LDM_WATCH_INACTIVITY_S", "70"))
     settings.networking.request_timeout = SETTINGS.api_timeout_s
     settings.networking.connect_timeout = SETTINGS.api_timeout_s
 

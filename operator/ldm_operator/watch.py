@@ -355,6 +355,12 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
     DISPATCHER.start()
 
 
+@kopf.on.probe(id="watch-streams")
+def stream_ages(**_: Any) -> dict[str, float]:
+    """Seconds since each watch stream last delivered (an event, a bookmark, a list's end), in `/healthz`."""
+    return streams.STREAMS.ages()
+
+
 @kopf.on.cleanup()
 def stop(**_: Any) -> None:
     """Let running passes finish."""

@@ -14,6 +14,9 @@ class TcpProxy:
     Plain, it is a relay (a server that listens on loopback only, reached from a pod on the bridge). For faults:
     the first `fail` connections get an HTTP 503 and are closed (fail=-1: all of them), and `cut(seconds)` drops
     every open connection and resets new ones for that long (an outage). `failed` and `reset` count both.
+    `stall()` makes every open connection whose last HTTP request asked for a watch (`watch=true`) silent for good
+    (kept open, nothing passed on in either direction: a stream that stops delivering without an error), while
+    other and new connections work.
     """
 
     def __init__(self, target: tuple[str, int], host: str = "127.0.0.1", fail: int = 0) -> None:
@@ -21,6 +24,9 @@ class TcpProxy:
         self.cut_until = 0.0
         self.reset = 0
         self.open: set[socket.socket] = set()
+        self.stalled: set[socket.socket] = set()
+        self.watching: dict[socket.socket, socket.socket] = {}  # client side → upstream, of connections whose last
+        # request was a watch
         self.lock = threading.Lock()
         self.sock = socket.create_server((host, 0), backlog=64)
         self.host = "127.0.0.1" if host in ("", "0.0.0.0") else host
@@ -38,6 +44,12 @@ class TcpProxy:
             self.cut_until = time.monotonic() + seconds
             for s in list(self.open):
                 _shutdown(s)
+
+    def stall(self) -> None:
+        """Every open watch connection passes nothing on from now on, and stays open."""
+        with self.lock:
+            for conn, upstream in self.watching.items():
+                self.stalled.update((conn, upstream))
 
     def close(self) -> None:
         """Stop accepting (connections already piped run until either side closes)."""
@@ -77,12 +89,19 @@ class TcpProxy:
         with self.lock:
             self.open.update((conn, upstream))
         threading.Thread(target=self._pipe, args=(upstream, conn), daemon=True).start()
-        self._pipe(conn, upstream)
+        self._pipe(conn, upstream, requests=True)
 
-    def _pipe(self, src: socket.socket, dst: socket.socket) -> None:
+    def _pipe(self, src: socket.socket, dst: socket.socket, requests: bool = False) -> None:
         try:
             while data := src.recv(65536):
-                dst.sendall(data)
+                if requests and data[:8].split(b" ")[0] in (b"GET", b"POST", b"PATCH", b"PUT", b"DELETE"):
+                    with self.lock:
+                        if b"watch=true" in data.split(b"\r\n", 1)[0]:
+                            self.watching[src] = dst
+                        else:
+                            self.watching.pop(src, None)
+                if src not in self.stalled:
+                    dst.sendall(data)
         except OSError:
             pass
         finally:
@@ -90,6 +109,7 @@ class TcpProxy:
             _shutdown(dst)
             with self.lock:
                 self.open.difference_update((src, dst))
+                self.watching.pop(src, None)
 
 
 def _shutdown(sock: socket.socket) -> None:

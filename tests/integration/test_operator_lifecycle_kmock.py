@@ -102,6 +102,41 @@ def test_no_pass_before_every_watch_has_listed(cluster: Cluster, tmp_path: Path)
         op.stop()
 
 
+def test_a_watch_that_goes_silent_is_reconnected(cluster: Cluster, tmp_path: Path):
+    """Rule: a watch stream can stop delivering without an error or a close (a proxy or load balancer that keeps a
+    dead connection; Kopf's issues #1276, #996), and the API server sends a bookmark about once a minute on a live
+    one: a stream silent past its inactivity timeout (here 2 s) is dead, and the operator reconnects it and catches
+    up from its resourceVersion. Here every open connection is stalled by a proxy between the operator and the API
+    server; the server-side watch timeout (300 s) would end it only much later."""
+    import urllib.parse
+
+    from helpers.tcp_proxy import TcpProxy
+
+    url = urllib.parse.urlsplit(cluster.url)
+    proxy = TcpProxy((url.hostname or "127.0.0.1", url.port or 80))
+    config = json.loads(cluster.kubeconfig(tmp_path / "direct.json").read_text())
+    config["clusters"][0]["cluster"]["server"] = proxy.endpoint
+    (tmp_path / "kubeconfig.json").write_text(json.dumps(config))
+    op = Operator(
+        tmp_path / "kubeconfig.json",
+        tmp_path / "operator.log",
+        {"LDM_STORAGE_URI": str(tmp_path / "store"), "LDM_WATCH_TIMEOUT": "300", "LDM_WATCH_INACTIVITY_S": "2"},
+    )
+    op.start()
+    try:
+        wait_for("the operator's liveness endpoint", op.alive)
+        run = _run(cluster, "silent-watch", tmp_path / "store")
+        (job,) = wait_for("the run's Job", lambda: _jobs(cluster, run))
+        wait_for("Running", lambda: phase_of(cluster, run, "Running"))
+        proxy.stall()  # every watch stream open now delivers nothing more, and stays open
+        cluster.patch_status(job, {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
+        wait_for("the Job's completion seen through a new stream", lambda: phase_of(cluster, run, "Failed"), 20)
+    finally:
+        op.stop()
+        proxy.close()
+    cluster.delete(run)
+
+
 def test_a_library_not_found_leaves_the_resource_pending(cluster: Cluster, operator: Operator, tmp_path: Path):
     """Rule: objects arrive in any order (`kubectl apply -f` of several files, a GitOps sync): a resource naming a
     library not applied yet waits for it (Pending, reason LibraryNotFound) and runs once it is applied."""
