@@ -12,27 +12,37 @@ from __future__ import annotations
 import dataclasses
 import os
 import subprocess
-import time
+import sys
 from collections.abc import Iterator
-from importlib.metadata import version
 from pathlib import Path
-from typing import Any
 
 import pytest
 from helpers.images import ENGINE, Images, build_images
-from helpers.kube_cluster import INFRA, KUBECONFIG, NAMESPACE, RESTRICTED, ROOT, S3_CREDENTIALS, S3_SECRET, Kube
+from helpers.kube_cluster import (
+    INFRA,
+    KUBECONFIG,
+    NAMESPACE,
+    ROOT,
+    S3_CREDENTIALS,
+    Kube,
+    chart_values,
+    pipeline_docs,
+)
 
-from ldm_core.imagebuild import build, host_pip_settings
+from ldm_core.imagebuild import build_envlib
+from ldm_core.specs import EnvLibrary
 
 ENVLIB_REGISTRY = "ldm.local"  # the container tier's name for the env-library images: its builds are cache hits
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Every test under tests/cluster belongs to the `cluster` tier."""
+    """Every test under tests/cluster belongs to the `cluster` tier; test_helm_lifecycle.py runs last, since it
+    uninstalls the release the other modules share."""
     here = os.path.dirname(__file__)
     for item in items:
         if str(item.fspath).startswith(here):
             item.add_marker(pytest.mark.cluster)
+    items.sort(key=lambda item: os.path.basename(str(item.fspath)) == "test_helm_lifecycle.py")
 
 
 def _reachability(kubeconfig: Path) -> str:
@@ -62,30 +72,22 @@ def kube() -> Kube:
     return Kube(bin=_bin(), kubeconfig=KUBECONFIG)
 
 
-def s3_store_image(base: str) -> str:
-    """The tier's moto-server image (tests/cluster/s3/Containerfile), built on the project's base."""
-    moto = version("moto")
-    ref = f"localhost/ldm-s3-moto:{moto}"
-    settings = host_pip_settings(ENGINE)
-    settings.args.update({"BASE": base, "MOTO_VERSION": moto})
-    build(
-        ENGINE, ROOT / "tests" / "cluster" / "s3" / "Containerfile", ROOT / "tests" / "cluster" / "s3", [ref], settings
-    )
-    return ref
-
-
 @pytest.fixture(scope="session")
 def images(kube: Kube) -> Images:
-    """The project's images, with the operator's, the env library's and the store's loaded into the node's
-    containerd. Not the trainer's and pretrain's: a CUDA torch makes each 5.8 GB, and this machine's disk does not
-    hold them in podman and containerd at once (so no work unit runs to completion in this tier yet)."""
-    built = build_images(ENVLIB_REGISTRY)
+    """The project's images, loaded into the node's containerd (infra/cluster/load-images; a warm load only
+    compares image ids). The trainer image also pretrains here: the tier pretrains on the CPU, and a second 5.9 GB
+    image of the same torch would cost the machine's disk another copy in podman and in containerd."""
+    built = build_images(ENVLIB_REGISTRY, pretrain=False)
     # podman names an image it built without a registry host localhost/…; containerd would read such a bare
     # name as Docker Hub's, so the cluster gets the qualified names
     named = {f: qualified(getattr(built, f)) for f in ("operator", "trainer", "pretrain", "envlib")}
-    refs = [named["operator"], named["envlib"], s3_store_image(built.base)]
-    subprocess.run([str(INFRA / "load-images"), *refs], check=True, timeout=1800)
+    load_images(named["operator"], named["envlib"], named["trainer"])
     return dataclasses.replace(built, **named)
+
+
+def load_images(*refs: str) -> None:
+    """podman's images into the node's containerd (infra/cluster/load-images)."""
+    subprocess.run([str(INFRA / "load-images"), *refs], check=True, timeout=1800)
 
 
 def qualified(ref: str) -> str:
@@ -94,84 +96,16 @@ def qualified(ref: str) -> str:
     return ref if "/" in ref and ("." in first or ":" in first or first == "localhost") else f"localhost/{ref}"
 
 
-def _s3_objects(image: str) -> list[dict[str, Any]]:
-    labels = {"app.kubernetes.io/name": "s3"}
-    pod = {
-        "securityContext": {"runAsNonRoot": True, "runAsUser": 1000, "seccompProfile": {"type": "RuntimeDefault"}},
-        "automountServiceAccountToken": False,
-        "containers": [
-            {
-                "name": "moto",
-                "image": image,
-                "imagePullPolicy": "Never",
-                "ports": [{"containerPort": 5000, "name": "s3"}],
-                # moto reads the first label of a dotted Host as a virtual-hosted bucket: s3.ldm-system:5000 would
-                # be bucket "s3" (NoSuchBucket for every path-style request the operator and the units make)
-                "env": [{"name": "S3_IGNORE_SUBDOMAIN_BUCKETNAME", "value": "true"}],
-                "readinessProbe": {"tcpSocket": {"port": 5000}, "periodSeconds": 2},
-                "resources": {"requests": {"cpu": "50m", "memory": "128Mi"}, "limits": {"memory": "1Gi"}},
-                "securityContext": {**RESTRICTED, "readOnlyRootFilesystem": True},
-                "volumeMounts": [{"name": "tmp", "mountPath": "/tmp"}],
-            }
-        ],
-        "volumes": [{"name": "tmp", "emptyDir": {}}],
-    }
-    return [
-        {
-            "apiVersion": "v1",
-            "kind": "Secret",
-            "metadata": {"name": S3_SECRET},
-            "stringData": S3_CREDENTIALS,
-        },
-        {
-            "apiVersion": "apps/v1",
-            "kind": "Deployment",
-            "metadata": {"name": "s3", "labels": labels},
-            "spec": {
-                "replicas": 1,
-                "selector": {"matchLabels": labels},
-                "template": {"metadata": {"labels": labels}, "spec": pod},
-            },
-        },
-        {
-            "apiVersion": "v1",
-            "kind": "Service",
-            "metadata": {"name": "s3"},
-            "spec": {"selector": labels, "ports": [{"name": "s3", "port": 5000, "targetPort": 5000}]},
-        },
-    ]
-
-
 @pytest.fixture(scope="session")
 def store(kube: Kube, images: Images) -> Iterator[dict[str, str]]:
     """The S3 store in the cluster (moto, bucket `ldm`): the endpoint pods use (by Service name, through cluster
     DNS) and the one this process uses (the Service's cluster IP, through kube-proxy on the node)."""
-    import boto3
-    import botocore.exceptions
-
-    kube.kubectl("create", "namespace", NAMESPACE, check=False)
-    kube.apply(_s3_objects(f"localhost/ldm-s3-moto:{version('moto')}"))
-    kube.kubectl("rollout", "status", "-n", NAMESPACE, "deploy/s3", "--timeout=180s")
-    cluster_ip = kube.get("service", "s3")["spec"]["clusterIP"]
-    local = f"http://{cluster_ip}:5000"
-    client = boto3.client(
-        "s3",
-        endpoint_url=local,
-        region_name="us-east-1",
-        aws_access_key_id=S3_CREDENTIALS["AWS_ACCESS_KEY_ID"],
-        aws_secret_access_key=S3_CREDENTIALS["AWS_SECRET_ACCESS_KEY"],
-    )
-    # Ready is not yet reachable: until kube-proxy has programmed the Service's endpoints, its rules reject
-    # connections to the cluster IP (connection refused).
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            client.create_bucket(Bucket="ldm")
-            break
-        except botocore.exceptions.EndpointConnectionError:
-            if time.monotonic() > deadline:
-                raise
-            time.sleep(1)
+    # infra/cluster/s3-store: moto's image built on the project's base, loaded, deployed, the bucket created
+    env = {**os.environ, "LDM_S3_BASE": images.base, "PYTHON": sys.executable, "KUBECONFIG": str(kube.kubeconfig)}
+    out = subprocess.run([str(INFRA / "s3-store")], capture_output=True, text=True, env=env, timeout=900)
+    if out.returncode:
+        pytest.fail(f"infra/cluster/s3-store failed ({out.returncode}): {out.stderr.strip()[-2000:]}")
+    local = out.stdout.strip().splitlines()[-1]
     yield {"endpoint": f"http://s3.{NAMESPACE}:5000", "local_endpoint": local, **S3_CREDENTIALS}
     kube.kubectl("delete", "namespace", NAMESPACE, "--wait=false", check=False)
 
@@ -183,3 +117,20 @@ def s3_env(store: dict[str, str], monkeypatch: pytest.MonkeyPatch) -> dict[str, 
         monkeypatch.setenv(key, store[key])
     monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
     return store
+
+
+@pytest.fixture(scope="session")
+def release(kube: Kube, images: Images, store: dict[str, str]) -> str:
+    """charts/ldm installed with `helm install --wait` (once per session: the tier's last module uninstalls it)."""
+    chart = str(ROOT / "charts" / "ldm")
+    kube.helm("install", "ldm", chart, "-n", NAMESPACE, "--wait", "--timeout", "300s", *chart_values(images))
+    return "ldm"
+
+
+@pytest.fixture(scope="session")
+def library_image(images: Images) -> str:
+    """The example's user library built as `ldmctl library build` builds it, loaded onto the node."""
+    (doc,) = [d for d in pipeline_docs() if d["kind"] == "EnvLibrary"]
+    ref = qualified(build_envlib(EnvLibrary.model_validate(doc), ENGINE, base=images.base, registry=ENVLIB_REGISTRY))
+    load_images(ref)
+    return ref

@@ -13,8 +13,7 @@ from typing import Any
 
 import pytest
 from helpers.images import Images
-from helpers.kube_cluster import NAMESPACE, ROOT, S3_SECRET, Kube, wait_for
-from test_local_cluster import chart_values, operator_pods, ready
+from helpers.kube_cluster import NAMESPACE, ROOT, S3_SECRET, Kube, chart_values, operator_pods, ready, wait_for
 
 from ldm_core.envs.libraries import get_library
 from ldm_core.kube.manifests import LABEL_OWNER_UID
@@ -40,7 +39,7 @@ def operator_release(kube: Kube, images: Images, store: dict[str, str]) -> str:
         "--wait",
         "--timeout",
         "300s",
-        *chart_values(images, store),
+        *chart_values(images),
     )
     wait_for("the operator's pod to be Ready", lambda: [p for p in operator_pods(kube) if ready(p)], 120)
     return "ldm"

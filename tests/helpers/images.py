@@ -40,8 +40,9 @@ def _torch_source() -> str | None:
     return next((path for path in wheelhouses if glob.glob(os.path.join(path, "torch-*.whl"))), None)
 
 
-def build_images(envlib_registry: str) -> Images:
-    """Build (or find in the layer cache) every image a tier runs; skips the test where podman does not answer."""
+def build_images(envlib_registry: str, pretrain: bool = True) -> Images:
+    """Build (or find in the layer cache) every image a tier runs; skips the test where podman does not answer.
+    With `pretrain=False` the trainer image stands in for the pretrain image (a CPU tier: same torch build)."""
     if not engine_works(ENGINE):
         pytest.skip(
             "no container engine: podman is not installed or does not answer `podman info` "
@@ -54,7 +55,8 @@ def build_images(envlib_registry: str) -> Images:
     torch = _torch_source()
     refs = {
         name: build_project_image(name, ENGINE, tag, base=base, torch_source=torch)
-        for name in ("operator", "trainer", "pretrain")
+        for name in ("operator", "trainer", *(("pretrain",) if pretrain else ()))
     }
+    refs.setdefault("pretrain", refs["trainer"])
     envlib = build_envlib(get_library("classic-control"), ENGINE, base=base, registry=envlib_registry)
     return Images(base=base, registry=envlib_registry, envlib=envlib, **refs)

@@ -14,18 +14,23 @@ from typing import Any
 import pytest
 import yaml
 
+from helpers.images import Images
+
 ROOT = Path(__file__).resolve().parents[2]
 INFRA = ROOT / "infra" / "cluster"
 KUBECONFIG = Path(os.environ.get("LDM_KUBECONFIG", "/var/lib/ldm-cluster/kubeconfig"))
 NAMESPACE = "ldm-system"
-S3_SECRET = "ldm-s3"
-S3_CREDENTIALS = {"AWS_ACCESS_KEY_ID": "ldm-cluster", "AWS_SECRET_ACCESS_KEY": "ldm-cluster-secret"}
-RESTRICTED = {
-    "runAsNonRoot": True,
-    "allowPrivilegeEscalation": False,
-    "capabilities": {"drop": ["ALL"]},
-    "seccompProfile": {"type": "RuntimeDefault"},
-}
+# the local cluster's store's Secret (infra/cluster/s3.yaml): its name and dev credentials
+_S3_SECRET_DOC = next(d for d in yaml.safe_load_all((INFRA / "s3.yaml").read_text()) if d and d["kind"] == "Secret")
+S3_SECRET = _S3_SECRET_DOC["metadata"]["name"]
+S3_CREDENTIALS = _S3_SECRET_DOC["stringData"]
+OPERATOR = "app.kubernetes.io/name=ldm-operator"  # the chart's operator pods (and its uninstall hook's)
+PIPELINE = ROOT / "examples" / "k8s" / "pipeline.yaml"  # the README's by-hand example, applied as written
+
+
+def pipeline_docs() -> list[dict[str, Any]]:
+    """The example pipeline's documents."""
+    return [d for d in yaml.safe_load_all(PIPELINE.read_text()) if d]
 
 
 def wait_for(what: str, probe: Callable[[], Any], timeout: float, every: float = 2.0) -> Any:
@@ -78,3 +83,25 @@ class Kube:
         args = ["get", kind, *([name] if name else []), "-n", namespace, "-o", "json"]
         out = self.kubectl(*args, *(["-l", selector] if selector else []), check=False)
         return json.loads(out) if out.strip() else {}
+
+
+def operator_pods(kube: Kube) -> list[dict[str, Any]]:
+    """The operator's pods (not the uninstall hook's)."""
+    pods = kube.get("pods", selector=OPERATOR)["items"]
+    return [p for p in pods if "job-name" not in p["metadata"].get("labels", {})]
+
+
+def ready(pod: dict[str, Any]) -> bool:
+    """Whether the kubelet reports the pod Ready (its probes pass)."""
+    conditions = pod.get("status", {}).get("conditions") or []
+    return any(c["type"] == "Ready" and c["status"] == "True" for c in conditions)
+
+
+def chart_values(images: Images) -> list[str]:
+    """`helm` arguments: infra/cluster/values.yaml (the local cluster's values, as the README installs the chart)
+    with this tier's image references (TAG)."""
+    args = ["-f", str(INFRA / "values.yaml"), "--set", f"images.envlibRegistry={images.registry}"]
+    for name in ("operator", "trainer", "pretrain"):
+        repository, tag = getattr(images, name).rsplit(":", 1)
+        args += ["--set", f"images.{name}.repository={repository}", "--set-string", f"images.{name}.tag={tag}"]
+    return args
