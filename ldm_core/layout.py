@@ -174,6 +174,12 @@ def run_policy_key(run_id: str) -> str:
     return f"{run_prefix(run_id)}policy.zip"
 
 
+def run_final_trace_key(run_id: str) -> str:
+    """The steps of the run's final-policy evaluation (`ldm_core.evaluate.trace`: replayed to the LDM by the
+    evaluation instead of re-running the teacher)."""
+    return f"{run_prefix(run_id)}final_policy_trace.npz"
+
+
 def run_tensorboard_prefix(run_id: str) -> str:
     """SB3's TensorBoard logs of a reference run (with `spec.tensorboard`)."""
     return f"{run_prefix(run_id)}{TENSORBOARD}"

@@ -1,8 +1,9 @@
 """One reference-policy run: train, record every transition, relabel with the final policy, write shards.
 
 Writes, in this order (the manifest last, so a run is complete iff its manifest exists):
-`runs/<id>/stream-<k>/shard-<i>.parquet`, `runs/<id>/episode_returns.json`, `runs/<id>/policy.zip` (the final
-SB3 policy), `runs/<id>/manifest.json`. Before the manifest, the final policy is evaluated exactly as it relabels
+`runs/<id>/stream-<k>/shard-<i>.parquet`, `runs/<id>/episode_returns.json`, `runs/<id>/final_policy_trace.npz`
+(the steps of the final-policy evaluation, `ldm_core.evaluate.trace`), `runs/<id>/policy.zip` (the final SB3
+policy), `runs/<id>/manifest.json`. Before the manifest, the final policy is evaluated exactly as it relabels
 (deterministic `predict` on the raw observation, the library's wrappers) by the evaluation protocol's episodes
 (`ldm_core.autorl.teacher`); that return goes into the manifest (`final_policy`) with the package versions.
 """
@@ -20,7 +21,7 @@ from ldm_core.data.schema import RunManifest, RunStats
 from ldm_core.data.shards import StreamWriter, load_manifest, manifest_key, run_prefix
 from ldm_core.envs.spaces import action_layout, obs_layout
 from ldm_core.errors import PermanentError
-from ldm_core.layout import run_returns_key, run_tensorboard_prefix
+from ldm_core.layout import run_final_trace_key, run_returns_key, run_tensorboard_prefix
 from ldm_core.specs.refpolicy import RefPolicyRunSpec
 from ldm_core.storage import Store
 
@@ -61,10 +62,11 @@ def run_reference(
 
     `library`: the resolved `EnvLibrary` of `spec.library` (default: looked up by name in the built-in catalog)."""
     from ldm_core.autorl.relabel import reference_of  # SB3 / torch: only where a run really trains
-    from ldm_core.autorl.teacher import evaluate_final_policy, save_policy
+    from ldm_core.autorl.teacher import evaluate_and_trace, save_policy
     from ldm_core.autorl.trial import train
     from ldm_core.envs.libraries import get_library
     from ldm_core.envs.wire import space_to_json
+    from ldm_core.evaluate.trace import to_bytes as trace_bytes
 
     run_id = spec.run_id
     if store.exists(manifest_key(run_id)):
@@ -98,7 +100,10 @@ def run_reference(
         recorder.close()
     returns_key = run_returns_key(run_id)
     store.put_json(returns_key, {"returns": recorder.episode_returns, "envs": recorder.episode_envs})
-    final = evaluate_final_policy(model, library or spec.library, spec.envId)
+    final, traces = evaluate_and_trace(model, library or spec.library, spec.envId)
+    trace_key = run_final_trace_key(run_id)
+    store.put_bytes(trace_key, trace_bytes(traces))
+    final = final.model_copy(update={"trace_key": trace_key})
     policy_key = save_policy(model, store, run_id)
     manifest = RunManifest(
         run_id=run_id,

@@ -12,7 +12,9 @@
   (`ldm_core.autorl.relabel`); for a library with learner wrappers, on the learner's view of it
   (`ldm_core.autorl.learner.SlotViews`), as relabelling does. So `ldm_core.evaluate.rollout.run_rollouts` runs
   the teacher under the very protocol the LDM is evaluated by.
-* `evaluate_final_policy`: that protocol on one env → `FinalPolicyEval` (stored in the run manifest).
+* `evaluate_final_policy`: that protocol on one env → `FinalPolicyEval` (stored in the run manifest);
+  `evaluate_and_trace` also returns the teacher's recorded steps (`ldm_core.evaluate.trace`), which the run
+  stores so the evaluation can feed them to the LDM without running the teacher again.
 """
 
 from __future__ import annotations
@@ -240,7 +242,15 @@ class TeacherPolicy:
         return out
 
 
-def evaluate_final_policy(
+def evaluate_final_policy(model: Any, library: Any, env_id: str, *protocol: Any, **named: Any) -> FinalPolicyEval:
+    """Run `model` deterministically on the env by the evaluation protocol (`run_rollouts`) → its returns
+    (`protocol`: rollouts, episodes, seed, max_steps as `evaluate_and_trace` takes them).
+
+    `library`: a built-in library's name or the resolved `EnvLibrary` (a user library travels resolved)."""
+    return evaluate_and_trace(model, library, env_id, *protocol, **named)[0]
+
+
+def evaluate_and_trace(
     model: Any,
     library: Any,
     env_id: str,
@@ -248,17 +258,17 @@ def evaluate_final_policy(
     episodes: int = PROTOCOL_EPISODES,
     seed: int = PROTOCOL_SEED,
     max_steps: int | None = None,
-) -> FinalPolicyEval:
-    """Run `model` deterministically on the env by the evaluation protocol (`run_rollouts`) → its returns.
-
-    `library`: a built-in library's name or the resolved `EnvLibrary` (a user library travels resolved)."""
+) -> tuple[FinalPolicyEval, list[Any]]:
+    """`evaluate_final_policy`, and the teacher's recorded steps (`ldm_core.evaluate.trace.SlotTrace`, one per
+    rollout) that the evaluation replays to the LDM."""
     from ldm_core.envs.launch import make_env
     from ldm_core.envs.libraries import get_library
     from ldm_core.evaluate.rollout import run_rollouts
+    from ldm_core.evaluate.trace import Recording
 
     name = library if isinstance(library, str) else library.metadata.name
     key = f"{name}/{env_id}"
-    teacher = TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers})
+    teacher = Recording(TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers}))
     (res,) = run_rollouts(
         teacher,
         [(name, env_id)],
@@ -272,7 +282,7 @@ def evaluate_final_policy(
     if res.error is not None:
         raise RuntimeError(f"final-policy evaluation of {key} failed: {res.error}")
     flat = [r for ro in res.returns for r in ro]
-    return FinalPolicyEval(
+    final = FinalPolicyEval(
         rollouts=rollouts,
         episodes=episodes,
         seed=seed,
@@ -281,3 +291,4 @@ def evaluate_final_policy(
         lengths=res.lengths,
         mean=float(np.mean(flat)),
     )
+    return final, teacher.traces

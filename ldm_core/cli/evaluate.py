@@ -29,6 +29,31 @@ def _print_summary(summary: dict, title: str) -> None:
     )
 
 
+def _print_times(times: dict) -> None:
+    """Where the quickstart's time went: per stage wall and CPU seconds and the units' CPU by kind, the units
+    that took the most CPU, and the load average the run saw (wall time depends on it, CPU time hardly)."""
+    table = Table(title="time per stage", show_header=True)
+    for col in ("stage", "wall s", "CPU s", "units: count × kind (CPU s)"):
+        table.add_column(col)
+    for stage, d in times["stages"].items():
+        kinds = ", ".join(f"{k['units']} × {kind} ({k['cpu_s']:.0f})" for kind, k in d["units"].items())
+        table.add_row(stage, f"{d['wall_s']:.0f}", f"{d['cpu_s']:.0f}", kinds)
+    table.add_row("[bold]total", f"[bold]{times['wall_s']['total']:.0f}", f"[bold]{times['cpu_s']['total']:.0f}", "")
+    out.print(table)
+    from ldm_core.pipeline.usage import UnitTime, slowest
+
+    units = [UnitTime(**u) for u in times["units"]]
+    out.print(
+        "most CPU: " + ", ".join(f"{u.kind} {u.id} {u.cpu_s:.0f} s (wall {u.wall_s:.0f} s)" for u in slowest(units, 5)),
+        highlight=False,
+    )
+    load = times["load_average"]
+    out.print(
+        f"{times['cpus']} CPUs; load average (1, 5, 15 min) at start {load['start']}, at end {load['end']}",
+        highlight=False,
+    )
+
+
 def _progress_report(models: list[str], compare: bool, output: str, label: str, as_json: bool) -> None:
     """`ldmctl report --progress M` / `--progress --compare M1 M2 …`: the training-progress figure(s)."""
     from ldm_core.evaluate import progress
@@ -238,6 +263,5 @@ def register(app: typer.Typer) -> None:
         summary = qs.run_pipeline(resources)
         ev = summary["stages"]["evaluate"]
         _print_summary(ev, "quickstart")
-        t = summary["timings_s"]
-        out.print("time per stage: " + ", ".join(f"{k} {v:.0f} s" for k, v in t.items()), highlight=False)
+        _print_times(summary["time"])
         out.print(f"[bold]report:[/] {ev['report']}\n[bold]html:[/]   {ev['html']}", highlight=False)

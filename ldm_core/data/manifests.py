@@ -60,6 +60,7 @@ class FinalPolicyEval(_Model):
     returns: list[list[float]] = Field(description="per rollout, the return of each episode")
     lengths: list[list[int]] = Field(default_factory=list)
     mean: float = Field(description="mean episode return over all rollouts")
+    trace_key: str | None = Field(default=None, description="its recorded steps (`ldm_core.evaluate.trace`)")
 
 
 class RunManifest(_Model):

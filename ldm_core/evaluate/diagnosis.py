@@ -189,13 +189,35 @@ def load_teachers(store: Any, anchor_runs: dict[str, str]) -> tuple[dict[str, Te
     return teachers, missing
 
 
-def _same_protocol(final: Any, rollouts: int, episodes: int, seed: int, max_steps: int | None) -> bool:
-    return final is not None and (final.rollouts, final.episodes, final.seed, final.max_steps) == (
-        rollouts,
-        episodes,
-        seed,
-        max_steps,
-    )
+def same_protocol(final: Any, rollouts: int, episodes: int, seed: int, max_steps: int | None) -> bool:
+    """Whether a run's stored final-policy evaluation is what this protocol would measure: same rollouts,
+    episodes and seed, and the same step cap — or it ran uncapped and no episode reached `max_steps` (a cap
+    that never bites changes nothing: every episode, and so the env's RNG after it, is the same)."""
+    if final is None or (final.rollouts, final.episodes, final.seed) != (rollouts, episodes, seed):
+        return False
+    if final.max_steps == max_steps:
+        return True
+    lengths = [n for ro in final.lengths for n in ro]
+    return final.max_steps is None and max_steps is not None and bool(lengths) and max(lengths) <= max_steps
+
+
+def load_traces(store: Any, teachers: dict[str, TeacherRun], rollouts: int, *protocol: Any) -> dict[str, list]:
+    """'library/env_id' → the recorded steps of its teacher's final-policy evaluation (one `SlotTrace` per
+    rollout), for the envs whose stored evaluation is this protocol's (`same_protocol`) and kept its trace."""
+    from ldm_core.evaluate.trace import from_bytes
+
+    out = {}
+    for key, t in teachers.items():
+        final = t.manifest.final_policy
+        if not same_protocol(final, rollouts, *protocol) or final.trace_key is None:
+            continue
+        try:
+            traces = from_bytes(store.get_bytes(final.trace_key))
+        except Exception:  # an unreadable trace: the teacher is re-run instead
+            continue
+        if [tr.rollout for tr in traces] == list(range(rollouts)):
+            out[key] = traces
+    return out
 
 
 def evaluate_with_teachers(
@@ -206,14 +228,20 @@ def evaluate_with_teachers(
     episodes: int,
     seed: int,
     max_steps: int | None,
+    traces: dict[str, list] | None = None,
     **rollout_kw: Any,
 ) -> tuple[list[Any], dict[str, Any]]:
     """The evaluation's LDM rollouts (teacher shadowing) and the teacher-driven pass → (the LDM's `EnvReturns`,
-    'library/env_id' → `Diagnosis` for the envs with a teacher)."""
+    'library/env_id' → `Diagnosis` for the envs with a teacher).
+
+    The teacher-driven pass replays `traces` (`load_traces`: the teacher's stored steps under this protocol)
+    where an env has one, and runs the teacher through the env for the others."""
     from ldm_core.autorl.teacher import TeacherPolicy, run_learner_wrappers
     from ldm_core.evaluate.result import Diagnosis
     from ldm_core.evaluate.rollout import run_rollouts
+    from ldm_core.evaluate.trace import replay
 
+    traces = traces or {}
     models = {k: t.model for k, t in teachers.items()}
     wrappers = {k: run_learner_wrappers(t.manifest) for k, t in teachers.items()}
     model_pass = ShadowPolicy(policy, TeacherPolicy(models, wrappers), model_drives=True)
@@ -221,38 +249,45 @@ def evaluate_with_teachers(
         model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind, **rollout_kw
     )
     with_teacher = [e for e in envs if f"{e[0]}/{e[1]}" in teachers]
+    replayed = [e for e in with_teacher if f"{e[0]}/{e[1]}" in traces]
+    rerun = [e for e in with_teacher if e not in replayed]
     teacher_pass = ShadowPolicy(TeacherPolicy(models, wrappers), policy, model_drives=False)
     teacher_returns = (
         {
             f"{r.library}/{r.env_id}": r
             for r in run_rollouts(
-                teacher_pass,
-                with_teacher,
-                rollouts,
-                episodes,
-                seed,
-                max_steps,
-                on_slots=teacher_pass.bind,
-                **rollout_kw,
+                teacher_pass, rerun, rollouts, episodes, seed, max_steps, on_slots=teacher_pass.bind, **rollout_kw
             )
         }
-        if with_teacher
+        if rerun
         else {}
     )
+    tallies = dict(teacher_pass.tallies)
+    if replayed:
+        slots = [tr for lib, env in replayed for tr in traces[f"{lib}/{env}"]]
+        specs = [_spaces(teachers[tr.key].manifest) for tr in slots]
+        tallies.update(replay(lambda driver: ShadowPolicy(driver, policy, model_drives=False), slots, specs).tallies)
+        on_episode = rollout_kw.get("on_episode")
+        for lib, env in replayed:  # the progress bar counts the replayed episodes too
+            final = teachers[f"{lib}/{env}"].manifest.final_policy
+            for r, ro in enumerate(final.returns):
+                for e, ret in enumerate(ro):
+                    if on_episode is not None:
+                        on_episode(f"{lib}/{env}", r, e + 1, ret)
     out = {}
     for key, t in teachers.items():
-        if key not in teacher_returns:
+        if key not in teacher_returns and key not in traces:
             continue
-        m, tr = t.manifest, teacher_returns[key]
-        mine, theirs = model_pass.tallies.get(key, Tally()), teacher_pass.tallies.get(key, Tally())
+        m, tr = t.manifest, teacher_returns.get(key)
+        mine, theirs = model_pass.tallies.get(key, Tally()), tallies.get(key, Tally())
         space = _action_space(m)
-        if _same_protocol(m.final_policy, rollouts, episodes, seed, max_steps):
+        if same_protocol(m.final_policy, rollouts, episodes, seed, max_steps):
             t_return, source, t_returns = m.final_policy.mean, "run manifest", m.final_policy.returns
-        elif tr.error is None and any(tr.returns):
+        elif tr is not None and tr.error is None and any(tr.returns):
             flat = [x for ro in tr.returns for x in ro]
             t_return, source, t_returns = float(np.mean(flat)), "re-run under this protocol", tr.returns
         else:
-            t_return, source, t_returns = None, f"teacher rollouts failed: {tr.error}", []
+            t_return, source, t_returns = None, f"teacher rollouts failed: {tr and tr.error}", []
         m_edge, m_top = action_shape_stats(space, mine.driver)
         t_edge, t_top = action_shape_stats(space, theirs.driver)
         d = Diagnosis(
@@ -285,3 +320,9 @@ def _action_space(manifest: Any) -> spaces.Space:
     from ldm_core.envs.wire import space_from_json
 
     return space_from_json(manifest.action_space)
+
+
+def _spaces(manifest: Any) -> tuple[spaces.Space, spaces.Space]:
+    from ldm_core.envs.wire import space_from_json
+
+    return space_from_json(manifest.observation_space), _action_space(manifest)

@@ -3,9 +3,10 @@
 `evaluate_model` is the work: load the checkpoint, take each env's anchors from the dataset manifest
 (`scores.choose_anchors` over the env's *included* runs), run the protocol (`rollout.run_rollouts`, every env
 and rollout in one batch) with the anchor run's saved teacher beside the model (`diagnosis`: the teacher's own
-return under the same protocol and the model's agreement with it), and write `eval/<name>/evaluation.json` then
-the report beside it, in the store of the PretrainJob's output. A finished evaluation (its record exists) is
-reused, not re-run, unless `force`.
+return under the same protocol and the model's agreement with it; the teacher's steps are replayed from its run's
+final-policy evaluation where that ran this protocol, `diagnosis.load_traces`, else re-run), and write
+`eval/<name>/evaluation.json` then the report beside it, in the store of the PretrainJob's output. A finished
+evaluation (its record exists) is reused, not re-run, unless `force`.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from __future__ import annotations
 import posixpath
 import time
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from typing import Any
 
@@ -22,7 +25,7 @@ from ldm_core import layout
 from ldm_core.data.schema import DatasetManifest, DatasetRun
 from ldm_core.data.windows import open_manifest
 from ldm_core.errors import PermanentError
-from ldm_core.evaluate.diagnosis import evaluate_with_teachers, load_teachers
+from ldm_core.evaluate.diagnosis import evaluate_with_teachers, load_teachers, load_traces
 from ldm_core.evaluate.report import write_report
 from ldm_core.evaluate.result import Diagnosis, EnvResult, EvaluationResult, evaluation_key
 from ldm_core.evaluate.scores import AnchorRun, choose_anchors
@@ -88,17 +91,22 @@ def evaluate_model(
         )
         for lib, env in envs
     }
-    teachers, no_teacher = load_teachers(open_store(dataset.store), {k: a.run_id for k, a in anchors_of.items()})
+    runs_store = open_store(dataset.store)
+    teachers, no_teacher = load_teachers(runs_store, {k: a.run_id for k, a in anchors_of.items()})
+    traces = load_traces(runs_store, teachers, spec.rollouts, spec.episodes, spec.seed, spec.maxStepsPerEpisode)
     policy = Policy(load_model(model_uri, device=device), device=device)
     t0 = time.perf_counter()
-    with Progress(
-        TextColumn("[bold]evaluation"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.description}"),
-        disable=not progress,
-    ) as bar:
+    with (
+        one_cpu_thread(device),
+        Progress(
+            TextColumn("[bold]evaluation"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TextColumn("{task.description}"),
+            disable=not progress,
+        ) as bar,
+    ):
         task = bar.add_task("", total=(len(envs) + len(teachers)) * spec.rollouts * spec.episodes)
 
         def on_episode(env_key: str, rollout: int, episode: int, ret: float) -> None:
@@ -114,6 +122,7 @@ def evaluate_model(
             spec.episodes,
             spec.seed,
             spec.maxStepsPerEpisode,
+            traces=traces,
             on_episode=on_episode,
             **extra,
         )
@@ -158,6 +167,24 @@ def evaluate_model(
 
         refresh_model_card(store, dataset_uri)
     return result
+
+
+@contextmanager
+def one_cpu_thread(device: str) -> Iterator[None]:
+    """On CPU, torch runs the protocol on one thread: its forwards (one token per slot and step) are too small to
+    split, the env servers want the other CPUs, and the numbers do not depend on how many CPUs the process may
+    use (torch's default thread count follows the CPU affinity)."""
+    if device != "cpu":
+        yield
+        return
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def resolve_model(model: str) -> tuple[str, Store]:

@@ -11,7 +11,8 @@ Usage::
     policy.reset_env(1)   # empty env 1's context (e.g. a fresh rollout); its next token has no previous step
 
 * ``act`` takes one entry per env, native Gymnasium values (flattened with ``ldm_core.envs.spaces``), and
-  returns native actions (``unflatten_action``). ``policy.last_logits`` holds the last call's logits
+  returns native actions (``unflatten_action``); an observation may also come flattened already
+  (`ldm_core.evaluate.trace.FlatObs`, a replayed step). ``policy.last_logits`` holds the last call's logits
   (acting envs × the widest action among them × n_bins). ``obs[i] = None`` skips env i this call (its action is None),
   so rollouts of different lengths can share one Policy. ``first[i] = True`` (optional) also empties env i's
   context; a token is "first" (its previous action/reward/flags ignored) whenever its env's context is empty.
@@ -38,6 +39,7 @@ from gymnasium import spaces
 
 from ldm_core.data.batch import Batch
 from ldm_core.envs import spaces as sp
+from ldm_core.evaluate.trace import FlatObs
 from ldm_core.model import tokenizer as tok
 from ldm_core.model.ldm import LDM, KVCache, PrefillView, StepView, masked_argmax
 from ldm_core.transition import IMAGE_SHAPE, MAX_ACT_DIMS, MAX_OBS_DIMS
@@ -137,7 +139,8 @@ class Policy:
         trunc = torch.zeros(n, 1, dtype=torch.bool)
         for j, i in enumerate(rows):
             obs_space, act_space = self.specs[i]
-            vec, img = sp.flatten_obs(obs_space, obs[i])
+            o = obs[i]
+            vec, img = (o.vec, o.image) if isinstance(o, FlatObs) else sp.flatten_obs(obs_space, o)
             obs_t[j, 0, : vec.shape[0]] = torch.from_numpy(vec)
             if img is not None and image is not None:
                 image[j, 0] = torch.tensor(img)

@@ -12,7 +12,8 @@ rest goes on. A transient failure is retried after a backoff (`LDM_MAX_RETRIES`,
 
 When several units run at once, each gets its own share of the CPUs (Linux affinity), which its env server
 inherits: a trainer and its server then take turns on their own CPUs instead of waking each other across the
-machine, and no unit's server polls on a CPU another unit needs (see ldm_core.envs.launch).
+machine, and no unit's server polls on a CPU another unit needs (see ldm_core.envs.launch). A unit that starts
+with nothing else running or queued (pretraining, the evaluation) gets every CPU.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from ldm_core.errors import EXIT_PERMANENT, exit_code
 from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import Unit, store_of
+from ldm_core.pipeline.usage import UnitTime, children_cpu_s
 from ldm_core.pipeline.worker import run_unit
 from ldm_core.settings import runtime
 from ldm_core.specs import EnvLibrary, Resource, SpecError
@@ -92,31 +94,43 @@ class Pool:
         self.ctx = mp.get_context("spawn")
         self.shares = cpu_shares(self.width)
         self.running: dict[Any, tuple[Any, int, Connection]] = {}  # process → (tag, slot, its error line's pipe)
+        self.started: dict[Any, float] = {}  # process → when it started (perf_counter)
+        self.times: list[tuple[Any, float, float, int | None]] = []  # (tag, wall s, CPU s, exit code) of the ended
 
     def free(self) -> bool:
         """Whether a slot is free."""
         return len(self.running) < self.width
 
-    def spawn(self, tag: Any, target: Callable[..., object], args: tuple) -> None:
-        """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share."""
+    def spawn(self, tag: Any, target: Callable[..., object], args: tuple, alone: bool = False) -> None:
+        """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share. `alone`:
+        nothing else runs or waits, so it gets every CPU rather than its slot's share (a lone pretraining or
+        evaluation unit and its env servers would otherwise share one CPU of an idle machine)."""
         slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
+        cpus = self.shares[slot] if self.shares and not (alone and not self.running) else None
         reader, report = self.ctx.Pipe(duplex=False)
         proc = self.ctx.Process(
             target=worker_main,
-            args=(target, args, report, self.shares[slot] if self.shares else None),
+            args=(target, args, report, cpus),
             daemon=False,
             name=procs.describe(tag),
         )
         proc.start()
         report.close()
         self.running[proc] = (tag, slot, reader)
+        self.started[proc] = time.perf_counter()
 
     def finished(self) -> list[tuple[Any, int | None, str | None]]:
-        """(tag, exit code, the error line it reported or None) of every process that ended since the last call."""
+        """(tag, exit code, the error line it reported or None) of every process that ended since the last call;
+        each one's wall and CPU time (its own and its descendants', `usage`) go to `times`."""
         out = []
-        for proc in [p for p in self.running if not p.is_alive()]:
+        for proc in list(self.running):
+            before = children_cpu_s()
+            if proc.is_alive():  # the call that reaps an ended process: its CPU time is what it adds
+                continue
             proc.join()
+            cpu = children_cpu_s() - before
             tag, _, reader = self.running.pop(proc)
+            self.times.append((tag, time.perf_counter() - self.started.pop(proc), cpu, proc.exitcode))
             try:
                 reported = reader.recv() if reader.poll() else None
             except (EOFError, OSError):
@@ -274,6 +288,13 @@ class LocalExecutor:
                 highlight=False,
             )
 
+    def unit_times(self) -> list[UnitTime]:
+        """Wall and CPU time of every unit that ended so far, in the order they ended (retries included)."""
+        return [
+            UnitTime(f"{owner[0]}/{owner[1]}", unit.kind, unit.id, wall, cpu, code)
+            for (owner, unit), wall, cpu, code in self.pool.times
+        ]
+
     def run(self) -> dict[tuple[str, str], machine.Step]:
         """Step and run until every resource is terminal or waits on something no unit here will produce."""
         with Progress(
@@ -304,7 +325,7 @@ class LocalExecutor:
                     self.on_pass(self.steps)
                 while self.queue and self.pool.free():
                     owner, unit = self.queue.pop(0)
-                    self.pool.spawn((owner, unit), run_unit, (unit.to_json(),))
+                    self.pool.spawn((owner, unit), run_unit, (unit.to_json(),), alone=not self.queue)
                 for (owner, unit), code, reported in self.pool.finished():
                     self._finish(owner, unit, code, reported)
                     moved = True

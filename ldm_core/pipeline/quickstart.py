@@ -20,7 +20,7 @@ same stages with `ldmctl quickstart -f FILE`.
 
 from __future__ import annotations
 
-import time
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -31,6 +31,7 @@ from rich.console import Console
 from ldm_core import layout
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import output_ref, store_of
+from ldm_core.pipeline.usage import Meter, UnitTime, by_kind, load_average
 from ldm_core.specs import CandidateSweep, EnvLibrary, EvaluationSpec, PretrainJob, Resource, SpecError, load_documents
 from ldm_core.specs.common import Metadata, StorageRef
 from ldm_core.specs.pretrain import PretrainJobSpec
@@ -220,7 +221,8 @@ def dataset_name(job: PretrainJob) -> str:
 
 
 class _StageClock:
-    """Names the stage the planner's steps are in, prints a header when one begins and times each stage.
+    """Names the stage the planner's steps are in, prints a header when one begins and times each stage (wall and
+    CPU seconds, `ldm_core.pipeline.usage`).
 
     The stage is read off the steps: a sweep not finished → sweeps; then the PretrainJob's progress (curation →
     dataset, pretrain, evaluation). A stage found done in storage is passed through in ~0 s."""
@@ -228,18 +230,19 @@ class _StageClock:
     def __init__(self, sweeps: Sequence[str], job: str) -> None:
         self.sweeps, self.job = [("CandidateSweep", n) for n in sweeps], ("PretrainJob", job)
         self.timings: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self.current = -1
-        self.t0 = time.perf_counter()
+        self.meter = Meter()
 
     def enter(self, index: int) -> None:
         """Close every stage before `index` (now) and start stage `index` (a header)."""
         while self.current < index:
-            now = time.perf_counter()
+            wall, cpu = self.meter.lap()
             if self.current >= 0:
                 name = STAGES[self.current]
-                self.timings[name] = round(now - self.t0, 1)
-                console.print(f"[green]✓[/] {name} ({self.timings[name]:.0f} s)", highlight=False)
-            self.current, self.t0 = self.current + 1, now
+                self.timings[name], self.cpu[name] = round(wall, 1), round(cpu, 1)
+                console.print(f"[green]✓[/] {name} ({wall:.0f} s, CPU {cpu:.0f} s)", highlight=False)
+            self.current += 1
             if self.current < len(STAGES):
                 console.rule(f"[bold]{self.current + 1}/{len(STAGES)} {STAGES[self.current]}")
 
@@ -258,23 +261,57 @@ class _StageClock:
 
 def _executor(
     resources: Sequence[Resource], libraries: Sequence[EnvLibrary], clock: _StageClock | None = None
-) -> dict[tuple[str, str], machine.Step]:
+) -> tuple[dict[tuple[str, str], machine.Step], list[UnitTime]]:
     """Run `resources` with the local executor (one worker per core; each sweep's `parallelism` is the
-    planner's)."""
+    planner's) → the final steps and the wall and CPU time of every unit it ran."""
     from ldm_core.pipeline.local import LocalExecutor
 
-    return LocalExecutor(list(resources), libraries=libraries, on_pass=clock.on_pass if clock else None).run()
+    executor = LocalExecutor(list(resources), libraries=libraries, on_pass=clock.on_pass if clock else None)
+    return executor.run(), executor.unit_times()
 
 
-def _onboard(sweeps: Sequence[CandidateSweep], libraries: Sequence[EnvLibrary], store: Store) -> dict[str, Any]:
+def _onboard(
+    sweeps: Sequence[CandidateSweep], libraries: Sequence[EnvLibrary], store: Store
+) -> tuple[dict[str, Any], list[UnitTime]]:
     """Probe each sweep's library as the sweep will (only the sweep's envs when it names them), as EnvLibrary
     resources: the sweeps then find the catalogs done."""
     from ldm_core.pipeline.local import require, resolver
 
     resolve = resolver(libraries, lambda: [store])
     probes = {s.spec.library: machine.probe_for(s, resolve(s.spec.library)) for s in sweeps}
-    steps = _executor(list(probes.values()), libraries)
-    return {name: require(steps, ("EnvLibrary", name)).status["summary"] for name in probes}
+    steps, times = _executor(list(probes.values()), libraries)
+    return {name: require(steps, ("EnvLibrary", name)).status["summary"] for name in probes}, times
+
+
+def stage_of(unit: UnitTime) -> str:
+    """The quickstart stage a unit belongs to: probes onboard, a sweep's and its runs' units sweeps, the
+    PretrainJob's by kind (its curation is the dataset stage, snapshot evaluations are part of pretraining)."""
+    if unit.owner.startswith("EnvLibrary/"):
+        return "onboard"
+    if not unit.owner.startswith("PretrainJob/"):
+        return "sweeps"
+    return {"curate": "dataset", "pretrain": "pretrain", "progress": "pretrain"}.get(unit.kind, "evaluate")
+
+
+def time_summary(clock: _StageClock, units: Sequence[UnitTime], load: Sequence[float]) -> dict[str, Any]:
+    """Per stage: wall and CPU seconds (`cpu_s`: every process of the stage, the main one included), the units'
+    CPU by kind, every unit's record, and the load average at the start and the end (`timings.json`)."""
+    stages = {
+        name: {
+            "wall_s": clock.timings.get(name, 0.0),
+            "cpu_s": clock.cpu.get(name, 0.0),
+            "units": by_kind(u for u in units if stage_of(u) == name),
+        }
+        for name in STAGES
+    }
+    return {
+        "wall_s": {**clock.timings, "total": round(sum(clock.timings.values()), 1)},
+        "cpu_s": {**clock.cpu, "total": round(sum(clock.cpu.values()), 1)},
+        "stages": stages,
+        "units": [u.to_json() for u in units],
+        "load_average": {"start": list(load), "end": load_average()},
+        "cpus": os.cpu_count(),
+    }
 
 
 def _dataset_summary(job: PretrainJob, store: Store) -> dict[str, Any]:
@@ -322,17 +359,19 @@ def run_pipeline(resources: Sequence[Resource]) -> dict[str, Any]:
         job = job.model_copy(update={"spec": job.spec.model_copy(update={"sweeps": [s.metadata.name for s in sweeps]})})
     from ldm_core.pipeline.local import require, sweep_summary
 
+    load = load_average()
     clock = _StageClock([s.metadata.name for s in sweeps], job.metadata.name)
     summary: dict[str, Any] = {"stages": {}, "timings_s": {}}
     clock.enter(STAGES.index("onboard"))
-    summary["stages"]["onboard"] = _onboard(sweeps, libraries, store)
-    steps = _executor([*sweeps, job], libraries, clock)
+    summary["stages"]["onboard"], probe_times = _onboard(sweeps, libraries, store)
+    steps, unit_times = _executor([*sweeps, job], libraries, clock)
     clock.enter(len(STAGES))
     summary["stages"]["sweeps"] = {s.metadata.name: sweep_summary(s, steps) for s in sweeps}
     require(steps, ("PretrainJob", job.metadata.name))
     summary["stages"]["dataset"] = _dataset_summary(job, store)
     summary["stages"]["pretrain"] = store_of(output_ref(job)).get_json(layout.SUMMARY)
     summary["stages"]["evaluate"] = _evaluation_summary(job)
-    summary["timings_s"] = {**clock.timings, "total": round(sum(clock.timings.values()), 1)}
-    store.put_json(layout.quickstart_timings_key(job.metadata.name), summary["timings_s"])
+    summary["time"] = time_summary(clock, [*probe_times, *unit_times], load)
+    summary["timings_s"] = summary["time"]["wall_s"]
+    store.put_json(layout.quickstart_timings_key(job.metadata.name), summary["time"])
     return summary

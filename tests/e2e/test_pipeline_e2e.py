@@ -86,7 +86,15 @@ def test_whole_pipeline_tiny(tmp_path):
     record_envs = store.get_json("models/e2e/eval/e2e/evaluation.json")["envs"]
     for env in record_envs:
         assert len(env["episode_returns"]) == 2 and all(len(r) == 2 for r in env["episode_returns"])
-    assert json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))["total"] > 0
+    times = json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))
+    assert times["wall_s"]["total"] > 0 and times["cpu_s"]["total"] > 0
+    assert list(times["stages"]) == list(qs.STAGES)
+    kinds = {u["kind"] for u in times["units"]}
+    assert {"probe", "trial", "refrun", "curate", "pretrain", "evaluate"} <= kinds
+    assert all(u["cpu_s"] > 0 and u["wall_s"] > 0 and u["exit_code"] == 0 for u in times["units"])
+    # a unit's CPU time is its worker's and its children's: the stage's total holds every unit of it
+    pretrain = times["stages"]["pretrain"]
+    assert 0 < pretrain["units"]["pretrain"]["cpu_s"] <= pretrain["cpu_s"] + 0.5
 
     # second run: every stage is found in storage; nothing is trained or evaluated again
     def record() -> dict:
