@@ -180,6 +180,17 @@ class ApiServerEmulator(kmock.KubernetesEmulator):
         # kmock answers resourceVersion "..."; the current one lets the client's watch resume from the list
         revision = self.revision  # read first: events after it may also be in the list, none are lost
         out: Any = await super()._serve_list(request)
+        # pages of `limit` (the API server's chunked lists): `continue` carries the offset and the first page's
+        # resourceVersion, which every page reports
+        limit = int(request.params.get("limit") or 0)
+        offset, _, first = str(request.params.get("continue") or "").partition(":")
+        revision = int(first) if first else revision
+        items = sorted(out["items"], key=lambda o: (o.get("metadata") or {}).get("name", ""))
+        if limit > 0:
+            start = int(offset or 0)
+            out["items"] = items[start : start + limit]
+            if start + limit < len(items):
+                out["metadata"]["continue"] = f"{start + limit}:{revision}"
         out["metadata"]["resourceVersion"] = str(revision)
         return out
 

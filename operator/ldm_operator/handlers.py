@@ -46,6 +46,8 @@ def configure(settings: kopf.OperatorSettings, **_: Any) -> None:
     # A stream that delivers nothing (not even the API server's bookmark, about one a minute) for this long is
     # dead, whatever its connection says (Kopf's issues #1276, #996): Kopf reconnects it from its resourceVersion.
     settings.watching.inactivity_timeout = float(os.environ.get("LDM_WATCH_INACTIVITY_S", "70"))
+    # Lists (at start-up, after a 410) come in pages: a sweep of 10,000 trials is not one response of every Job
+    settings.watching.chunk_size = int(os.environ.get("LDM_LIST_CHUNK", "500"))
     settings.networking.request_timeout = SETTINGS.api_timeout_s
     settings.networking.connect_timeout = SETTINGS.api_timeout_s
 

@@ -59,11 +59,11 @@ S3_ENV = {
 }
 
 
-def _fresh_operator(cluster: Cluster, tmp_path: Path) -> Operator:
+def _fresh_operator(cluster: Cluster, tmp_path: Path, **env: str) -> Operator:
     op = Operator(
         cluster.kubeconfig(tmp_path / "kubeconfig.json"),
         tmp_path / "operator.log",
-        {"LDM_STORAGE_URI": str(tmp_path / "store"), **S3_ENV},
+        {"LDM_STORAGE_URI": str(tmp_path / "store"), **S3_ENV, **env},
     )
     op.start()
     wait_for("the operator's liveness endpoint", op.alive)
@@ -135,6 +135,31 @@ def test_a_watch_that_goes_silent_is_reconnected(cluster: Cluster, tmp_path: Pat
         op.stop()
         proxy.close()
     cluster.delete(run)
+
+
+def test_lists_come_in_pages_and_a_restart_duplicates_nothing(cluster: Cluster, tmp_path: Path):
+    """Rule: a LIST with `limit` returns one page and a `continue` token (every page at the first page's
+    resourceVersion); an operator restarted under a sweep of 10,000 Jobs must not ask for them in one response.
+    Three runs' Jobs (and any earlier test's) listed in pages of two: every Job found (none created again), in more
+    than one LIST request."""
+    runs = [_run(cluster, f"paged-{i}", tmp_path / "store") for i in range(3)]
+    op = _fresh_operator(cluster, tmp_path, LDM_LIST_CHUNK="2")
+    try:
+        jobs = {r["metadata"]["uid"]: wait_for("its Job", lambda r=r: _jobs(cluster, r)) for r in runs}
+    finally:
+        op.stop()
+    listed_before = cluster.emulator.counts_by_plural[("LIST", "jobs")]
+    op = _fresh_operator(cluster, tmp_path, LDM_LIST_CHUNK="2")
+    try:
+        wait_for("the runs stepped again", lambda: all(phase_of(cluster, r, "Running") for r in runs))
+        time.sleep(QUIET_S)
+        assert {uid: _jobs(cluster, r) for uid, r in ((r["metadata"]["uid"], r) for r in runs)} == jobs
+        pages = cluster.emulator.counts_by_plural[("LIST", "jobs")] - listed_before
+        assert pages >= 2, f"{pages} LIST request(s) of the Jobs: not paginated"  # at least 3 Jobs, pages of 2
+    finally:
+        op.stop()
+    for r in runs:
+        cluster.delete(r)
 
 
 def test_a_library_not_found_leaves_the_resource_pending(cluster: Cluster, operator: Operator, tmp_path: Path):
