@@ -34,6 +34,7 @@ ENV_SERVER_DIR = Path(__file__).resolve().parent / "envs"
 ENV_SERVER_FILES = ("server.py",) + tuple(sorted(f"wire/{p.name}" for p in (ENV_SERVER_DIR / "wire").glob("*.py")))
 SERVER_INSTALL_DIR = "/opt/ldm-envlib"
 ENV_SERVER_PORT = 5555
+ENV_SERVER_HEALTH_PORT = 5556  # speaks nothing: the kubelet's probe of the pod address (server.py --health)
 ENVLIB_UID = 10001
 # Compilers for libraries that ship sdists only (box2d-py needs swig and a C++ compiler): installed in the build
 # stage when pip finds no wheel, never in the runtime image.
@@ -92,8 +93,9 @@ LABEL dev.ldm.envlibrary={name_json} dev.ldm.image-tag={tag_placeholder}
 USER {uid}:{uid}
 WORKDIR /tmp
 EXPOSE {port}
-# Listens on every address of the pod: the kubelet's tcpSocket startup probe connects to the pod IP, not to
-# 127.0.0.1. The CMD holds the defaults (library API and imports); a pod's `args` replace them.
+# The protocol on loopback only (its trainer shares the pod's network namespace); the health port, on every
+# address of the pod (IPv6 and IPv4), speaks nothing: the kubelet's tcpSocket probe connects to the pod IP.
+# The CMD holds the defaults (library API and imports); a pod's `args` replace them.
 ENTRYPOINT ["/opt/venv/bin/python", "{install_dir}/server.py"]
 CMD {cmd}
 """
@@ -104,10 +106,23 @@ def _quote_requirement(req: str) -> str:
     return "'" + req.replace("'", "'\"'\"'") + "'"
 
 
-def envlib_command_defaults(library: EnvLibrary) -> list[str]:
-    """The env server's default arguments in the image (its CMD): listen on all addresses, the library's API."""
+def server_listen_args(port: int = ENV_SERVER_PORT, health_port: int = ENV_SERVER_HEALTH_PORT) -> list[str]:
+    """Where a sidecar env server listens: the protocol on 127.0.0.1, the health port on every pod address."""
+    return ["--listen", f"tcp://127.0.0.1:{port}", "--health", f"tcp://:{health_port}"]
+
+
+def server_declaration(library: EnvLibrary, wrappers: bool = True) -> list[str]:
+    """The env server's arguments that declare its library: the API, and the only modules and wrappers a request
+    may name (server.py refuses any other). The image's CMD leaves the wrappers out (`wrappers=False`): they are
+    make-time fields, not part of the image's tag; a pod's args and a local server give them."""
     spec = library.spec
-    return ["--listen", f"tcp://0.0.0.0:{ENV_SERVER_PORT}", "--api", spec.api, "--imports", ",".join(spec.imports)]
+    out = ["--api", spec.api, "--imports", ",".join(spec.imports)]
+    return out + ["--wrappers", ",".join(spec.wrappers)] if wrappers and spec.wrappers else out
+
+
+def envlib_command_defaults(library: EnvLibrary) -> list[str]:
+    """The env server's default arguments in the image (its CMD): protocol on loopback, health port, the library."""
+    return server_listen_args() + server_declaration(library, wrappers=False)
 
 
 def _render(library: EnvLibrary, tag: str) -> str:

@@ -80,7 +80,10 @@ operator:
   retryBackoffSeconds: 30
   # Timeout of every Kubernetes API call (a stalled connection must not pin a worker thread).
   apiTimeoutSeconds: 30
+  # The env-server sidecar serves its protocol on the pod's loopback only (the trainer is in the same pod); the
+  # kubelet probes its health port on the pod address, which accepts and closes connections, speaking nothing.
   envServerPort: 5555
+  envServerHealthPort: 5556
   envReadOnlyRootFilesystem: true
   # uid of the operator and the work units; null leaves it to the image / the platform (OpenShift assigns
   # one per namespace). Pods run as non-root either way.
@@ -89,6 +92,13 @@ operator:
   nodeSelector: {}
   tolerations: []
   priorityClassName: ""
+
+# A default-deny ingress NetworkPolicy for the work-unit pods (templates/networkpolicy.yaml) in each namespace of
+# `namespaces` (empty: watchNamespace, else the release namespace); the ranks of a distributed training job accept
+# connections from each other only. It takes effect where the CNI enforces NetworkPolicy.
+networkPolicy:
+  enabled: true
+  namespaces: []
 
 # `helm uninstall` first stops the operator, then releases its finalizer from every LDM resource (a pre-delete
 # hook), so that resources deleted later are not stuck Terminating without an operator.

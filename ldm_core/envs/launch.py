@@ -47,6 +47,7 @@ from typing import Any
 from ldm_core.envs import client, server, wire
 from ldm_core.envs.client import Connection, EnvServerError, LoopbackConnection, RemoteEnv, RemoteVectorEnv
 from ldm_core.envs.libraries import get_library
+from ldm_core.images import server_declaration
 from ldm_core.procs import parent_death_preexec
 from ldm_core.specs import EnvLibrary
 
@@ -69,7 +70,6 @@ class ServerProcess:
         self.spin_us, self._spin_slot = _spin_for_child(pinned=cpus is not None)
         parent, child = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         self.log = tempfile.TemporaryFile(mode="w+b")
-        spec = lib.spec
         cmd = [
             python,
             "-c",
@@ -77,10 +77,7 @@ class ServerProcess:
             str(SERVER_FILE),
             "--fd",
             str(child.fileno()),
-            "--api",
-            spec.api,
-            "--imports",
-            ",".join(spec.imports),
+            *server_declaration(lib),
             "--spin-us",
             str(self.spin_us),
         ]
@@ -229,7 +226,8 @@ def open_connection(
         mode = resolve_isolation(lib, isolation)
         if mode == "inprocess":
             conn = LoopbackConnection(
-                server.Session({"api": lib.spec.api, "imports": lib.spec.imports}), lib.metadata.name
+                server.Session({"api": lib.spec.api, "imports": lib.spec.imports, "wrappers": lib.spec.wrappers}),
+                lib.metadata.name,
             )
         else:
             python = sys.executable

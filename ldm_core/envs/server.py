@@ -7,7 +7,10 @@ by path, so it never imports ``ldm_core``. Legacy gym APIs (0.21: ``done`` + ``s
 a client only ever sees Gymnasium 1.x semantics.
 
 Usage: ``server.py --fd N`` (serve one connection on an inherited socket) or ``server.py --listen tcp://HOST:PORT``
-(serve up to ``--max-connections`` connections, each in a child process: the Kubernetes sidecar). ``--shm-fd M`` (with
+(serve up to ``--max-connections`` connections, each in a child process: the Kubernetes sidecar, on 127.0.0.1 — its
+trainer shares the pod's network namespace — with ``--health tcp://:PORT``, a port that speaks nothing, for the
+kubelet's probe of the pod address). A request may name only the modules (``--imports``) and wrappers
+(``--wrappers``) the server was started with: its library's declaration, never code a peer chooses. ``--shm-fd M`` (with
 ``--fd``): the frames go through shared memory, the socket only rings (wire.SharedChannel). ``--spin-us N``: after
 each reply, poll for the next request for up to N µs before blocking (docs/env-protocol.md, "Waiting for a
 reply"). Limits against a hostile or broken peer (docs/env-protocol.md, "Limits"): ``--max-frame-mb``, and for TCP
@@ -28,6 +31,7 @@ import importlib
 import mmap
 import os
 import re
+import select
 import signal
 import socket
 import struct
@@ -83,6 +87,10 @@ class UnknownEnvId(EnvCallError):
     """An env id the library does not register (the client maps this type to a permanent error)."""
 
 
+class NotDeclared(EnvCallError):
+    """A request naming a module or wrapper its server's library does not declare (nothing is imported)."""
+
+
 def _gym_module(api):
     return importlib.import_module("gymnasium" if api == "gymnasium" else "gym")
 
@@ -90,6 +98,22 @@ def _gym_module(api):
 def _import_all(modules):
     for name in modules or ():
         importlib.import_module(name)
+
+
+def _declared(defaults, value, key):
+    """The names (modules for "imports", 'module:attr' for "wrappers") a request gives under `key`, each one of
+    those the server was started with (`defaults[key]`): a peer can never make the server import other code."""
+    names = value.get(key) or []
+    if type(names) is not list or any(type(n) is not str for n in names):
+        raise EnvCallError("%r takes a list of strings, got %s" % (key, _brief(names)))
+    allowed = defaults.get(key) or []
+    extra = [n for n in names if n not in allowed]
+    if extra:
+        raise NotDeclared(
+            "%s %s not declared by this server's library (--%s %s)"
+            % (key, ", ".join(extra), key, ",".join(allowed) or '""')
+        )
+    return names
 
 
 def _resolve(target):
@@ -209,7 +233,7 @@ class Session:
         self.api = value.get("api", self.api)
         return list_env_ids(
             self.api,
-            value.get("imports"),
+            _declared(self.defaults, value, "imports"),
             value.get("ids") or (),
             value.get("prefix"),
             value.get("regex"),
@@ -223,8 +247,10 @@ class Session:
         value = dict(self.defaults, **_fields("make", value))
         self._close_envs()
         self.api = value.get("api", "gymnasium")
+        imports = _declared(self.defaults, value, "imports")
+        wrapper_names = _declared(self.defaults, value, "wrappers")
         gym = _gym_module(self.api)
-        _import_all(value.get("imports"))
+        _import_all(imports)
         num = int(value.get("num_envs", 1))
         self.vector = bool(value.get("vector", False))
         self.autoreset = bool(value.get("autoreset", False))
@@ -243,7 +269,7 @@ class Session:
         if env_id not in known:
             raise UnknownEnvId(
                 "unknown env id %r (not registered by %s after importing %s)"
-                % (env_id, gym.__name__, ", ".join(value.get("imports") or []) or "nothing")
+                % (env_id, gym.__name__, ", ".join(imports) or "nothing")
             )
         # the library's default TimeLimit, for an env registered without one (CliffWalking-v1 …)
         default_limit = int(value.get("default_max_episode_steps") or 0)
@@ -251,7 +277,7 @@ class Session:
             default_limit = 0
         if default_limit and self.api != "gym21":
             kwargs["max_episode_steps"] = default_limit
-        wrappers = [_resolve(w) for w in value.get("wrappers") or ()]
+        wrappers = [_resolve(w) for w in wrapper_names]
         for _ in range(num):
             env = gym.make(env_id, **kwargs)
             if default_limit and self.api == "gym21":  # gym 0.21's make() passes the kwarg to the env class
@@ -780,15 +806,54 @@ class TcpLimits:
         self.step_timeout = step_timeout
 
 
-def _tcp_server(address, defaults, spin, limits):
+def listen_on(address):
+    """A listening socket on `address` (tcp://HOST:PORT). An empty host (or ``[::]``) listens on every address of
+    the pod, IPv6 and IPv4 alike (one dual-stack socket), or on every IPv4 address where the kernel has no IPv6."""
+    if not address.startswith("tcp://"):
+        raise ValueError("an address looks like tcp://HOST:PORT, got %r" % address)
     host, _, port = address[len("tcp://") :].rpartition(":")
-    listener = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
-    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    listener.bind((host.strip("[]") or "0.0.0.0", int(port)))
-    listener.listen(64)
+    host = host.strip("[]")
+    if host in ("", "::"):
+        try:
+            return _bound(socket.AF_INET6, "::", int(port), dual_stack=True)
+        except OSError:
+            if host == "::":
+                raise
+        host = "0.0.0.0"
+    return _bound(socket.AF_INET6 if ":" in host else socket.AF_INET, host, int(port))
+
+
+def _bound(family, host, port, dual_stack=False):
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        if dual_stack:
+            sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
+        sock.bind((host, port))
+        sock.listen(64)
+    except BaseException:
+        sock.close()
+        raise
+    return sock
+
+
+def _answer_health(listener):
+    """The health port: a connection is accepted and closed at once, nothing read or written. It opens once the
+    protocol listener is bound, so a kubelet tcpSocket probe on the pod address passes when the server is up,
+    while the protocol itself stays on loopback."""
+    try:
+        conn, _ = listener.accept()
+    except OSError:  # gone before it was accepted
+        return
+    conn.close()
+
+
+def _tcp_server(address, defaults, spin, limits, health=None):
+    listener = listen_on(address)
+    prober = listen_on(health) if health else None
     sys.stderr.write(
-        "ldm env server listening on %s (at most %d connections, frames up to %d bytes)\n"
-        % (address, limits.max_connections, limits.max_frame)
+        "ldm env server listening on %s%s (at most %d connections, frames up to %d bytes)\n"
+        % (address, ", health port %s" % health if health else "", limits.max_connections, limits.max_frame)
     )
     sys.stderr.flush()
     children = _Children(limits.max_connections)
@@ -798,24 +863,32 @@ def _tcp_server(address, defaults, spin, limits):
     except ImportError:  # hello reports it
         pass
     try:
-        _accept_forever(listener, defaults, spin, limits, children)
+        _accept_forever(listener, defaults, spin, limits, children, prober)
     except StopServer:
         listener.close()
+        if prober is not None:
+            prober.close()
         ended = children.stop(STOP_GRACE_S)
         sys.stderr.write("ldm env server: %d connection(s) ended\n" % ended)
         raise
 
 
-def _accept_forever(listener, defaults, spin, limits, children):
+def _accept_forever(listener, defaults, spin, limits, children, prober=None):
     """Accept connections and serve each in a child process of its own, at most `limits.max_connections` at once:
     when all are taken, the one idle the longest gives way, and a newcomer finding every one busy gets ServerBusy.
     Between connections, every WATCH_TICK_S, reap the children that are gone and end the requests past
-    `limits.step_timeout`."""
+    `limits.step_timeout`. `prober`: the health port's listener, answered in the same loop (no thread)."""
     listener.settimeout(WATCH_TICK_S)
+    waited = [listener] + ([prober] if prober is not None else [])
     while True:
         children.end_overdue(limits.step_timeout)
         children.reap()
         try:
+            ready = select.select(waited, [], [], WATCH_TICK_S)[0]
+            if prober in ready:
+                _answer_health(prober)
+            if listener not in ready:
+                continue
             conn, _ = listener.accept()
         except socket.timeout:
             continue
@@ -879,7 +952,14 @@ def main(argv=None):
     """Command-line entry point of the server."""
     parser = argparse.ArgumentParser(description="LDM env server (docs/env-protocol.md)")
     parser.add_argument("--fd", type=int, help="serve one connection on this inherited socket fd")
-    parser.add_argument("--listen", help="tcp://HOST:PORT to accept connections on")
+    parser.add_argument(
+        "--listen", help="tcp://HOST:PORT to accept connections on (a pod's sidecar: 127.0.0.1, its trainer's only)"
+    )
+    parser.add_argument(
+        "--health",
+        help="with --listen: tcp://HOST:PORT that accepts and closes connections, speaking nothing (the kubelet's "
+        "probe); an empty host is every address of the pod, IPv6 and IPv4",
+    )
     parser.add_argument(
         "--api",
         default=os.environ.get("LDM_ENV_API", "gymnasium"),
@@ -889,7 +969,12 @@ def main(argv=None):
     parser.add_argument(
         "--imports",
         default=os.environ.get("LDM_ENV_IMPORTS", ""),
-        help="comma-separated modules to import (they register the envs)",
+        help="comma-separated modules to import (they register the envs); a request may name only these",
+    )
+    parser.add_argument(
+        "--wrappers",
+        default=os.environ.get("LDM_ENV_WRAPPERS", ""),
+        help="comma-separated 'module:Class' wrappers a 'make' request may apply (the library's declared ones)",
     )
     parser.add_argument(
         "--shm-fd",
@@ -951,9 +1036,15 @@ def main(argv=None):
 
 def _serve(parser, args):
     """Serve what the command line says: one inherited connection (--fd) or a TCP listener (--listen)."""
-    defaults = {"api": args.api, "imports": [m for m in args.imports.split(",") if m]}
+    defaults = {
+        "api": args.api,
+        "imports": [m for m in args.imports.split(",") if m],
+        "wrappers": [w for w in args.wrappers.split(",") if w],
+    }
     spin = max(args.spin_us, 0.0) * 1e-6
     max_frame = wire.max_frame_bytes(args.max_frame_mb)
+    if args.health and not args.listen:
+        parser.error("--health needs --listen")
     if args.fd is not None:
         sock = socket.socket(fileno=args.fd)
         if args.shm_fd is not None:
@@ -968,6 +1059,7 @@ def _serve(parser, args):
             defaults,
             spin,
             TcpLimits(max_frame, args.frame_timeout_s, args.idle_timeout_s, args.max_connections, args.step_timeout_s),
+            args.health,
         )
     else:
         parser.error("one of --fd or --listen is required")

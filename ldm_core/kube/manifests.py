@@ -28,6 +28,8 @@ LABEL_ATTEMPT = "ldm.dev/attempt"
 QUEUE_LABEL = "kueue.x-k8s.io/queue-name"
 READ_ONLY_ROOT_ANNOTATION = "ldm.dev/read-only-root-filesystem"
 LABEL_ENV_SERVER = "ldm.dev/env-server"
+# The ranks of a distributed training job: the chart's NetworkPolicy lets them (and only them) reach each other.
+LABEL_DISTRIBUTED = "ldm.dev/distributed"
 APP_DIR = "/app"
 # The command of every LDM container: the hidden `ldmctl internal …` entry points (ldm_core/cli/internal.py).
 LDMCTL = "ldmctl"
@@ -318,15 +320,18 @@ def library_image(library: EnvLibrary, settings: ClusterSettings) -> str:
 def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict[str, Any]:
     """The library's env server as a native sidecar (init container, restartPolicy Always).
 
-    The trainer container starts once the sidecar's startup probe accepts TCP connections, and the Job
-    completes when the trainer exits (Kubernetes ≥ 1.29 sidecar semantics). The kubelet's tcpSocket probe
-    connects to the pod IP, so the server listens on every address of the pod (0.0.0.0); the trainer, in
-    the same network namespace, reaches it on 127.0.0.1.
+    The trainer container starts once the sidecar's startup probe passes, and the Job completes when the trainer
+    exits (Kubernetes ≥ 1.29 sidecar semantics). The protocol listens on 127.0.0.1 only: the trainer shares the
+    pod's network namespace, and no other pod can reach it. The kubelet's tcpSocket probe connects to the pod IP,
+    so it probes the health port, which listens on every pod address (IPv6 and IPv4) and speaks nothing.
+    A request may make only the library's declared imports and wrappers (`ldm_core.images.server_declaration`).
 
     It runs third-party code: non-root, no token, read-only root unless the library's annotation
     `ldm.dev/read-only-root-filesystem: "false"` says it needs to write outside /tmp.
     """
-    port = settings.env_server_port
+    from ldm_core.images import server_declaration, server_listen_args
+
+    port, health = settings.env_server_port, settings.env_server_health_port
     read_only = (
         settings.env_read_only_root
         and library.metadata.annotations.get(READ_ONLY_ROOT_ANNOTATION, "true").lower() != "false"
@@ -337,17 +342,10 @@ def env_server_container(library: EnvLibrary, settings: ClusterSettings) -> dict
         "imagePullPolicy": settings.image_pull_policy,
         "restartPolicy": "Always",
         # The image's entrypoint is the env server (ldm_core/envs/server.py); these are its arguments.
-        "args": [
-            "--listen",
-            f"tcp://0.0.0.0:{port}",
-            "--api",
-            library.spec.api,
-            "--imports",
-            ",".join(library.spec.imports),
-        ],
+        "args": [*server_listen_args(port, health), *server_declaration(library)],
         "env": [{"name": "HOME", "value": "/tmp"}, {"name": "PYTHONUNBUFFERED", "value": "1"}],
-        "ports": [{"name": "env-server", "containerPort": port, "protocol": "TCP"}],
-        "startupProbe": {"tcpSocket": {"port": port}, "periodSeconds": 2, "failureThreshold": 150},
+        "ports": [{"name": "env-health", "containerPort": health, "protocol": "TCP"}],
+        "startupProbe": {"tcpSocket": {"port": health}, "periodSeconds": 2, "failureThreshold": 150},
         "resources": _resources(library.spec.scheduling, settings.envlib_resources),
         "securityContext": container_security(read_only, settings),
         "volumeMounts": [{"name": "tmp", "mountPath": "/tmp"}],
@@ -520,6 +518,7 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     container["ports"] = [{"name": "pytorchjob-port", "containerPort": 23456, "protocol": "TCP"}]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, DISTRIBUTED_NAME_LIMIT)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
+    template_labels[LABEL_DISTRIBUTED] = "true"
 
     def replica(count: int) -> dict[str, Any]:
         # Each replica its own copy: no object shared between the two (nor YAML aliases when printed).

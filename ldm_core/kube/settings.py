@@ -41,7 +41,8 @@ class ClusterSettings(BaseSettings):
     s3_region: str = ""
     s3_secret: str = ""  # Secret with AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY
     queue_name: str = ""  # default Kueue LocalQueue
-    env_server_port: int = 5555
+    env_server_port: int = 5555  # the env server's protocol, on the pod's loopback only
+    env_server_health_port: int = 5556  # its probe port on the pod address, which speaks nothing
     env_read_only_root: bool = True
     trainer_resources: dict[str, Any] = Field(
         default_factory=lambda: {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}

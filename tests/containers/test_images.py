@@ -14,10 +14,11 @@ import time
 from pathlib import Path
 
 import pytest
+from helpers.env_peer import SCRIPT, SERVED
 from helpers.images import Images
 from podrunner import podman
 
-from ldm_core.envs.launch import make_env
+from ldm_core.images import ENV_SERVER_HEALTH_PORT, ENV_SERVER_PORT
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -77,7 +78,7 @@ def test_trainer_and_pretrain_images(images: Images) -> None:
     assert "--resource" in out
 
 
-def test_envlib_image_serves_on_the_pod_address_read_only(images: Images, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_envlib_image_serves_on_loopback_and_is_probed_on_the_pod_address_read_only(images: Images) -> None:
     cfg = config(images.envlib)
     assert cfg["Entrypoint"] == ["/opt/venv/bin/python", "/opt/ldm-envlib/server.py"]
     assert cfg["User"] == "10001:10001"
@@ -98,20 +99,18 @@ def test_envlib_image_serves_on_the_pod_address_read_only(images: Images, monkey
     try:
         ip = podman("inspect", name, "--format", "{{.NetworkSettings.Networks.podman.IPAddress}}").stdout.strip()
         deadline = time.monotonic() + 60
-        while True:  # the kubelet's tcpSocket probe: from the node to the container's IP
+        while True:  # the kubelet's tcpSocket probe: from the node to the container's IP, on the health port
             try:
-                socket.create_connection((ip, 5555), timeout=1).close()
+                socket.create_connection((ip, ENV_SERVER_HEALTH_PORT), timeout=1).close()
                 break
             except OSError:
                 assert time.monotonic() < deadline, podman("logs", name, check=False).stderr
                 time.sleep(0.2)
-        monkeypatch.setenv("LDM_ENV_SERVER", f"tcp://{ip}:5555")
-        env = make_env("classic-control", "CartPole-v1", seed=0)
-        obs, _ = env.reset(seed=0)
-        assert obs.shape == (4,)
-        _, reward, _, truncated, _ = env.step(env.action_space.sample())
-        assert reward == 1.0 and not truncated
-        env.close()
+        with pytest.raises(ConnectionRefusedError):  # the protocol is on the container's loopback only
+            socket.create_connection((ip, ENV_SERVER_PORT), timeout=5)
+        # its own trainer (same network namespace) is served: hello, make, reset, step; an undeclared import refused
+        used = podman("exec", name, "/opt/venv/bin/python", "-c", SCRIPT, "use", "127.0.0.1", str(ENV_SERVER_PORT))
+        assert json.loads(used.stdout) == SERVED
         # The server is the container's PID 1, which Linux sends no signal it has no handler for: `podman stop`
         # (SIGTERM, then SIGKILL after -t seconds, as a pod deletion) must end it at once, with status 0.
         started = time.monotonic()

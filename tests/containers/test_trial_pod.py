@@ -96,12 +96,14 @@ def test_trial_job_runs_as_a_pod_and_its_result_lands_in_s3(images: Images, s3_e
     assert not store.exists(unit.failure_key)
 
 
-def test_a_sidecar_bound_to_loopback_fails_its_startup_probe(images: Images, s3_env: dict[str, str]) -> None:
-    # The kubelet probes the pod IP: a server that listens on 127.0.0.1 never passes its tcpSocket probe.
+def test_a_sidecar_probed_on_loopback_fails_its_startup_probe(images: Images, s3_env: dict[str, str]) -> None:
+    # The kubelet probes the pod IP: the protocol is on 127.0.0.1, so the probe targets the health port, and a
+    # health port that listens on 127.0.0.1 too never passes it.
     job, _ = trial_job(images, s3_env)
     spec = job["spec"]["template"]["spec"]
     sidecar = spec["initContainers"][0]
-    sidecar["args"] = ["--listen", "tcp://127.0.0.1:5555", *sidecar["args"][2:]]
+    health = sidecar["args"].index("--health") + 1
+    sidecar["args"][health] = sidecar["args"][health].replace("tcp://:", "tcp://127.0.0.1:")
     sidecar["startupProbe"] = {**sidecar["startupProbe"], "periodSeconds": 1, "failureThreshold": 5}
     result = PodRunner(secrets={SECRET: {"AWS_ACCESS_KEY_ID": "x", "AWS_SECRET_ACCESS_KEY": "y"}}, namespace=NS).run(
         spec, name="loopback", timeout=120

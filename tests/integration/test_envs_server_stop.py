@@ -90,7 +90,7 @@ def test_tcp_server_stops_on_signal_and_closes_its_envs(start_tcp_server, marker
     closed, env = marker
     prefix = PID_NAMESPACE if pid1 else []
     address, proc = start_tcp_server(
-        [*prefix, sys.executable, str(SERVER_FILE), "--api", "gymnasium", "--imports", "gymnasium"],
+        [*prefix, sys.executable, str(SERVER_FILE), "--imports", "gymnasium", "--wrappers", "closemark:Marked"],
         env=env,
         stderr=subprocess.PIPE,
     )
@@ -126,6 +126,8 @@ def test_child_server_stops_on_sigterm_and_closes_its_envs(marker) -> None:
             "gymnasium",
             "--imports",
             "gymnasium",
+            "--wrappers",
+            "closemark:Marked",
         ],
         pass_fds=[theirs.fileno()],
         env=env,

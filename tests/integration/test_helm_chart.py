@@ -146,6 +146,7 @@ def test_deployment_env_configures_the_operator_settings() -> None:
     assert settings.env_read_only_root is True and settings.env_server_port == 5555
     assert settings.pretrain_backend == "pytorchjob"
     assert ClusterSettings.from_env(operator_env(MINIMAL)).pretrain_backend == "auto"  # "": the installed CRDs decide
+    assert settings.env_server_health_port == 5556
 
 
 def test_empty_envlib_registry_means_local_images() -> None:
@@ -265,3 +266,55 @@ def test_uninstall_hook_stops_the_operator_and_releases_finalizers() -> None:
         for d in render({**MINIMAL, "uninstallHook": {"enabled": False}})
         if "helm.sh/hook" in d["metadata"].get("annotations", {})
     ]
+
+
+def _selects(selector: dict, labels: dict[str, str]) -> bool:
+    """A Kubernetes label selector (matchLabels, matchExpressions In / NotIn / Exists / DoesNotExist) on `labels`."""
+    if any(labels.get(k) != v for k, v in (selector.get("matchLabels") or {}).items()):
+        return False
+    for e in selector.get("matchExpressions") or []:
+        has, value = e["key"] in labels, labels.get(e["key"])
+        ok = {
+            "In": has and value in e.get("values", []),
+            "NotIn": not has or value not in e.get("values", []),
+            "Exists": has,
+            "DoesNotExist": not has,
+        }[e["operator"]]
+        if not ok:
+            return False
+    return True
+
+
+def test_network_policy_denies_ingress_to_every_work_unit_pod() -> None:
+    """Default-deny ingress for the pods the operator renders (a unit Job's with its env server, a PyTorchJob's
+    ranks), in the namespace the units run in; the ranks of one training job reach each other, nothing else reaches
+    a unit; the operator's own pod is not selected (its liveness port stays the kubelet's)."""
+    from ldm_core.envs.libraries import get_library
+    from ldm_core.kube.manifests import probe_job, pytorchjob
+    from ldm_core.kube.settings import ClusterSettings
+    from ldm_core.specs import PretrainJob
+
+    settings = ClusterSettings(storage_uri="s3://ldm/store")
+    lib = get_library("classic-control")
+    owner = {"apiVersion": "ldm.dev/v1alpha1", "kind": "EnvLibrary", "metadata": {"name": "cc", "uid": "u"}}
+    unit_pod = probe_job(owner, lib, 0, settings)["spec"]["template"]["metadata"]["labels"]
+    job = PretrainJob(metadata={"name": "p"}, spec={"dataset": "s3://ldm/store/datasets/d", "nodes": 2})
+    ranks = pytorchjob({**owner, "kind": "PretrainJob"}, job, 0, settings)["spec"]["pytorchReplicaSpecs"]
+    rank_pods = [r["template"]["metadata"]["labels"] for r in ranks.values()]
+    docs = render(CUSTOM)
+    policies = {d["metadata"]["name"]: d for d in docs if d["kind"] == "NetworkPolicy"}
+    assert set(policies) == {"ldm-operator-work-units", "ldm-operator-training"}
+    assert {p["metadata"]["namespace"] for p in policies.values()} == {"research"}  # where the units run
+    units, training = policies["ldm-operator-work-units"]["spec"], policies["ldm-operator-training"]["spec"]
+    assert units["policyTypes"] == ["Ingress"] and not units.get("ingress")  # nothing may connect
+    assert _selects(units["podSelector"], unit_pod) and not _selects(training["podSelector"], unit_pod)
+    for labels in rank_pods:
+        assert _selects(training["podSelector"], labels) and not _selects(units["podSelector"], labels)
+        (rule,) = training["ingress"]
+        assert [_selects(peer["podSelector"], labels) for peer in rule["from"]] == [True]
+        assert not any(_selects(peer["podSelector"], unit_pod) for peer in rule["from"])
+    operator_pod = deployment(CUSTOM)["spec"]["template"]["metadata"]["labels"]
+    assert not any(_selects(p["spec"]["podSelector"], operator_pod) for p in policies.values())
+    assert not [d for d in render({**MINIMAL, "networkPolicy": {"enabled": False}}) if d["kind"] == "NetworkPolicy"]
+    named = render({**MINIMAL, "networkPolicy": {"namespaces": ["a", "b"]}})
+    assert sorted(d["metadata"]["namespace"] for d in named if d["kind"] == "NetworkPolicy") == ["a", "a", "b", "b"]

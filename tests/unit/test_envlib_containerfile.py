@@ -56,7 +56,10 @@ def test_containerfile_is_multistage_non_root_exec_entrypoint() -> None:
     assert "'gymnasium[box2d]>=1.0'" in build  # one shell word, never globbed
     assert "USER 10001:10001" in runtime
     assert 'ENTRYPOINT ["/opt/venv/bin/python", "/opt/ldm-envlib/server.py"]' in runtime
-    assert 'CMD ["--listen", "tcp://0.0.0.0:5555", "--api", "gymnasium", "--imports", ""]' in runtime
+    assert (
+        'CMD ["--listen", "tcp://127.0.0.1:5555", "--health", "tcp://:5556", "--api", "gymnasium", "--imports", ""]'
+        in runtime
+    )
     assert "PIP_CERT" not in runtime and "ca-certificates" not in text  # build-time only, never baked in
     for name in ENV_SERVER_FILES:
         assert f"ldm_core/envs/{name}" in runtime

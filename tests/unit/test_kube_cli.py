@@ -99,7 +99,7 @@ def test_apply_dry_run_children_renders_what_the_operator_creates_first(tmp_path
     assert pod["imagePullSecrets"] == [{"name": "regcred"}] and pod["serviceAccountName"] == "ldm-units"
     sidecar = pod["initContainers"][0]
     assert sidecar["image"].startswith("reg.example/envlibs/ldm-envlib-classic-control:s-")
-    assert sidecar["args"][:2] == ["--listen", "tcp://0.0.0.0:5555"]
+    assert sidecar["args"][:4] == ["--listen", "tcp://127.0.0.1:5555", "--health", "tcp://:5556"]
     assert pod["containers"][0]["envFrom"] == [{"secretRef": {"name": "ldm-s3"}}]
     assert ptjob["metadata"]["name"][0].isalpha()
     trainer = ptjob["spec"]["trainer"]

@@ -48,16 +48,18 @@ def _pod(job: dict) -> dict:
     return job["spec"]["template"]["spec"]
 
 
-def _listen(args: list[str]) -> tuple[str, int]:
-    host, port = re.fullmatch(r"tcp://(.+):(\d+)", args[args.index("--listen") + 1]).groups()
+def _address(args: list[str], option: str) -> tuple[str, int]:
+    host, port = re.fullmatch(r"tcp://(.*):(\d+)", args[args.index(option) + 1]).groups()
     return host.strip("[]"), int(port)
 
 
 # --- kubelet probes and native sidecars ---------------------------------------------------------------------
-def test_env_server_listens_where_the_kubelet_probes() -> None:
+def test_env_server_is_on_loopback_and_probed_where_the_kubelet_probes() -> None:
     """kubelet: a tcpSocket probe connects to the pod IP (its `host` defaults to the pod IP), never to the
-    container's loopback; a server bound to 127.0.0.1 never passes its startup probe, the sidecar is restarted
-    and the trainer never starts. The trainer shares the pod's network namespace and uses 127.0.0.1."""
+    container's loopback. The protocol listens on 127.0.0.1 (the trainer shares the pod's network namespace; no
+    other pod reaches it), so the startup probe targets the health port, which listens on every pod address (an
+    empty host: IPv6 and IPv4, for IPv6-only and dual-stack clusters) and speaks nothing. The pod exposes no port
+    of the protocol."""
     run = RefPolicyRun(
         metadata={"name": "r"}, spec={"library": "minigrid", "envId": "MiniGrid-Empty-5x5-v0", "candidate": "C1"}
     )
@@ -67,14 +69,17 @@ def test_env_server_listens_where_the_kubelet_probes() -> None:
     ):
         pod = _pod(job)
         (sidecar,) = pod["initContainers"]
-        host, port = _listen(sidecar["args"])
-        assert host in ("0.0.0.0", "::"), f"server bound to {host}: the kubelet's probe cannot reach it"
-        assert sidecar["startupProbe"]["tcpSocket"] == {"port": port} and "host" not in sidecar["startupProbe"]
-        assert {"containerPort": port, "name": "env-server", "protocol": "TCP"} in sidecar["ports"]
+        host, port = _address(sidecar["args"], "--listen")
+        assert host == "127.0.0.1", f"the protocol listens on {host}: other pods could reach it"
+        health_host, health = _address(sidecar["args"], "--health")
+        assert health_host == "" and health != port
+        assert sidecar["startupProbe"]["tcpSocket"] == {"port": health} and "host" not in sidecar["startupProbe"]
+        assert sidecar["ports"] == [{"containerPort": health, "name": "env-health", "protocol": "TCP"}]
         trainer = pod["containers"][0]
         assert {"name": "LDM_ENV_SERVER", "value": f"tcp://127.0.0.1:{port}"} in trainer["env"]
         # The image's ENTRYPOINT is the server: the pod gives arguments only, so `command` must stay unset.
         assert "command" not in sidecar
+        assert sidecar["args"][sidecar["args"].index("--imports") + 1] == "minigrid"
 
 
 def test_sidecar_is_native() -> None:

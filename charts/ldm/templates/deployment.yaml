@@ -77,6 +77,7 @@ spec:
             - {name: LDM_QUEUE_NAME, value: {{ .Values.kueue.queueName | quote }}}
             - {name: LDM_PRETRAIN_BACKEND, value: {{ .Values.pretrain.backend | quote }}}
             - {name: LDM_ENV_SERVER_PORT, value: {{ .Values.operator.envServerPort | quote }}}
+            - {name: LDM_ENV_SERVER_HEALTH_PORT, value: {{ .Values.operator.envServerHealthPort | quote }}}
             - {name: LDM_ENV_READ_ONLY_ROOT, value: {{ .Values.operator.envReadOnlyRootFilesystem | quote }}}
             - {name: LDM_MAX_RETRIES, value: {{ .Values.operator.maxRetries | quote }}}
             - {name: LDM_RETRY_BACKOFF_S, value: {{ .Values.operator.retryBackoffSeconds | quote }}}
