@@ -33,6 +33,9 @@ workUnits:
   serviceAccountName: ""
   # activeDeadlineSeconds of every work-unit Job (pending time included); 0 = no deadline.
   deadlineSeconds: 172800
+  # sizeLimit of every work-unit pod's /tmp emptyDir: a pod that fills more is evicted alone, never its node's
+  # other pods under disk pressure.
+  tmpSizeLimit: 10Gi
 
 # Namespace the operator watches; empty: every namespace (ClusterRole instead of Role).
 watchNamespace: ""
@@ -53,7 +56,7 @@ resources:
     requests: {cpu: 100m, memory: 256Mi}
     limits: {memory: 512Mi}
   trainer:
-    requests: {cpu: "1", memory: 2Gi}
+    requests: {cpu: "1", memory: 2Gi, ephemeral-storage: 1Gi}
     limits: {memory: 4Gi}
   envlib:
     requests: {cpu: 500m, memory: 1Gi}
@@ -69,8 +72,17 @@ kueue:
 # ClusterTrainingRuntime), pytorchjob (the legacy training operator's kubeflow.org/v1 PyTorchJob), or "": the
 # operator picks from the APIs the cluster serves (TrainJob when both or neither are). Its choice is in each
 # PretrainJob's status.backend.
+# The training pods (PretrainJob): a memory-backed /dev/shm of at most shmSizeLimit (it counts as the pod's
+# memory), and the node-local shard cache (spec.cacheGB of it) in `cacheVolume` — a volume source such as a
+# generic ephemeral volume of a local-SSD StorageClass, or a persistentVolumeClaim; empty: an emptyDir with a
+# sizeLimit of the cache's size, whose disk the pod requests as ephemeral-storage.
 pretrain:
   backend: ""
+  shmSizeLimit: 16Gi
+  cacheVolume: {}
+  # activeDeadlineSeconds of each training-job attempt (pending time included); 0 = no deadline. A pod evicted
+  # or preempted (condition DisruptionTarget) fails the attempt but does not use up one of operator.maxRetries.
+  deadlineSeconds: 0
 
 operator:
   # The operator is event-driven; this is how often it re-reads a Running PretrainJob's progress from storage
@@ -99,6 +111,16 @@ operator:
 networkPolicy:
   enabled: true
   namespaces: []
+
+# Kubeflow's training-operator v1 injects an `init-pytorch` container without a securityContext into every
+# PyTorchJob Worker pod, which a namespace enforcing `restricted` refuses. With `enabled`, the chart ships a
+# restricted-clean template of it as a ConfigMap in the training operator's namespace; mount it into the training
+# operator and start it with --pytorch-init-container-template-file=<mount>/initContainer.yaml (docs/kubernetes.md).
+trainingOperatorV1:
+  restrictedInitContainer:
+    enabled: false
+    namespace: kubeflow
+    configMapName: pytorch-init-container-restricted
 
 # `helm uninstall` first stops the operator, then releases its finalizer from every LDM resource (a pre-delete
 # hook), so that resources deleted later are not stuck Terminating without an operator.

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import datetime as dt
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -56,6 +57,15 @@ def _time(obj: dict[str, Any]) -> dt.datetime | None:
     return timestamp(raw) if raw else None
 
 
+def pod_disrupted(pod: dict[str, Any]) -> bool:
+    """Whether a pod was lost to a disruption (node drain, eviction, preemption): condition DisruptionTarget.
+
+    A Job's own podFailurePolicy ignores such pods; a training job's controller has no such policy and fails the
+    job as a whole, so the operator looks at a failed training job's pods (`ldm_operator.kube.disrupted`) and
+    `decide` does not count that attempt against max_retries."""
+    return "DisruptionTarget" in _true_conditions(pod)
+
+
 def attempt_of(obj: dict[str, Any]) -> int:
     """The attempt number recorded in a child's labels."""
     return int(obj.get("metadata", {}).get("labels", {}).get(LABEL_ATTEMPT, "0"))
@@ -73,9 +83,16 @@ class Decision:
 
 
 def decide(
-    attempts: list[dict[str, Any]], max_retries: int, backoff_s: float, now: dt.datetime | None = None
+    attempts: list[dict[str, Any]],
+    max_retries: int,
+    backoff_s: float,
+    now: dt.datetime | None = None,
+    disrupted: Callable[[dict[str, Any]], bool] = lambda attempt: False,
 ) -> Decision:
-    """Decide the next step of a unit from its existing attempts (any order)."""
+    """Decide the next step of a unit from its existing attempts (any order).
+
+    Failed attempts that were `disrupted` (a pod evicted or preempted: `pod_disrupted`) do not count against
+    `max_retries`; the next attempt follows such an attempt without a backoff (nothing of ours failed)."""
     if not attempts:
         return Decision("create", 0)
     latest = max(attempts, key=attempt_of)
@@ -86,11 +103,14 @@ def decide(
     if state != "Failed":
         return Decision("wait", n, state=state)
     reason = failure_reason(latest)
-    if n >= max_retries:
-        return Decision("failed", n, f"failed {n + 1} times; last: {reason}", state=state)
+    if disrupted(latest):
+        return Decision("create", n + 1, f"disrupted (not counted): {reason}", state="Running", retry_in_s=0.0)
+    failures = sum(1 for a in attempts if child_state(a) == "Failed" and not disrupted(a))
+    if failures > max_retries:
+        return Decision("failed", n, f"failed {failures} times; last: {reason}", state=state)
     failed_at = _time(latest)
     now = now or dt.datetime.now(dt.UTC)
-    left = None if failed_at is None else backoff_s * 2**n - (now - failed_at).total_seconds()
+    left = None if failed_at is None else backoff_s * 2 ** (failures - 1) - (now - failed_at).total_seconds()
     if left is not None and left > 0:
         return Decision("wait", n, f"retrying after backoff; last: {reason}", state="Running", retry_in_s=left)
     return Decision("create", n + 1, reason, state="Running", retry_in_s=None if left is None else 0.0)

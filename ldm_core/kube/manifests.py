@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import functools
 import json
+import math
 import posixpath
 from typing import Any, TypeVar, cast
 
@@ -60,6 +61,10 @@ NCCL_ENV = (("TORCH_NCCL_ASYNC_ERROR_HANDLING", "1"), ("NCCL_DEBUG", "WARN"))
 DISRUPTION_POLICY = {
     "rules": [{"action": "Ignore", "onPodConditions": [{"type": "DisruptionTarget", "status": "True"}]}]
 }
+
+# The shard cache of a training pod: the variable ldm_core.settings.RuntimeSettings.cache_dir reads.
+CACHE_ENV = "LDM_CACHE_DIR"
+CACHE_DIR = "/cache"
 
 R = TypeVar("R", bound=Resource)  # `for_cluster` returns the kind it is given
 
@@ -277,7 +282,8 @@ def pod_spec(
     extra_volumes: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """A pod spec with the cluster pass-throughs (node selector, tolerations, priority, pull secrets, the
-    work units' ServiceAccount for IRSA / Workload Identity).
+    work units' ServiceAccount for IRSA / Workload Identity) and a bounded /tmp (an emptyDir with a sizeLimit: a
+    pod that overfills it is evicted alone, not the node's other pods under disk pressure).
 
     No API token is mounted: cloud identity webhooks project their own token, and work units never call
     the Kubernetes API.
@@ -291,7 +297,7 @@ def pod_spec(
         "enableServiceLinks": False,
         "securityContext": security,
         "containers": containers,
-        "volumes": [{"name": "tmp", "emptyDir": {}}, *(extra_volumes or [])],
+        "volumes": [{"name": "tmp", "emptyDir": {"sizeLimit": settings.tmp_size_limit}}, *(extra_volumes or [])],
     }
     if settings.service_account_name:
         spec["serviceAccountName"] = settings.service_account_name
@@ -359,8 +365,10 @@ def trainer_container(
     settings: ClusterSettings,
     image: str | None = None,
     name: str = "trainer",
+    scheduling: Scheduling | None = None,
 ) -> dict[str, Any]:
-    """The LDM container running `ldmctl <command…> --resource <json> <args…>`."""
+    """The LDM container running `ldmctl <command…> --resource <json> <args…>`; its resources from `scheduling`
+    (default: the resource's own)."""
     env, env_from = storage_env(resource.spec.storage, settings)
     env += [
         {"name": "HOME", "value": "/tmp"},
@@ -375,7 +383,7 @@ def trainer_container(
         "command": [LDMCTL, *command],
         "args": ["--resource", resource_arg(resource), *args],
         "env": env,
-        "resources": _resources(resource.spec.scheduling, settings.trainer_resources),
+        "resources": _resources(scheduling or resource.spec.scheduling, settings.trainer_resources),
         "securityContext": container_security(True, settings),
         "volumeMounts": [{"name": "tmp", "mountPath": "/tmp"}],
     }
@@ -393,9 +401,10 @@ def unit_job(
     args: list[str],
     settings: ClusterSettings,
     library: EnvLibrary | None = None,
+    scheduling: Scheduling | None = None,
 ) -> dict[str, Any]:
     """A batch/v1 Job for one work unit of `kind` (`ldmctl internal unit <kind> …`); with `library`, the
-    library's env server rides along as sidecar.
+    library's env server rides along as sidecar. `scheduling`: its placement (default: the resource's).
 
     The Job itself never retries a failure of its code (backoffLimit 0): the operator retries with backoff
     as a new attempt, so every attempt and its failure reason stay visible. A pod lost to a disruption
@@ -403,9 +412,10 @@ def unit_job(
     Job fails as DeadlineExceeded instead of running (or pending) forever.
     """
     resource = for_cluster(resource, settings)
-    trainer = trainer_container(["internal", "unit", kind], resource, args, settings)
+    scheduling = scheduling or resource.spec.scheduling
+    trainer = trainer_container(["internal", "unit", kind], resource, args, settings, scheduling=scheduling)
     sidecars = []
-    meta = child_metadata(owner, unit_key, attempt, resource.spec.scheduling, settings)
+    meta = child_metadata(owner, unit_key, attempt, scheduling, settings)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
     if library is not None:
         trainer["env"].append({"name": "LDM_ENV_SERVER", "value": f"tcp://127.0.0.1:{settings.env_server_port}"})
@@ -414,7 +424,7 @@ def unit_job(
     return batch_job(
         meta,
         template_labels,
-        pod_spec([trainer], resource.spec.scheduling, settings, init_containers=sidecars),
+        pod_spec([trainer], scheduling, settings, init_containers=sidecars),
         settings,
     )
 
@@ -449,7 +459,17 @@ def unit_manifest(
         return (pytorchjob if settings.pretrain_backend == PYTORCHJOB else trainjob)(owner, job, attempt, settings)
     lib_doc = unit.args.get("library")
     library = EnvLibrary.model_validate(lib_doc) if lib_doc else None
-    return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings, library=library)
+    scheduling = evaluation_scheduling(resource) if isinstance(resource, PretrainJob) else None
+    return unit_job(owner, resource, unit.id, attempt, unit.kind, ["--unit", unit.arg()], settings, library, scheduling)
+
+
+def evaluation_scheduling(job: PretrainJob) -> Scheduling:
+    """Where a PretrainJob's evaluation and progress Jobs run: `spec.evaluation.scheduling`, else off the GPU pool —
+    no node selector, toleration, priority or resources of the training job (they come from the chart: its CPU
+    trainer resources and default queue), only its pull secrets. They use no GPU."""
+    if job.spec.evaluation is not None and job.spec.evaluation.scheduling is not None:
+        return job.spec.evaluation.scheduling
+    return Scheduling(imagePullSecrets=job.spec.scheduling.imagePullSecrets)
 
 
 def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
@@ -478,11 +498,46 @@ def _training_container(job: PretrainJob, settings: ClusterSettings, name: str) 
     # Rank 0 only saves the `evaluateEvery` snapshots: each is evaluated by its own Job, which the planner plans
     # (ldm_core.pipeline.machine), and not inside this GPU pod.
     container["env"].append({"name": SNAPSHOTS_ONLY_ENV, "value": "1"})
-    container["volumeMounts"].append({"name": "dshm", "mountPath": "/dev/shm"})
+    cache_mib, on_node = _cache_size(job, settings)
+    mount = spec.cacheDir or CACHE_DIR
+    container["volumeMounts"] += [
+        {"name": "dshm", "mountPath": "/dev/shm"},
+        {"name": "shard-cache", "mountPath": mount},
+    ]
+    if not spec.cacheDir:
+        container["env"].append({"name": CACHE_ENV, "value": CACHE_DIR})
+    # the node disk its emptyDirs may fill (cache + /tmp): the scheduler places the pod where that disk is free
+    disk = _mebibytes(settings.tmp_size_limit) + (cache_mib if on_node else 0)
+    resources.setdefault("requests", {}).setdefault("ephemeral-storage", f"{disk}Mi")
     return container
 
 
-SHM_VOLUME = {"name": "dshm", "emptyDir": {"medium": "Memory"}}
+def _mebibytes(quantity: str) -> int:
+    """A Kubernetes binary quantity (…Ki/Mi/Gi/Ti) in MiB, rounded up."""
+    units = {"Ki": 2**-10, "Mi": 1, "Gi": 2**10, "Ti": 2**20}
+    for suffix, factor in units.items():
+        if quantity.endswith(suffix):
+            return math.ceil(float(quantity[: -len(suffix)]) * factor)
+    raise SpecError(f"{quantity!r}: give a binary quantity (Ki, Mi, Gi or Ti)")
+
+
+def _cache_size(job: PretrainJob, settings: ClusterSettings) -> tuple[int, bool]:
+    """(the shard cache's size in MiB, whether it is an emptyDir on the node's disk)."""
+    return math.ceil(job.spec.cacheGB * 1024), not settings.pretrain_cache_volume
+
+
+def training_volumes(job: PretrainJob, settings: ClusterSettings) -> list[dict[str, Any]]:
+    """The volumes of a training pod (`_training_container` mounts them), every one bounded: a memory-backed
+    /dev/shm with a sizeLimit, and the shard cache (`spec.cacheGB`) at `spec.cacheDir` (default /cache, as
+    LDM_CACHE_DIR) — the chart's `pretrain.cacheVolume` (a PVC, or a generic ephemeral volume of a local-SSD
+    StorageClass), else an emptyDir with a sizeLimit of the cache's size. A pod past a sizeLimit is evicted alone,
+    not the node's other pods under disk pressure."""
+    cache_mib, on_node = _cache_size(job, settings)
+    cache = {"emptyDir": {"sizeLimit": f"{cache_mib}Mi"}} if on_node else copy.deepcopy(settings.pretrain_cache_volume)
+    return [
+        {"name": "dshm", "emptyDir": {"medium": "Memory", "sizeLimit": settings.shm_size_limit}},
+        {"name": "shard-cache", **cache},
+    ]
 
 
 def pretrain_job(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: ClusterSettings) -> dict[str, Any]:
@@ -499,7 +554,7 @@ def pretrain_job(owner: dict[str, Any], job: PretrainJob, attempt: int, settings
     ]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings)
     template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
-    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=[copy.deepcopy(SHM_VOLUME)])
+    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=training_volumes(job, settings))
     return batch_job(meta, template_labels, pod, settings)
 
 
@@ -529,12 +584,19 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
                 "template": {
                     "metadata": {"labels": template_labels},
                     "spec": pod_spec(
-                        [container], spec.scheduling, settings, restart_policy="Never", extra_volumes=[SHM_VOLUME]
+                        [container],
+                        spec.scheduling,
+                        settings,
+                        restart_policy="Never",
+                        extra_volumes=training_volumes(job, settings),
                     ),
                 },
             }
         )
 
+    run_policy: dict[str, Any] = {"backoffLimit": 0, "cleanPodPolicy": "Running"}
+    if settings.pretrain_deadline_s:  # the attempt fails as DeadlineExceeded instead of running (or pending) forever
+        run_policy["activeDeadlineSeconds"] = settings.pretrain_deadline_s
     replicas = {"Master": replica(1)}
     if spec.nodes > 1:
         replicas["Worker"] = replica(spec.nodes - 1)
@@ -545,7 +607,7 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
         "spec": {
             "nprocPerNode": str(spec.gpusPerNode) if spec.gpusPerNode else "1",
             "pytorchReplicaSpecs": replicas,
-            "runPolicy": {"backoffLimit": 0, "cleanPodPolicy": "Running"},
+            "runPolicy": run_policy,
         },
     }
 
@@ -572,7 +634,7 @@ def trainjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: Cl
             {"name": key, "valueFrom": {"secretKeyRef": {"name": secret, "key": key}}}
             for key in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY")
         ]
-    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=[copy.deepcopy(SHM_VOLUME)])
+    pod = pod_spec([container], spec.scheduling, settings, extra_volumes=training_volumes(job, settings))
     override: dict[str, Any] = {
         "targetJobs": [{"name": TRAINJOB_NODE}],
         "volumes": pod["volumes"],

@@ -45,12 +45,20 @@ class ClusterSettings(BaseSettings):
     env_server_health_port: int = 5556  # its probe port on the pod address, which speaks nothing
     env_read_only_root: bool = True
     trainer_resources: dict[str, Any] = Field(
-        default_factory=lambda: {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}
+        default_factory=lambda: {
+            "requests": {"cpu": "1", "memory": "2Gi", "ephemeral-storage": "1Gi"},
+            "limits": {"memory": "4Gi"},
+        }
     )
     envlib_resources: dict[str, Any] = Field(
         default_factory=lambda: {"requests": {"cpu": "500m", "memory": "1Gi"}, "limits": {"memory": "2Gi"}}
     )
     pretrain_resources: dict[str, Any] = Field(default_factory=lambda: {"requests": {"cpu": "8", "memory": "64Gi"}})
+    tmp_size_limit: str = "10Gi"  # sizeLimit of every work-unit pod's /tmp emptyDir (logs, scratch)
+    shm_size_limit: str = "16Gi"  # sizeLimit of a training pod's memory-backed /dev/shm (counts as its memory)
+    # The training pods' shard cache (spec.cacheGB of it): a volume source (e.g. a generic ephemeral volume of a
+    # local-SSD StorageClass, or a persistentVolumeClaim); empty: an emptyDir with a sizeLimit of the cache's size.
+    pretrain_cache_volume: dict[str, Any] = Field(default_factory=dict)
     # The distributed-training backend of PretrainJobs (chart value pretrain.backend): Kubeflow Trainer v2's TrainJob,
     # the legacy training operator's PyTorchJob, or "auto": the operator picks from the installed CRDs (TrainJob
     # when its API is served or neither is; ldm_operator.kube.pretrain_backend).
@@ -61,6 +69,7 @@ class ClusterSettings(BaseSettings):
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).
     run_as_user: int | None = None
     unit_deadline_s: int = 0  # activeDeadlineSeconds of every work-unit Job; 0 = none
+    pretrain_deadline_s: int = 0  # activeDeadlineSeconds of a training job (runPolicy of a PyTorchJob); 0 = none
     # "events": passes triggered by watch events (ldm_operator.watch); "poll": one timer per resource every
     # operator_interval, LISTing its children each pass (the old design, kept as `ldmctl bench operator`'s baseline)
     operator_mode: Literal["events", "poll"] = "events"

@@ -22,6 +22,11 @@ class EvaluationSpec(Strict):
     envs: list[str] = Field(default_factory=list, description="'library/env_id'; empty: every env of the dataset")
     maxStepsPerEpisode: int | None = Field(default=None, ge=1)
     seed: int = 1000
+    scheduling: Scheduling | None = Field(
+        default=None,
+        description="placement of the evaluation and progress Jobs on a cluster; default: the chart's CPU trainer "
+        "resources and queue, none of the job's GPU node selectors, tolerations or training resources",
+    )
 
 
 class PretrainJobSpec(Strict):

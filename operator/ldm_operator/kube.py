@@ -19,7 +19,7 @@ from typing import Any, cast
 import kubernetes
 
 from ldm_core.kube.crds import KIND_INFO
-from ldm_core.kube.lifecycle import pod_problem, waiting_unready
+from ldm_core.kube.lifecycle import child_state, pod_disrupted, pod_problem, waiting_unready
 from ldm_core.kube.manifests import BACKEND_KINDS, LABEL_OWNER_UID, TRAINJOB, controlled_by, pod_selector
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.specs import API_GROUP, API_VERSION
@@ -262,20 +262,40 @@ def _matches(labels: dict[str, str] | None, selector: str) -> bool:
 def pod_problems(child: dict[str, Any]) -> tuple[str, str]:
     """(reason, message) of why the pods of one child cannot make progress (ImagePullBackOff, Unschedulable,
     …), or ("", "")."""
-    selector = pod_selector(child)
-    if not selector:
-        return "", ""
-    core = kubernetes.client.CoreV1Api(api_client())
-    listed = core.list_namespaced_pod(
-        child["metadata"]["namespace"], label_selector=selector, _request_timeout=timeout()
-    )
-    for pod in api_client().sanitize_for_serialization(listed).get("items", []):
-        if not _matches(pod["metadata"].get("labels"), selector):
-            continue
+    for pod in _pods(child):
         reason, message = pod_problem(pod)
         if reason:
             return reason, f"pod {pod['metadata']['name']}: {message}"
     return "", ""
+
+
+def _pods(child: dict[str, Any]) -> list[dict[str, Any]]:
+    """The pods of one child (a Job or training-job attempt), by its pod selector."""
+    selector = pod_selector(child)
+    if not selector:
+        return []
+    core = kubernetes.client.CoreV1Api(api_client())
+    listed = core.list_namespaced_pod(
+        child["metadata"]["namespace"], label_selector=selector, _request_timeout=timeout()
+    )
+    items = api_client().sanitize_for_serialization(listed).get("items", [])
+    return [p for p in items if _matches(p["metadata"].get("labels"), selector)]
+
+
+_disrupted: dict[str, bool] = {}  # failed training-job uid → whether a pod of it was disrupted (never changes)
+
+
+def disrupted(child: dict[str, Any]) -> bool:
+    """Whether a failed training job (PyTorchJob, TrainJob) lost a pod to a disruption (eviction, preemption, drain:
+    `lifecycle.pod_disrupted`), so that its attempt does not count against max_retries. Its pods are listed once
+    per failed attempt (the answer is kept: a failed attempt's pods no longer change); a Job ignores disruptions
+    itself (podFailurePolicy), so Jobs are never looked at."""
+    if child.get("kind") == "Job" or child_state(child) != "Failed":
+        return False
+    uid = child["metadata"].get("uid", "")
+    if uid not in _disrupted:
+        _disrupted[uid] = any(pod_disrupted(p) for p in _pods(child))
+    return _disrupted[uid]
 
 
 _checked: dict[str, tuple[float, tuple[str, str]]] = {}  # child uid → (when its pods were looked at, result)

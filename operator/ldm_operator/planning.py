@@ -7,7 +7,7 @@ image). Everything imported here is light (no gymnasium, scipy, pyarrow, torch).
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from ldm_core import layout
@@ -42,7 +42,13 @@ class UnitStates(Mapping[str, UnitState]):
     are used up is `exhausted`; one whose attempt succeeded without writing its result is `exhausted` too (the
     planner checks storage first, so a unit with its result is done whatever its Jobs say)."""
 
-    def __init__(self, children: list[dict[str, Any]], settings: ClusterSettings) -> None:
+    def __init__(
+        self,
+        children: list[dict[str, Any]],
+        settings: ClusterSettings,
+        disrupted: Callable[[dict[str, Any]], bool] = lambda child: False,
+    ) -> None:
+        self.disrupted = disrupted  # whether a failed attempt was lost to a disruption (not counted)
         self.by_label: dict[str, list[dict[str, Any]]] = {}
         for child in children:
             label = child["metadata"].get("labels", {}).get(manifests.LABEL_UNIT, "")
@@ -54,7 +60,7 @@ class UnitStates(Mapping[str, UnitState]):
         attempts = self.by_label.get(manifests.unit_label(unit_id))
         if not attempts:
             return None
-        return decide(attempts, self.settings.max_retries, self.settings.retry_backoff_s)
+        return decide(attempts, self.settings.max_retries, self.settings.retry_backoff_s, disrupted=self.disrupted)
 
     def __getitem__(self, unit_id: str) -> UnitState:
         d = self.decision(unit_id)

@@ -163,7 +163,7 @@ def run_pass(
             settings = settings.model_copy(update={"pretrain_backend": kube.pretrain_backend(settings)})
             training = lookup.children(manifests.BACKEND_KINDS[settings.pretrain_backend], body)
         children = lookup.children("Job", body) + training
-        states = planning.UnitStates(children, settings)
+        states = planning.UnitStates(children, settings, kube.disrupted)
         phases, related = _related(body, resource, lookup)
         obs = machine.Observed(
             open_store=store_of,

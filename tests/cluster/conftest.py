@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -29,7 +30,8 @@ from helpers.kube_cluster import (
     pipeline_docs,
 )
 
-from ldm_core.imagebuild import build_envlib
+from ldm_core.envs.libraries import get_library
+from ldm_core.imagebuild import build_envlib, build_local_base
 from ldm_core.specs import EnvLibrary
 
 ENVLIB_REGISTRY = "ldm.local"  # the container tier's name for the env-library images: its builds are cache hits
@@ -88,6 +90,25 @@ def images(kube: Kube) -> Images:
 def load_images(*refs: str) -> None:
     """podman's images into the node's containerd (infra/cluster/load-images)."""
     subprocess.run([str(INFRA / "load-images"), *refs], check=True, timeout=1800)
+
+
+@pytest.fixture(scope="session")
+def envlib_image(kube: Kube) -> str:
+    """The env-library image alone (classic-control), loaded into the node's containerd: for tests that run no
+    project image (and so need not build the trainer's 5.8 GB)."""
+    if shutil.which(ENGINE) is None:  # not `podman info`: on a busy machine it outwaits engine_works' timeout
+        pytest.skip("no container engine: podman is not installed (.ci/podman-setup.sh sets it up)")
+    base = os.environ.get("LDM_BASE", "local")
+    ref = qualified(
+        build_envlib(
+            get_library("classic-control"),
+            ENGINE,
+            base=build_local_base(ENGINE) if base == "local" else base,
+            registry=ENVLIB_REGISTRY,
+        )
+    )
+    load_images(ref)
+    return ref
 
 
 def qualified(ref: str) -> str:

@@ -19,7 +19,6 @@ import json
 from typing import Any
 
 from helpers.env_peer import SCRIPT, SERVED
-from helpers.images import Images
 from helpers.kube_cluster import Kube, wait_for
 
 from ldm_core.envs.libraries import get_library
@@ -52,19 +51,18 @@ def _logs(kube: Kube, pod: str, container: str) -> dict[str, Any]:
     return json.loads(kube.kubectl("logs", "-n", NS, pod, "-c", container).strip().splitlines()[-1])
 
 
-def test_a_second_pod_cannot_step_make_or_crash_a_trials_env_server(kube: Kube, images: Images) -> None:
+def test_a_second_pod_cannot_step_make_or_crash_a_trials_env_server(kube: Kube, envlib_image: str) -> None:
     settings = ClusterSettings(
-        envlib_registry=images.registry,
         image_pull_policy="Never",
         run_as_user=1000,
         envlib_resources={"requests": {"cpu": "50m", "memory": "128Mi"}, "limits": {"memory": "512Mi"}},
     )
     library = get_library("classic-control")
     sidecar = manifests.env_server_container(library, settings)
-    sidecar["image"] = images.envlib  # the node's name for the same image (podman's localhost/ prefix)
+    sidecar["image"] = envlib_image  # the tier's build of the library's image, loaded on the node
     port, health = settings.env_server_port, settings.env_server_health_port
     # the trainer's stand-in waits to be asked (kubectl exec), as long as the test needs
-    trainer = _peer(images.envlib, [], settings)
+    trainer = _peer(envlib_image, [], settings)
     trainer.update(name="trainer", command=[PYTHON, "-c", "import time; time.sleep(900)"])
     trial = _pod("trial", manifests.pod_spec([trainer], Scheduling(), settings, init_containers=[sidecar]))
     kube.kubectl("create", "namespace", NS)
@@ -80,7 +78,7 @@ def test_a_second_pod_cannot_step_make_or_crash_a_trials_env_server(kube: Kube, 
         before = json.loads(kube.kubectl("exec", "-n", NS, "trial", "-c", "trainer", "--", *use).strip())
         assert before == SERVED
         intruder = manifests.pod_spec(
-            [_peer(images.envlib, ["attack", ip, str(port), str(health)], settings)], Scheduling(), settings
+            [_peer(envlib_image, ["attack", ip, str(port), str(health)], settings)], Scheduling(), settings
         )
         kube.apply([_pod("intruder", intruder)], namespace=NS)
         wait_for(

@@ -61,10 +61,11 @@ class Kube:
             pytest.fail(f"`{program} {' '.join(args)}` failed ({out.returncode}): {out.stderr.strip()[-2000:]}")
         return out.stdout
 
-    def attempt(self, *args: str) -> subprocess.CompletedProcess[str]:
+    def attempt(self, *args: str, stdin: str | None = None) -> subprocess.CompletedProcess[str]:
         """`kubectl ARGS` that may fail: the finished process, for its exit status and stderr."""
         env = {**os.environ, "KUBECONFIG": str(self.kubeconfig)}
-        return subprocess.run([str(self.bin / "kubectl"), *args], capture_output=True, text=True, env=env, timeout=120)
+        cmd = [str(self.bin / "kubectl"), *args]
+        return subprocess.run(cmd, input=stdin, capture_output=True, text=True, env=env, timeout=120)
 
     def kubectl(self, *args: str, stdin: str | None = None, check: bool = True, timeout: float = 300) -> str:
         """`kubectl ARGS`; its stdout."""

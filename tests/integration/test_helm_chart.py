@@ -113,6 +113,7 @@ def test_chart_ships_the_generated_crds() -> None:
         ({"images": {"pullPolicy": "Sometimes"}}, "/images/pullPolicy"),
         ({"storage": {"uri": "ftp://nope"}}, "/storage/uri"),
         ({"operator": {"envServerPort": 80}}, "/operator/envServerPort"),
+        ({"pretrain": {"shmSizeLimit": "16G"}}, "/pretrain/shmSizeLimit"),
         ({"unknownKey": 1}, "unknownKey"),
         ({}, "/storage/uri"),  # required: a local default store would land on a pod's throwaway filesystem
         ({"storage": {"uri": "./ldm-store"}}, "/storage/uri"),
@@ -142,11 +143,18 @@ def test_deployment_env_configures_the_operator_settings() -> None:
         "ldm-s3",
     )
     assert settings.queue_name == "cpu-queue" and settings.max_retries == 5 and settings.image_pull_policy == "Always"
-    assert settings.trainer_resources == {"requests": {"cpu": "1", "memory": "2Gi"}, "limits": {"memory": "4Gi"}}
+    assert settings.trainer_resources == {
+        "requests": {"cpu": "1", "memory": "2Gi", "ephemeral-storage": "1Gi"},
+        "limits": {"memory": "4Gi"},
+    }
     assert settings.env_read_only_root is True and settings.env_server_port == 5555
     assert settings.pretrain_backend == "pytorchjob"
     assert ClusterSettings.from_env(operator_env(MINIMAL)).pretrain_backend == "auto"  # "": the installed CRDs decide
     assert settings.env_server_health_port == 5556
+    assert (settings.tmp_size_limit, settings.shm_size_limit, settings.pretrain_cache_volume) == ("10Gi", "16Gi", {})
+    volume = {"persistentVolumeClaim": {"claimName": "shard-cache"}}
+    custom = ClusterSettings.from_env(operator_env({**CUSTOM, "pretrain": {"cacheVolume": volume}}))
+    assert custom.pretrain_cache_volume == volume
 
 
 def test_empty_envlib_registry_means_local_images() -> None:
@@ -318,3 +326,30 @@ def test_network_policy_denies_ingress_to_every_work_unit_pod() -> None:
     assert not [d for d in render({**MINIMAL, "networkPolicy": {"enabled": False}}) if d["kind"] == "NetworkPolicy"]
     named = render({**MINIMAL, "networkPolicy": {"namespaces": ["a", "b"]}})
     assert sorted(d["metadata"]["namespace"] for d in named if d["kind"] == "NetworkPolicy") == ["a", "a", "b", "b"]
+
+
+def test_training_operator_v1_init_container_template_is_restricted_clean() -> None:
+    """With trainingOperatorV1.restrictedInitContainer.enabled, the chart ships the init-pytorch template the
+    training operator reads (--pytorch-init-container-template-file) in its namespace: every setting `restricted`
+    asks of a container (tests/cluster/test_restricted_pods.py has the API server judge it)."""
+    assert not [d for d in render(MINIMAL) if d["kind"] == "ConfigMap"]
+    docs = render({**MINIMAL, "trainingOperatorV1": {"restrictedInitContainer": {"enabled": True}}})
+    (config,) = [d for d in docs if d["kind"] == "ConfigMap"]
+    assert (config["metadata"]["name"], config["metadata"]["namespace"]) == (
+        "pytorch-init-container-restricted",
+        "kubeflow",
+    )
+    text = config["data"]["initContainer.yaml"]
+    assert text.strip() == (CHART / "files" / "pytorch-init-container.yaml").read_text().strip()
+    for variable in ("{{.InitContainerImage}}", "{{.MaxTries}}", "{{.MasterAddr}}"):  # the operator fills these in
+        assert variable in text
+    (init,) = yaml.safe_load(text.replace("{{.InitContainerImage}}", "alpine").replace("{{.MaxTries}}", "1"))
+    assert init["name"] == "init-pytorch"
+    assert init["securityContext"] == {
+        "runAsNonRoot": True,
+        "runAsUser": 65534,
+        "allowPrivilegeEscalation": False,
+        "readOnlyRootFilesystem": True,
+        "capabilities": {"drop": ["ALL"]},
+        "seccompProfile": {"type": "RuntimeDefault"},
+    }

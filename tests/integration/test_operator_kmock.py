@@ -754,3 +754,50 @@ def test_dead_leases_of_done_units_are_cleared_when_a_resource_succeeds(
     wait_for("phase Succeeded", lambda: phase_of(cluster, lib, "Succeeded"))
     assert not children(cluster, "batch/v1", "Job", lib)  # nothing ran: the unit was done
     wait_for("the dead lease cleared", lambda: not store.exists(lease_key(catalog_key("done-lib"))) or None)
+
+
+def test_a_disrupted_training_attempt_does_not_use_up_a_retry(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Issue 26 item 3: a PyTorchJob attempt that failed because a pod of it was evicted (condition DisruptionTarget,
+    as the kubelet / the eviction API set it) is retried without counting: with max_retries 1, two disrupted
+    attempts and then one failure of its own still leave a retry; the next failure of its own fails the job."""
+    pj = cluster.create(
+        resource(
+            "PretrainJob",
+            "pt-evicted",
+            {"dataset": "s3://bucket/datasets/d/manifest.json", "output": str(tmp_path / "m"), "nodes": 2},
+        )
+    )
+
+    def attempt(n: int) -> dict[str, Any]:
+        def found() -> dict[str, Any] | None:
+            jobs = children(cluster, "kubeflow.org/v1", "PyTorchJob", pj)
+            return next((j for j in jobs if j["metadata"]["labels"]["ldm.dev/attempt"] == str(n)), None)
+
+        return wait_for(f"attempt {n + 1}", found)
+
+    def evict_and_fail(job: dict[str, Any]) -> None:
+        labels = job["spec"]["pytorchReplicaSpecs"]["Worker"]["template"]["metadata"]["labels"]
+        conditions = [{"type": "DisruptionTarget", "status": "True", "reason": "EvictionByEvictionAPI"}]
+        cluster.request(
+            "POST",
+            f"/api/v1/namespaces/{NS}/pods",
+            {
+                "apiVersion": "v1",
+                "kind": "Pod",
+                "metadata": {"name": f"{job['metadata']['name']}-worker-0", "labels": labels},
+                "spec": {"containers": [{"name": "pytorch", "image": "p"}]},
+                "status": {"phase": "Failed", "reason": "Evicted", "conditions": conditions},
+            },
+        )
+        finish(cluster, job, ok=False, message="PyTorchJob failed because 1 Worker replica(s) failed")
+
+    evict_and_fail(attempt(0))
+    evict_and_fail(attempt(1))
+    finish(cluster, attempt(2), ok=False, minutes_ago=5, message="trainer exited with 1")  # its own failure: counted
+    finish(cluster, attempt(3), ok=False, message="trainer exited with 1")
+    failed = wait_for("phase Failed", lambda: phase_of(cluster, pj, "Failed"))
+    cond = {c["type"]: c for c in failed["status"]["conditions"]}["Failed"]
+    assert "failed 2 times" in cond["message"], cond
+    retries = [e["message"] for e in events_for(cluster, pj) if e["reason"] == "Retrying"]
+    assert sum("disrupted (not counted)" in m for m in retries) == 2, retries
+    assert len(children(cluster, "kubeflow.org/v1", "PyTorchJob", pj)) == 4

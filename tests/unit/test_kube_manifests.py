@@ -7,7 +7,7 @@ import datetime as dt
 import pytest
 
 from ldm_core.images import envlib_image_ref
-from ldm_core.kube.lifecycle import child_state, decide, phase_conditions
+from ldm_core.kube.lifecycle import child_state, decide, phase_conditions, pod_disrupted
 from ldm_core.kube.manifests import (
     child_name,
     effective_storage,
@@ -231,3 +231,31 @@ def test_the_trainjob_schema_is_the_trainer_modules_crd() -> None:
     assert served["name"] == "v1alpha1" and strip(served["schema"]["openAPIV3Schema"]) == json.loads(
         shipped.read_text()
     )
+
+
+def test_disrupted_training_attempts_do_not_use_up_retries() -> None:
+    """Issue 26 item 3: a training job that failed because a pod of it was evicted or preempted (DisruptionTarget)
+    is retried at once and does not count against max_retries; its own failures still do."""
+    evicted = {"status": {"phase": "Failed", "conditions": [{"type": "DisruptionTarget", "status": "True"}]}}
+    assert pod_disrupted(evicted) and not pod_disrupted({"status": {"phase": "Failed"}})
+    lost = {1, 2}  # attempts 1 and 2 lost a pod to a disruption
+
+    def by_attempt(child: dict) -> bool:
+        return int(child["metadata"]["labels"]["ldm.dev/attempt"]) in lost
+
+    attempts = [_job(0, "Failed"), _job(1, "Failed"), _job(2, "Failed", minutes_ago=0)]
+    again = decide(attempts, 1, 30, disrupted=by_attempt)
+    assert (again.action, again.attempt, again.retry_in_s) == ("create", 3, 0.0)  # no backoff after a disruption
+    assert "disrupted" in again.reason
+    assert decide(attempts, 1, 30).action == "failed"  # counted, the same attempts use up max_retries 1
+    own = decide([*attempts, _job(3, "Failed")], 1, 30, disrupted=by_attempt)
+    assert own.action == "failed" and "failed 2 times" in own.reason  # attempts 0 and 3: its own failures
+
+
+def test_training_job_deadline() -> None:
+    job = PretrainJob(metadata={"name": "p"}, spec={"dataset": "s3://b/d", "nodes": 2})
+    owner = {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "p", "uid": "u"}}
+    settings = ClusterSettings(storage_uri="s3://ldm/store")
+    assert "activeDeadlineSeconds" not in pytorchjob(owner, job, 0, settings)["spec"]["runPolicy"]
+    bounded = pytorchjob(owner, job, 0, settings.model_copy(update={"pretrain_deadline_s": 86400}))
+    assert bounded["spec"]["runPolicy"]["activeDeadlineSeconds"] == 86400 and manifest_errors(bounded) == []

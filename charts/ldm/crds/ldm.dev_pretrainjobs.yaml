@@ -247,6 +247,66 @@ spec:
                   seed:
                     type: integer
                     default: 1000
+                  scheduling:
+                    description: 'placement of the evaluation and progress Jobs on a cluster; default: the chart''s CPU trainer
+                      resources and queue, none of the job''s GPU node selectors, tolerations or training resources'
+                    type: object
+                    properties:
+                      queueName:
+                        type: string
+                        nullable: true
+                        description: Kueue queue (kueue.x-k8s.io/queue-name)
+                      nodeSelector:
+                        type: object
+                        additionalProperties:
+                          type: string
+                      tolerations:
+                        type: array
+                        items:
+                          description: A Kubernetes toleration, passed through unchanged.
+                          type: object
+                          properties:
+                            key:
+                              type: string
+                              nullable: true
+                            operator:
+                              enum:
+                              - Exists
+                              - Equal
+                              type: string
+                              nullable: true
+                            value:
+                              type: string
+                              nullable: true
+                            effect:
+                              enum:
+                              - NoSchedule
+                              - PreferNoSchedule
+                              - NoExecute
+                              type: string
+                              nullable: true
+                          x-kubernetes-preserve-unknown-fields: true
+                      priorityClassName:
+                        type: string
+                        nullable: true
+                      imagePullSecrets:
+                        type: array
+                        items:
+                          type: string
+                      resources:
+                        description: Container resource requests and limits (Kubernetes quantities).
+                        type: object
+                        properties:
+                          requests:
+                            type: object
+                            additionalProperties:
+                              type: string
+                          limits:
+                            type: object
+                            additionalProperties:
+                              type: string
+                        nullable: true
+                    nullable: true
                 nullable: true
               storage:
                 description: "Where results live: a local directory (`file://\u2026` or a plain path) or `s3://bucket/prefix`.\n\

@@ -87,6 +87,10 @@ spec:
             - {name: LDM_TRAINER_RESOURCES, value: {{ .Values.resources.trainer | toJson | quote }}}
             - {name: LDM_ENVLIB_RESOURCES, value: {{ .Values.resources.envlib | toJson | quote }}}
             - {name: LDM_PRETRAIN_RESOURCES, value: {{ .Values.resources.pretrain | toJson | quote }}}
+            - {name: LDM_TMP_SIZE_LIMIT, value: {{ .Values.workUnits.tmpSizeLimit | quote }}}
+            - {name: LDM_SHM_SIZE_LIMIT, value: {{ .Values.pretrain.shmSizeLimit | quote }}}
+            - {name: LDM_PRETRAIN_CACHE_VOLUME, value: {{ .Values.pretrain.cacheVolume | toJson | quote }}}
+            - {name: LDM_PRETRAIN_DEADLINE_S, value: {{ .Values.pretrain.deadlineSeconds | quote }}}
             - {name: HOME, value: /tmp}
           ports:
             - {name: health, containerPort: 8080, protocol: TCP}
