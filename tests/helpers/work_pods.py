@@ -26,8 +26,11 @@ def _templates(child: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
 
 
 def work_pods(settings: ClusterSettings) -> dict[str, dict[str, Any]]:
-    """{name: Pod}: a probe, a trial, a rank, a reference run, a curate, a 2-node pretraining job's ranks, an
-    evaluation, a progress evaluation and a progress report — every kind of work unit."""
+    """{name: Pod}: a probe, a trial, a rank, a reference run, a curate, a 1-node pretraining Job, a 2-node
+    PyTorchJob's ranks, an evaluation, a progress evaluation and a progress report — every kind of work unit whose
+    pod template we render. (A TrainJob's pods come from its ClusterTrainingRuntime's template, which the cluster
+    tier installs: infra/cluster/controllers.)"""
+    settings = settings.model_copy(update={"pretrain_backend": "pytorchjob"})
     lib = get_library("classic-control")
     store = StorageRef(uri="s3://ldm/store")
     sweep = CandidateSweep(
@@ -39,6 +42,7 @@ def work_pods(settings: ClusterSettings) -> dict[str, dict[str, Any]]:
     job = PretrainJob(
         metadata={"name": "p"}, spec={"dataset": "s3://ldm/store/datasets/d", "nodes": 2, "gpusPerNode": 1}
     )
+    one_node = PretrainJob(metadata={"name": "p1"}, spec={"dataset": "s3://ldm/store/datasets/d", "nodes": 1})
     libs = {"classic-control": lib}
     planned = [
         ("probe", "EnvLibrary", lib, units.probe_unit(lib, store)),
@@ -47,6 +51,7 @@ def work_pods(settings: ClusterSettings) -> dict[str, dict[str, Any]]:
         ("refrun", "RefPolicyRun", run, units.refrun_unit(run.spec, lib)),
         ("curate", "CandidateSweep", sweep, units.curate_unit("d", ["cc"], store)),
         ("pretrain", "PretrainJob", job, units.pretrain_unit(job)),
+        ("pretrain-1node", "PretrainJob", one_node, units.pretrain_unit(one_node)),
         ("evaluate", "PretrainJob", job, units.evaluate_unit(job, libs)),
         ("progress", "PretrainJob", job, units.progress_unit(job, 100, libs)),
         ("progress-report", "PretrainJob", job, units.progress_report_unit(job)),

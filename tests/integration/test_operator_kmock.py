@@ -52,6 +52,18 @@ def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any
     ]
 
 
+def post_pod(cluster: Cluster, name: str, labels: dict[str, str], container: str, status: dict[str, Any]) -> None:
+    """Play the kubelet: a pod of a child (its template's labels) with the given status."""
+    pod = {
+        "apiVersion": "v1",
+        "kind": "Pod",
+        "metadata": {"name": name, "labels": labels},
+        "spec": {"containers": [{"name": container, "image": "i"}]},
+        "status": status,
+    }
+    cluster.request("POST", f"/api/v1/namespaces/{NS}/pods", pod)
+
+
 def finish(cluster: Cluster, child: dict[str, Any], ok: bool, minutes_ago: int = 0, message: str = "") -> None:
     """Play the Job controller: mark a Job (or PyTorchJob) finished."""
     when = (dt.datetime.now(dt.UTC) - dt.timedelta(minutes=minutes_ago)).isoformat(timespec="seconds")
@@ -778,17 +790,8 @@ def test_a_disrupted_training_attempt_does_not_use_up_a_retry(cluster: Cluster, 
     def evict_and_fail(job: dict[str, Any]) -> None:
         labels = job["spec"]["pytorchReplicaSpecs"]["Worker"]["template"]["metadata"]["labels"]
         conditions = [{"type": "DisruptionTarget", "status": "True", "reason": "EvictionByEvictionAPI"}]
-        cluster.request(
-            "POST",
-            f"/api/v1/namespaces/{NS}/pods",
-            {
-                "apiVersion": "v1",
-                "kind": "Pod",
-                "metadata": {"name": f"{job['metadata']['name']}-worker-0", "labels": labels},
-                "spec": {"containers": [{"name": "pytorch", "image": "p"}]},
-                "status": {"phase": "Failed", "reason": "Evicted", "conditions": conditions},
-            },
-        )
+        status = {"phase": "Failed", "reason": "Evicted", "conditions": conditions}
+        post_pod(cluster, f"{job['metadata']['name']}-worker-0", labels, "pytorch", status)
         finish(cluster, job, ok=False, message="PyTorchJob failed because 1 Worker replica(s) failed")
 
     evict_and_fail(attempt(0))
