@@ -31,7 +31,7 @@ def test_a_worker_stopped_while_it_exits_ends_quietly(tmp_path, capfd):
     (in 3 of 5 Ctrl-Cs): its work is over, so it ends at once, with the status of the signal."""
     pool = Pool(1)
     marker = tmp_path / "exiting"
-    pool.spawn("slow", procs_target, (str(marker),))
+    pool.spawn("slow", exits_slowly, (str(marker),))  # run as every unit is, by the pool's worker_main
     (proc,) = list(pool.running)
     deadline = time.monotonic() + 60
     while not marker.exists():
@@ -44,13 +44,6 @@ def test_a_worker_stopped_while_it_exits_ends_quietly(tmp_path, capfd):
     err = capfd.readouterr().err
     assert "Exception ignored" not in err and "SystemExit" not in err, err
     assert code == 128 + 15
-
-
-def procs_target(marker: str, report, cpus) -> None:
-    """`Pool.spawn`'s target: what local.py's workers do around their unit, with `exits_slowly` as the unit."""
-    from ldm_core.pipeline.local import _child
-
-    _child(exits_slowly, (marker,), None, report, cpus)
 
 
 def test_the_interrupt_line_names_a_units_owner_where_its_id_is_its_kind():
