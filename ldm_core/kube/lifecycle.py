@@ -181,10 +181,21 @@ STUCK_REASONS = frozenset(
 )
 
 
+def queued(obj: dict[str, Any]) -> bool:
+    """Whether a child waits in a Kueue queue: suspended (`spec.suspend` of a Job or TrainJob,
+    `spec.runPolicy.suspend` of a PyTorchJob), or with a `Suspended` condition True or `QuotaReserved` False (its
+    workload not admitted yet). Waiting by design: not stuck, and its pods are not looked at."""
+    spec = obj.get("spec") or {}
+    if spec.get("suspend") or (spec.get("runPolicy") or {}).get("suspend"):
+        return True
+    conditions = {c.get("type"): c.get("status") for c in (obj.get("status") or {}).get("conditions") or []}
+    return conditions.get("Suspended") == "True" or conditions.get("QuotaReserved") == "False"
+
+
 def waiting_unready(obj: dict[str, Any], grace_s: float = 0.0, now: dt.datetime | None = None) -> bool:
     """Whether a child may be stuck before its work starts: Pending, or a Job with active but no ready pods, for
-    at least `grace_s` since it was created. A suspended Job (queued by Kueue) is waiting by design, not stuck."""
-    if (obj.get("spec") or {}).get("suspend"):
+    at least `grace_s` since it was created. A child `queued` by Kueue is waiting by design, not stuck."""
+    if queued(obj):
         return False
     created = (obj.get("metadata") or {}).get("creationTimestamp")
     if grace_s and created:

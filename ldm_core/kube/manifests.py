@@ -27,6 +27,8 @@ LABEL_OWNER_UID = "ldm.dev/owner-uid"  # the owner's uid: the operator's watches
 LABEL_UNIT = "ldm.dev/unit"
 LABEL_ATTEMPT = "ldm.dev/attempt"
 QUEUE_LABEL = "kueue.x-k8s.io/queue-name"
+PRIORITY_LABEL = "kueue.x-k8s.io/priority-class"  # a WorkloadPriorityClass: the Kueue workload's priority
+KUEUE_LABELS = (QUEUE_LABEL, PRIORITY_LABEL)  # on the top-level object only, never on its pods
 READ_ONLY_ROOT_ANNOTATION = "ldm.dev/read-only-root-filesystem"
 LABEL_ENV_SERVER = "ldm.dev/env-server"
 # The ranks of a distributed training job: the chart's NetworkPolicy lets them (and only them) reach each other.
@@ -147,7 +149,8 @@ def child_metadata(
     settings: ClusterSettings,
     name_limit: int = NAME_LIMIT,
 ) -> dict[str, Any]:
-    """Metadata of a child object: name, namespace, labels (incl. the Kueue queue), owner reference."""
+    """Metadata of a child object: name, namespace, labels (incl. the Kueue queue and workload priority class),
+    owner reference."""
     meta = owner["metadata"]
     labels = {
         "app.kubernetes.io/managed-by": MANAGED_BY,
@@ -160,6 +163,8 @@ def child_metadata(
     queue = scheduling.queueName or settings.queue_name
     if queue:
         labels[QUEUE_LABEL] = queue
+    if scheduling.workloadPriorityClass:
+        labels[PRIORITY_LABEL] = scheduling.workloadPriorityClass
     out: dict[str, Any] = {
         "name": child_name(owner["kind"], meta["name"], unit_key, attempt, name_limit, meta.get("uid", "")),
         "labels": labels,
@@ -416,7 +421,7 @@ def unit_job(
     trainer = trainer_container(["internal", "unit", kind], resource, args, settings, scheduling=scheduling)
     sidecars = []
     meta = child_metadata(owner, unit_key, attempt, scheduling, settings)
-    template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
+    template_labels = {k: v for k, v in meta["labels"].items() if k not in KUEUE_LABELS}
     if library is not None:
         trainer["env"].append({"name": "LDM_ENV_SERVER", "value": f"tcp://127.0.0.1:{settings.env_server_port}"})
         sidecars.append(env_server_container(library, settings))
@@ -553,7 +558,7 @@ def pretrain_job(owner: dict[str, Any], job: PretrainJob, attempt: int, settings
         {"name": "PET_NPROC_PER_NODE", "value": str(spec.gpusPerNode or 1)},
     ]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings)
-    template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
+    template_labels = {k: v for k, v in meta["labels"].items() if k not in KUEUE_LABELS}
     pod = pod_spec([container], spec.scheduling, settings, extra_volumes=training_volumes(job, settings))
     return batch_job(meta, template_labels, pod, settings)
 
@@ -572,7 +577,7 @@ def pytorchjob(owner: dict[str, Any], job: PretrainJob, attempt: int, settings: 
     container = _training_container(job, settings, "pytorch")  # the training operator requires this name
     container["ports"] = [{"name": "pytorchjob-port", "containerPort": 23456, "protocol": "TCP"}]
     meta = child_metadata(owner, "pretrain", attempt, spec.scheduling, settings, DISTRIBUTED_NAME_LIMIT)
-    template_labels = {k: v for k, v in meta["labels"].items() if k != QUEUE_LABEL}
+    template_labels = {k: v for k, v in meta["labels"].items() if k not in KUEUE_LABELS}
     template_labels[LABEL_DISTRIBUTED] = "true"
 
     def replica(count: int) -> dict[str, Any]:

@@ -93,5 +93,10 @@ class Scheduling(Strict):
     nodeSelector: dict[str, str] = Field(default_factory=dict)
     tolerations: list[Toleration] = Field(default_factory=list)
     priorityClassName: str | None = None
+    workloadPriorityClass: str | None = Field(
+        default=None,
+        description="Kueue WorkloadPriorityClass of the workload (label kueue.x-k8s.io/priority-class): its order "
+        "in the queue and its preemption, apart from the pods' priorityClassName",
+    )
     imagePullSecrets: list[str] = Field(default_factory=list)
     resources: Resources | None = None

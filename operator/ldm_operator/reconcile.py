@@ -21,7 +21,7 @@ import kubernetes
 
 from ldm_core.errors import PermanentError
 from ldm_core.kube import manifests
-from ldm_core.kube.lifecycle import attempt_of, phase_conditions
+from ldm_core.kube.lifecycle import attempt_of, child_state, phase_conditions, queued
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
@@ -224,4 +224,8 @@ def run_pass(
         stuck_reason, stuck_message = kube.stuck(children, settings.stuck_after_s)
         if stuck_reason:
             step.reason, step.message = stuck_reason, f"{step.message}; {stuck_message}"
+        held = [c for c in children if queued(c) and child_state(c) not in ("Succeeded", "Failed")]
+        if held and not stuck_reason:  # waiting for admission (Kueue), by design: reported, never stuck
+            names = ", ".join(sorted(c["metadata"]["name"] for c in held)[:3])
+            step.reason, step.message = "Queued", f"{step.message}; {len(held)} waiting for admission: {names}"
     return Outcome(step.phase, step.progress, step.reason, step.message, extra)

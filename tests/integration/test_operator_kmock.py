@@ -804,3 +804,33 @@ def test_a_disrupted_training_attempt_does_not_use_up_a_retry(cluster: Cluster, 
     retries = [e["message"] for e in events_for(cluster, pj) if e["reason"] == "Retrying"]
     assert sum("disrupted (not counted)" in m for m in retries) == 2, retries
     assert len(children(cluster, "kubeflow.org/v1", "PyTorchJob", pj)) == 4
+
+
+def test_a_queued_child_is_reported_as_queued(cluster: Cluster, operator: Operator, tmp_path: Path):
+    """Issue 26 item 2: a Job that Kueue holds (spec.suspend, what Kueue sets until the workload is admitted) shows
+    as reason Queued in its owner's Running condition, not as stuck; admitted, the reason goes."""
+    run = cluster.create(
+        resource(
+            "RefPolicyRun",
+            "queued-c1",
+            {
+                "library": "classic-control",
+                "envId": "CartPole-v1",
+                "candidate": "C1",
+                "budget": 64,
+                "storage": {"uri": str(tmp_path / "store")},
+            },
+        )
+    )
+    job = wait_for("the Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
+    path = f"/apis/batch/v1/namespaces/{NS}/jobs/{job['metadata']['name']}"
+    cluster.request("PATCH", path, {"spec": {"suspend": True}}, "application/merge-patch+json")
+
+    def running_reason() -> str:
+        current = cluster.get(GROUP_VERSION, "RefPolicyRun", "queued-c1")
+        conds = {c["type"]: c for c in (current.get("status") or {}).get("conditions", [])}
+        return conds.get("Running", {}).get("reason", "")
+
+    wait_for("reason Queued", lambda: running_reason() == "Queued")
+    cluster.request("PATCH", path, {"spec": {"suspend": False}}, "application/merge-patch+json")
+    wait_for("the Queued reason gone", lambda: running_reason() not in ("Queued", ""))

@@ -300,3 +300,29 @@ def test_settings_from_environment() -> None:
     assert settings.api_timeout_s == 2.5
     with pytest.raises(ValueError, match="max_retries"):
         ClusterSettings.from_env({"LDM_MAX_RETRIES": "many"})
+
+
+def test_kueue_queue_priority_and_queued_children() -> None:
+    """Kueue (issue 26 item 2): the queue name and the WorkloadPriorityClass are labels of the top-level object it
+    admits (never of the pods); a child waiting for admission — suspended (a Job's / TrainJob's spec.suspend, a
+    PyTorchJob's spec.runPolicy.suspend), Suspended True or QuotaReserved False — is queued, not stuck, so its pods
+    are not looked at."""
+    from ldm_core.kube.lifecycle import queued
+    from ldm_core.kube.manifests import PRIORITY_LABEL, QUEUE_LABEL
+
+    job = PretrainJob(
+        metadata={"name": "p"},
+        spec={"dataset": "s3://b/d", "nodes": 2, "scheduling": {"queueName": "gpu", "workloadPriorityClass": "high"}},
+    )
+    child = pytorchjob(owner("PretrainJob", "p"), job, 0, S)
+    assert child["metadata"]["labels"][QUEUE_LABEL] == "gpu" and child["metadata"]["labels"][PRIORITY_LABEL] == "high"
+    for replica in child["spec"]["pytorchReplicaSpecs"].values():
+        assert not {QUEUE_LABEL, PRIORITY_LABEL} & set(replica["template"]["metadata"]["labels"])
+    suspended = {**child, "spec": {**child["spec"], "runPolicy": {**child["spec"]["runPolicy"], "suspend": True}}}
+    assert queued(suspended) and not waiting_unready(suspended)
+    assert waiting_unready(child) and not queued(child)  # not suspended, no pod yet
+    for conditions in ([{"type": "Suspended", "status": "True"}], [{"type": "QuotaReserved", "status": "False"}]):
+        held = {**child, "status": {"conditions": conditions}}
+        assert queued(held) and not waiting_unready(held)
+    admitted = {**child, "status": {"conditions": [{"type": "QuotaReserved", "status": "True"}]}}
+    assert not queued(admitted)

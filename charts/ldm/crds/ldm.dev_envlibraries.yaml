@@ -212,6 +212,11 @@ spec:
                   priorityClassName:
                     type: string
                     nullable: true
+                  workloadPriorityClass:
+                    type: string
+                    nullable: true
+                    description: 'Kueue WorkloadPriorityClass of the workload (label kueue.x-k8s.io/priority-class): its order
+                      in the queue and its preemption, apart from the pods'' priorityClassName'
                   imagePullSecrets:
                     type: array
                     items:

@@ -289,6 +289,11 @@ spec:
                       priorityClassName:
                         type: string
                         nullable: true
+                      workloadPriorityClass:
+                        type: string
+                        nullable: true
+                        description: 'Kueue WorkloadPriorityClass of the workload (label kueue.x-k8s.io/priority-class): its
+                          order in the queue and its preemption, apart from the pods'' priorityClassName'
                       imagePullSecrets:
                         type: array
                         items:
@@ -366,6 +371,11 @@ spec:
                   priorityClassName:
                     type: string
                     nullable: true
+                  workloadPriorityClass:
+                    type: string
+                    nullable: true
+                    description: 'Kueue WorkloadPriorityClass of the workload (label kueue.x-k8s.io/priority-class): its order
+                      in the queue and its preemption, apart from the pods'' priorityClassName'
                   imagePullSecrets:
                     type: array
                     items:
