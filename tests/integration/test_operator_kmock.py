@@ -52,6 +52,12 @@ def children(cluster: Cluster, api_version: str, kind: str, owner: dict[str, Any
     ]
 
 
+def cartpole_run(cluster: Cluster, name: str, candidate: str, tmp_path: Path) -> dict[str, Any]:
+    """Create a RefPolicyRun of `candidate` on CartPole-v1 (budget 64) storing under tmp_path/store."""
+    spec = {"library": "classic-control", "envId": "CartPole-v1", "candidate": candidate, "budget": 64}
+    return cluster.create(resource("RefPolicyRun", name, {**spec, "storage": {"uri": str(tmp_path / "store")}}))
+
+
 def post_pod(cluster: Cluster, name: str, labels: dict[str, str], container: str, status: dict[str, Any]) -> None:
     """Play the kubelet: a pod of a child (its template's labels) with the given status."""
     pod = {
@@ -691,19 +697,7 @@ def test_deterministic_unit_failure_is_failed_with_the_reason_and_not_retried(
 ):
     """SAC (C12) on CartPole's discrete actions: the unit's own error, recorded as deterministic (exit status 2),
     ends the RefPolicyRun in Failed with that reason; no second attempt is created."""
-    run = cluster.create(
-        resource(
-            "RefPolicyRun",
-            "cartpole-sac",
-            {
-                "library": "classic-control",
-                "envId": "CartPole-v1",
-                "candidate": "C12",
-                "budget": 64,
-                "storage": {"uri": str(tmp_path / "store")},
-            },
-        )
-    )
+    run = cartpole_run(cluster, "cartpole-sac", "C12", tmp_path)
     job = wait_for("the Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
     proc = run_job(cluster, job)
     assert proc.returncode == 2, proc.stderr
@@ -809,19 +803,7 @@ def test_a_disrupted_training_attempt_does_not_use_up_a_retry(cluster: Cluster, 
 def test_a_queued_child_is_reported_as_queued(cluster: Cluster, operator: Operator, tmp_path: Path):
     """Issue 26 item 2: a Job that Kueue holds (spec.suspend, what Kueue sets until the workload is admitted) shows
     as reason Queued in its owner's Running condition, not as stuck; admitted, the reason goes."""
-    run = cluster.create(
-        resource(
-            "RefPolicyRun",
-            "queued-c1",
-            {
-                "library": "classic-control",
-                "envId": "CartPole-v1",
-                "candidate": "C1",
-                "budget": 64,
-                "storage": {"uri": str(tmp_path / "store")},
-            },
-        )
-    )
+    run = cartpole_run(cluster, "queued-c1", "C1", tmp_path)
     job = wait_for("the Job", lambda: children(cluster, "batch/v1", "Job", run))[0]
     path = f"/apis/batch/v1/namespaces/{NS}/jobs/{job['metadata']['name']}"
     cluster.request("PATCH", path, {"spec": {"suspend": True}}, "application/merge-patch+json")
