@@ -4,6 +4,7 @@ a restart of the operator's pod do to a sweep in flight (issue 31, issue 24 item
 The sweep's probe catalog is written into the store first (by the probe unit, run here), so the sweep goes straight
 to its trials: eight trial Jobs, the control plane's part of a sweep. Whether their pods run (the trainer image on
 the node) does not matter to these rules; the tests look at the Jobs the operator creates and the Events it posts.
+Not in .ci/cluster-tier.sh yet: it joins once it has passed on infra/cluster (`pytest -m cluster` runs it by hand).
 """
 
 from __future__ import annotations
