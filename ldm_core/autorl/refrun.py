@@ -5,7 +5,8 @@ Writes, in this order (the manifest last, so a run is complete iff its manifest 
 (the steps of the final-policy evaluation, `ldm_core.evaluate.trace`), `runs/<id>/policy.zip` (the final SB3
 policy), `runs/<id>/manifest.json`. Before the manifest, the final policy is evaluated exactly as it relabels
 (deterministic `predict` on the raw observation, the library's wrappers) by the evaluation protocol's episodes
-(`ldm_core.autorl.teacher`); that return goes into the manifest (`final_policy`) with the package versions.
+(`ldm_core.autorl.teacher`); that return goes into the manifest (`final_policy`) with the package versions, and
+the same protocol with sampled actions (`final_policy_stochastic`: the policy the run ended with, not its mode).
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def run_reference(
     trace_key = run_final_trace_key(run_id)
     store.put_bytes(trace_key, trace_bytes(traces))
     final = final.model_copy(update={"trace_key": trace_key})
+    sampled, _ = evaluate_and_trace(model, library or spec.library, spec.envId, deterministic=False)
     policy_key = save_policy(model, store, run_id)
     manifest = RunManifest(
         run_id=run_id,
@@ -123,6 +125,7 @@ def run_reference(
         episode_returns_key=returns_key,
         created=datetime.now(UTC).isoformat(),
         final_policy=final,
+        final_policy_stochastic=sampled,
         policy_key=policy_key,
         versions=run_versions(library or spec.library),
         learner_wrappers=[w.model_dump() for w in get_library(library or spec.library).spec.learnerWrappers],

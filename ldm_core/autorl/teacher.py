@@ -178,11 +178,18 @@ class TeacherPolicy:
     one env are predicted in one batch.
     """
 
-    def __init__(self, models: Mapping[str, Any], wrappers: Mapping[str, Sequence[Any]] | None = None) -> None:
+    def __init__(
+        self,
+        models: Mapping[str, Any],
+        wrappers: Mapping[str, Sequence[Any]] | None = None,
+        deterministic: bool = True,
+    ) -> None:
         """`models`: env key → SB3 model; `wrappers`: env key → the learner wrappers its model trained behind
-        (default, and for keys not in it: the built-in catalog's for the key's library)."""
+        (default, and for keys not in it: the built-in catalog's for the key's library); `deterministic=False`:
+        actions sampled from the policy's distribution (torch's RNG) instead of its mode."""
         from ldm_core.autorl.learner import SlotViews, library_wrappers
 
+        self.deterministic = deterministic
         self.models = dict(models)
         self.keys: list[str] = []
         self.specs: list[tuple[spaces.Space, spaces.Space]] = []
@@ -235,7 +242,7 @@ class TeacherPolicy:
                     )
                     for i in rows
                 ]
-            actions, _ = self.models[key].predict(_stack(seen), deterministic=True)
+            actions, _ = self.models[key].predict(_stack(seen), deterministic=self.deterministic)
             for j, i in enumerate(rows):
                 space = self.specs[i][1]
                 out[i] = sp.unflatten_action(space, sp.flatten_action(space, actions[j]))
@@ -258,9 +265,11 @@ def evaluate_and_trace(
     episodes: int = PROTOCOL_EPISODES,
     seed: int = PROTOCOL_SEED,
     max_steps: int | None = None,
+    deterministic: bool = True,
 ) -> tuple[FinalPolicyEval, list[Any]]:
     """`evaluate_final_policy`, and the teacher's recorded steps (`ldm_core.evaluate.trace.SlotTrace`, one per
-    rollout) that the evaluation replays to the LDM."""
+    rollout) that the evaluation replays to the LDM. `deterministic=False`: the policy samples its actions, from
+    torch's RNG seeded with `seed` (so the same seeds give the same numbers)."""
     from ldm_core.envs.launch import make_env
     from ldm_core.envs.libraries import get_library
     from ldm_core.evaluate.rollout import run_rollouts
@@ -268,7 +277,14 @@ def evaluate_and_trace(
 
     name = library if isinstance(library, str) else library.metadata.name
     key = f"{name}/{env_id}"
-    teacher = Recording(TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers}))
+    teacher = Recording(TeacherPolicy({key: model}, {key: get_library(library).spec.learnerWrappers}, deterministic))
+    if not deterministic:  # SB3 samples from torch's RNG; DQN's epsilon-greedy from numpy's and the action space's
+        import torch
+
+        torch.manual_seed(seed)
+        np.random.seed(seed)
+        if getattr(model, "action_space", None) is not None:
+            model.action_space.seed(seed)
     (res,) = run_rollouts(
         teacher,
         [(name, env_id)],

@@ -84,6 +84,9 @@ class RunManifest(_Model):
     episode_returns_key: str = Field(description="key of the JSON list of per-episode training returns")
     created: str
     final_policy: FinalPolicyEval | None = Field(default=None, description="the teacher's own evaluation")
+    final_policy_stochastic: FinalPolicyEval | None = Field(
+        default=None, description="the same, its actions sampled from the policy's distribution"
+    )
     policy_key: str | None = Field(default=None, description="key of the final SB3 policy (SB3 zip)")
     versions: dict[str, str] = Field(default_factory=dict, description="versions of the packages that trained it")
     learner_wrappers: list[dict[str, Any]] | None = Field(

@@ -91,3 +91,13 @@ def test_same_protocol_accepts_a_cap_that_never_bites():
     assert not same_protocol(ev, 2, 1, 4, None) and not same_protocol(ev, 1, 1, 3, None)
     capped = ev.model_copy(update={"max_steps": 200})
     assert same_protocol(capped, 2, 1, 3, 200) and not same_protocol(capped, 2, 1, 3, None)
+
+
+def test_the_stochastic_final_policy_evaluation_is_seeded():
+    model = _teacher("CartPole-v1")
+    args = (model, "classic-control", "CartPole-v1", 2, 3, 7, 60)
+    sampled, _ = evaluate_and_trace(*args, deterministic=False)
+    again, _ = evaluate_and_trace(*args, deterministic=False)
+    mode, _ = evaluate_and_trace(*args)
+    assert sampled.returns == again.returns and sampled.lengths == again.lengths
+    assert sampled.returns != mode.returns  # an untrained policy's samples are not its argmax
