@@ -44,7 +44,8 @@ def _print_times(times: dict) -> None:
 
     units = [UnitTime(**u) for u in times["units"]]
     out.print(
-        "most CPU: " + ", ".join(f"{u.kind} {u.id} {u.cpu_s:.0f} s (wall {u.wall_s:.0f} s)" for u in slowest(units, 5)),
+        "most CPU: "
+        + ", ".join(f"{u.kind} {u.id} {u.cpu_s or 0:.0f} s (wall {u.wall_s:.0f} s)" for u in slowest(units, 5)),
         highlight=False,
     )
     load = times["load_average"]

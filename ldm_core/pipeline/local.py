@@ -95,7 +95,8 @@ class Pool:
         self.shares = cpu_shares(self.width)
         self.running: dict[Any, tuple[Any, int, Connection]] = {}  # process → (tag, slot, its error line's pipe)
         self.started: dict[Any, float] = {}  # process → when it started (perf_counter)
-        self.times: list[tuple[Any, float, float, int | None]] = []  # (tag, wall s, CPU s, exit code) of the ended
+        self.times: list[tuple[Any, float, float | None, int | None]] = []  # (tag, wall s, CPU s, exit code)
+        self.ended: list[tuple[Any, int | None, str | None]] = []  # reaped by `spawn`, not yet returned
 
     def free(self) -> bool:
         """Whether a slot is free."""
@@ -105,6 +106,7 @@ class Pool:
         """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share. `alone`:
         nothing else runs or waits, so it gets every CPU rather than its slot's share (a lone pretraining or
         evaluation unit and its env servers would otherwise share one CPU of an idle machine)."""
+        self.ended.extend(self._reap())  # before `start`, which would reap them unmeasured
         slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
         cpus = self.shares[slot] if self.shares and not (alone and not self.running) else None
         reader, report = self.ctx.Pipe(duplex=False)
@@ -122,13 +124,20 @@ class Pool:
     def finished(self) -> list[tuple[Any, int | None, str | None]]:
         """(tag, exit code, the error line it reported or None) of every process that ended since the last call;
         each one's wall and CPU time (its own and its descendants', `usage`) go to `times`."""
+        out, self.ended = [*self.ended, *self._reap()], []
+        return out
+
+    def _reap(self) -> list[tuple[Any, int | None, str | None]]:
         out = []
         for proc in list(self.running):
+            # multiprocessing reaps ended children itself when it starts a process (spawn collects them first,
+            # so that is rare): such a one's CPU time went uncounted, and it is recorded as unknown (None)
+            reaped = getattr(proc._popen, "returncode", None) is not None
             before = children_cpu_s()
             if proc.is_alive():  # the call that reaps an ended process: its CPU time is what it adds
                 continue
             proc.join()
-            cpu = children_cpu_s() - before
+            cpu = None if reaped else children_cpu_s() - before
             tag, _, reader = self.running.pop(proc)
             self.times.append((tag, time.perf_counter() - self.started.pop(proc), cpu, proc.exitcode))
             try:

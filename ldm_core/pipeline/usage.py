@@ -45,13 +45,13 @@ class UnitTime:
     kind: str
     id: str
     wall_s: float
-    cpu_s: float
+    cpu_s: float | None  # None: not measured (reaped by multiprocessing itself, `Pool._reap`)
     exit_code: int | None
 
     def to_json(self) -> dict[str, Any]:
         """The record as JSON, seconds rounded to 0.1."""
         d = asdict(self)
-        d["wall_s"], d["cpu_s"] = round(self.wall_s, 1), round(self.cpu_s, 1)
+        d["wall_s"], d["cpu_s"] = round(self.wall_s, 1), None if self.cpu_s is None else round(self.cpu_s, 1)
         return d
 
 
@@ -70,16 +70,16 @@ class Meter:
 
 
 def by_kind(units: Iterable[UnitTime]) -> dict[str, dict[str, float]]:
-    """Unit kind → {"units": count, "wall_s": summed wall, "cpu_s": summed CPU} (rounded to 0.1 s)."""
+    """Unit kind → {"units": count, "wall_s": summed wall, "cpu_s": summed CPU of those measured} (0.1 s)."""
     out: dict[str, dict[str, float]] = {}
     for u in units:
         d = out.setdefault(u.kind, {"units": 0, "wall_s": 0.0, "cpu_s": 0.0})
         d["units"] += 1
         d["wall_s"] += u.wall_s
-        d["cpu_s"] += u.cpu_s
+        d["cpu_s"] += u.cpu_s or 0.0
     return {k: {**d, "wall_s": round(d["wall_s"], 1), "cpu_s": round(d["cpu_s"], 1)} for k, d in out.items()}
 
 
 def slowest(units: Sequence[UnitTime], n: int = 10) -> list[UnitTime]:
     """The `n` units that took the most CPU time, most first."""
-    return sorted(units, key=lambda u: -u.cpu_s)[:n]
+    return sorted(units, key=lambda u: -(u.cpu_s or 0.0))[:n]

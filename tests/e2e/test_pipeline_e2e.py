@@ -88,10 +88,11 @@ def test_whole_pipeline_tiny(tmp_path):
         assert len(env["episode_returns"]) == 2 and all(len(r) == 2 for r in env["episode_returns"])
     times = json.loads(json.dumps(store.get_json("quickstart/e2e/timings.json")))
     assert times["wall_s"]["total"] > 0 and times["cpu_s"]["total"] > 0
-    assert list(times["stages"]) == list(qs.STAGES)
+    assert sorted(times["stages"]) == sorted(qs.STAGES)  # the store writes keys sorted
     kinds = {u["kind"] for u in times["units"]}
     assert {"probe", "trial", "refrun", "curate", "pretrain", "evaluate"} <= kinds
-    assert all(u["cpu_s"] > 0 and u["wall_s"] > 0 and u["exit_code"] == 0 for u in times["units"])
+    assert all(u["wall_s"] > 0 and u["exit_code"] == 0 for u in times["units"])
+    assert all(u["cpu_s"] is None or u["cpu_s"] > 0 for u in times["units"])  # None: reaped unmeasured (rare)
     # a unit's CPU time is its worker's and its children's: the stage's total holds every unit of it
     pretrain = times["stages"]["pretrain"]
     assert 0 < pretrain["units"]["pretrain"]["cpu_s"] <= pretrain["cpu_s"] + 0.5
