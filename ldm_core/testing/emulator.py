@@ -397,6 +397,11 @@ class Operator:
         except (urllib.error.URLError, ConnectionError, OSError):
             return False
 
+    def health(self) -> dict[str, Any]:
+        """What the operator's `/healthz` answers: each probe's result by its id."""
+        with urllib.request.urlopen(self.liveness, timeout=2) as resp:
+            return cast(dict[str, Any], json.loads(resp.read()))
+
     def stop(self, sig: str = "kill") -> None:
         if self.proc is not None:
             self.proc.kill() if sig == "kill" else self.proc.terminate()

@@ -184,9 +184,10 @@ def get(kind: str, namespace: str, name: str) -> dict[str, Any] | None:
 
 
 def children(kind: str, owner: dict[str, Any]) -> list[dict[str, Any]]:
-    """Objects of `kind` in the owner's namespace whose controller owner reference is `owner`."""
+    """Objects of `kind` in the owner's namespace whose controller owner reference is `owner` (one LIST, selected
+    by the owner's uid label)."""
     meta = owner["metadata"]
-    selector = f"ldm.dev/owner-kind={owner['kind']}"
+    selector = f"{LABEL_OWNER_UID}={meta['uid']}"
     if kind == "Job":
         listed = _batch().list_namespaced_job(meta["namespace"], label_selector=selector, _request_timeout=timeout())
         items = api_client().sanitize_for_serialization(listed).get("items", [])

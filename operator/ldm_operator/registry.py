@@ -3,6 +3,9 @@
 Kopf's watch handlers (`ldm_operator.watch`) put every event's body here: the LDM resources by uid and by
 (kind, namespace, name), and their children (Jobs, TrainJobs, PyTorchJobs, owned RefPolicyRuns) by the owner's uid.
 A pass then finds a resource's children and the resources it refers to in O(its own children), with no LIST and no GET.
+A resource whose phase is final for its generation is *settled*: its children are dropped and no longer kept (a
+finished sweep's 10,000 Jobs would otherwise stay in memory for good); a spec change reopens it, and its next pass
+lists its children from the API once (`reopened`).
 
 Thread-safe: the watch handlers run on Kopf's event loop, the passes in the dispatcher's worker threads. The
 bodies are stored as the watch delivered them and must not be mutated by readers.
@@ -66,6 +69,8 @@ class Registry:
         self._children: dict[tuple[str, str], dict[str, Body]] = {}  # (kind, owner uid) → child uid → body
         self._child_owner: dict[str, tuple[str, str]] = {}  # child uid → (kind, owner uid)
         self._written: dict[str, Body] = {}  # uid → the status fields this process last wrote
+        self._settled: set[str] = set()  # uids of finished resources: their children are not kept
+        self._reopened: set[str] = set()  # uids of settled resources changed since: children to list again
 
     # --- the LDM resources ---------------------------------------------------------------------------------
     def put_resource(self, body: Body) -> Body | None:
@@ -83,6 +88,8 @@ class Registry:
         with self._lock:
             self._resources.pop(meta["uid"], None)
             self._written.pop(meta["uid"], None)
+            self._settled.discard(meta["uid"])
+            self._reopened.discard(meta["uid"])
             key = (body["kind"], meta.get("namespace", ""), meta["name"])
             if self._names.get(key) == meta["uid"]:
                 del self._names[key]
@@ -117,16 +124,59 @@ class Registry:
         with self._lock:
             return list(self._resources.values())
 
+    def settle(self, uid: str) -> int:
+        """The resource `uid` is finished: drop its children and keep none that come later. Returns how many were
+        dropped."""
+        with self._lock:
+            self._settled.add(uid)
+            self._reopened.discard(uid)
+            dropped = 0
+            for key in [k for k in self._children if k[1] == uid]:
+                for child in self._children.pop(key):
+                    self._child_owner.pop(child, None)
+                    dropped += 1
+        return dropped
+
+    def reopen(self, uid: str) -> bool:
+        """A settled resource's spec changed: keep its children again. Returns whether it was settled (then its
+        children must be listed again: `reopened`)."""
+        with self._lock:
+            if uid not in self._settled:
+                return False
+            self._settled.discard(uid)
+            self._reopened.add(uid)
+        return True
+
+    def reopened(self, uid: str) -> bool:
+        """Whether `uid` was reopened and its children are not listed yet; true once (the caller lists them)."""
+        with self._lock:
+            if uid not in self._reopened:
+                return False
+            self._reopened.discard(uid)
+        return True
+
+    def counts(self) -> dict[str, int]:
+        """How many resources, children and settled resources are kept (the operator's memory is mostly these)."""
+        with self._lock:
+            return {
+                "resources": len(self._resources),
+                "children": len(self._child_owner),
+                "settled": len(self._settled),
+            }
+
     # --- their children ------------------------------------------------------------------------------------
     def put_child(self, body: Body) -> tuple[str, bool]:
         """Record a child's latest body (`slim`) under its owner; returns (the owner's uid, whether what is kept of
-        it changed). A body without an owner (see `owner_uid`) is ignored: ("", False)."""
+        it changed). A body without an owner (see `owner_uid`) is ignored: ("", False); a settled owner's child is
+        not kept: (its owner, False)."""
         owner = owner_uid(body)
         uid = body["metadata"].get("uid", "")
         if not owner or not uid:
             return "", False
         body = slim(body)
         with self._lock:
+            if owner in self._settled:
+                return owner, False
             group = self._children.setdefault((body["kind"], owner), {})
             old = group.get(uid)
             group[uid] = body

@@ -51,7 +51,7 @@ from ldm_operator import kube, streams
 from ldm_operator.dispatcher import Dispatcher
 from ldm_operator.planning import UnitStates
 from ldm_operator.reconcile import STORAGE_ERROR, Outcome, run_pass, status_of
-from ldm_operator.registry import REGISTRY, Body
+from ldm_operator.registry import REGISTRY, Body, owner_uid
 
 log = logging.getLogger("ldm_operator.watch")
 CHILD_KINDS = {kind: kube.PLURALS[kind] for kind in ("Job", "TrainJob", "PyTorchJob")}
@@ -208,7 +208,10 @@ async def on_resource(event: kopf.RawEvent, **_: Any) -> None:
         old = REGISTRY.put_resource(body)
         changed = old is None or old["metadata"].get("generation") != meta.get("generation")
         if changed:
+            REGISTRY.reopen(meta["uid"])
             _mark(meta["uid"])
+        if finished(body, REGISTRY.status(body)):
+            REGISTRY.settle(meta["uid"])  # e.g. listed finished after a restart: its children are not kept
     owner = REGISTRY.drop_child(body) if event["type"] == "DELETED" else REGISTRY.put_child(body)[0]
     _handled(body)
     if changed or _phase(old) != _phase(body):
@@ -282,7 +285,10 @@ def reconcile(uid: str) -> float | None:
 
     status = REGISTRY.status(body)
     if finished(body, status):
+        REGISTRY.settle(uid)
         return None
+    if REGISTRY.reopened(uid):
+        _relist_children(body)
     created: list[Body] = []
 
     def index_created(obj: Body, new: bool) -> None:
@@ -325,10 +331,29 @@ def reconcile(uid: str) -> float | None:
                 outcome.phase,
                 outcome.message,
             )
+    if outcome.phase in TERMINAL and not created:
+        REGISTRY.settle(uid)
+        return None
     if created:
         return 0.0  # the planner stepped before its children existed: one more pass sees them (e.g. "1 running")
     children = [c for kind in CHILD_KINDS for c in LOOKUP.children(kind, body)]
     return next_wake_s(body, outcome, children, SETTINGS)
+
+
+def _relist_children(body: Body) -> None:
+    """A finished resource's spec changed: its children, not kept while it was settled, are listed from the API
+    (Jobs and training jobs, one LIST each by its uid label) and from the registry (its RefPolicyRuns)."""
+    uid, listed = body["metadata"]["uid"], 0
+    for kind, (group, version, plural) in CHILD_KINDS.items():
+        if kind == "Job" or kube.served(group, version, plural):
+            for child in kube.children(kind, body):
+                listed += bool(REGISTRY.put_child({"apiVersion": f"{group}/{version}", "kind": kind, **child})[0])
+    for resource in REGISTRY.resources():
+        if owner_uid(resource) == uid:
+            listed += bool(REGISTRY.put_child(resource)[0])
+    log.info(
+        "%s/%s changed after it finished: %d children listed again", body["kind"], body["metadata"]["name"], listed
+    )
 
 
 @kopf.on.startup()
@@ -359,6 +384,12 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
 def stream_ages(**_: Any) -> dict[str, float]:
     """Seconds since each watch stream last delivered (an event, a bookmark, a list's end), in `/healthz`."""
     return streams.STREAMS.ages()
+
+
+@kopf.on.probe(id="registry")
+def registry_counts(**_: Any) -> dict[str, int]:
+    """How many resources and children the registry keeps, and how many resources are settled, in `/healthz`."""
+    return REGISTRY.counts()
 
 
 @kopf.on.cleanup()

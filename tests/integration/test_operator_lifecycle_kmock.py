@@ -243,6 +243,39 @@ def test_a_spec_change_of_a_finished_resource_is_acted_on(cluster: Cluster, oper
     )
 
 
+def test_a_finished_resource_keeps_no_children_in_memory(tmp_path: Path):
+    """Rule: Kubernetes keeps a finished Job until its TTL or its owner's deletion, and a relist delivers it again;
+    an operator that kept every finished resource's children would grow with every sweep ever run. A finished
+    resource is settled: its children are dropped and not kept when they change or are listed again after a restart;
+    a spec change reopens it and its children are listed again (its own emulator: the counts are the whole
+    registry's)."""
+    own = Cluster()
+    op = _fresh_operator(own, tmp_path)
+    try:
+        run = _run(own, "settles", tmp_path / "store")
+        (job,) = wait_for("the run's Job", lambda: _jobs(own, run))
+        wait_for("the Job kept", lambda: op.health()["registry"]["children"] == 1)
+        own.patch_status(job, {"conditions": [{"type": "Complete", "status": "True"}], "succeeded": 1})
+        wait_for("Failed (its Job wrote no result)", lambda: phase_of(own, run, "Failed"))
+        wait_for("the Job dropped", lambda: op.health()["registry"] == {"resources": 1, "children": 0, "settled": 1})
+        own.patch_status(job, {"succeeded": 1, "failed": 0})  # a change of a settled resource's child: not kept
+        op.stop()
+        op.start()  # listed again after a restart: the run is finished, its Job is not kept
+        wait_for("the operator's liveness endpoint", op.alive)
+        wait_for("the run settled again", lambda: op.health()["registry"].get("settled") == 1)
+        time.sleep(1.0)
+        assert op.health()["registry"] == {"resources": 1, "children": 0, "settled": 1}
+        own.patch(run, {"spec": {"budget": 128}})  # reopened: its Job is listed again and its attempt counted
+        wait_for("the new generation observed", lambda: _status(own, run).get("observedGeneration") == 2)
+        assert "RefPolicyRun/settles changed after it finished: 1 children listed again" in op.log.read_text()
+        assert [j["metadata"]["uid"] for j in _jobs(own, run)] == [job["metadata"]["uid"]]  # no attempt made again
+        assert _status(own, run)["phase"] == "Failed"  # its one attempt (LDM_MAX_RETRIES=1) was used up
+        wait_for("settled again", lambda: op.health()["registry"] == {"resources": 1, "children": 0, "settled": 1})
+    finally:
+        op.stop()
+        own.close()
+
+
 def test_a_store_the_operator_cannot_reach_is_shown_in_status(cluster: Cluster, operator: Operator, tmp_path: Path):
     """Rule: what a controller cannot do is reported on the object (a condition `kubectl describe` shows), not only
     in its own log. The operator reads the run's store with its own identity; when that fails the run keeps its

@@ -192,6 +192,23 @@ def test_a_relist_drops_the_registrys_ghosts():
     assert reg.resource("u-r") is None and reg.children("RefPolicyRun", "u-s") == []
 
 
+def test_a_settled_resource_keeps_no_children_until_it_is_reopened():
+    """A finished resource's children are dropped and not kept; a spec change reopens it, once."""
+    reg = Registry()
+    sweep = _resource("CandidateSweep", "s", "u-s", {})
+    run = _resource("RefPolicyRun", "r", "u-r", {}, owner="u-s")
+    reg.put_resource(sweep)
+    assert reg.put_child(run) == ("u-s", True)
+    assert reg.settle("u-s") == 1 and reg.children("RefPolicyRun", "u-s") == []
+    assert reg.put_child(run) == ("u-s", False)  # its owner is still named: a finished run wakes nobody needlessly
+    assert reg.counts() == {"resources": 1, "children": 0, "settled": 1}
+    assert reg.reopened("u-s") is False and reg.reopen("u-s") is True
+    assert reg.reopened("u-s") is True and reg.reopened("u-s") is False  # listed again once
+    assert reg.put_child(run) == ("u-s", True)
+    reg.drop_resource(sweep)
+    assert reg.counts() == {"resources": 0, "children": 1, "settled": 0}
+
+
 def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(events: Recorder):
     sweep = _resource("CandidateSweep", "s", "u-s", {"library": "classic-control"})
     pj = _resource("PretrainJob", "pj", "u-pj", {"sweeps": ["s"]})
@@ -227,7 +244,7 @@ def test_child_events_mark_the_owner_and_a_sweeps_phase_marks_its_pretrainjobs(e
     send(watch.on_resource, "MODIFIED", {**run, "status": {"phase": "Succeeded"}})
     assert events.marked == ["u-r", "u-s", "u-s"]  # new run: its own pass and its sweep's; then its phase
     send(watch.on_resource, "DELETED", run)
-    assert events.marked[-2:] == ["forget:u-r", "u-s"]
+    assert events.marked[-1] == "forget:u-r"  # and not its sweep's: it has finished (settled), nothing to wake
 
 
 def test_the_registry_keeps_a_slim_copy_of_a_child_with_shared_strings():
