@@ -48,6 +48,16 @@ class RuntimeSettings(BaseSettings):
         default_factory=lambda: Path(tempfile.gettempdir()) / "ldm-shard-cache",
         description="the node-local cache of streamed shards",
     )
+    store: str = Field(default="", description="the CLI's store without --store ('': the specs' default)")
+    venv_cache: Path = Field(
+        default_factory=lambda: Path.home() / ".cache" / "ldm" / "venvs",
+        description="where library virtual environments are built",
+    )
+    pip_timeout: float = Field(default=900.0, gt=0, description="seconds a library's pip install may take")
+    env_timeout: float = Field(default=60.0, gt=0, description="seconds an env client waits for a reply")
+    env_startup_timeout: float = Field(
+        default=300.0, gt=0, description="seconds an env client waits for its server to start"
+    )
 
 
 @functools.cache

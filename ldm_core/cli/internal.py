@@ -1,6 +1,6 @@
 """`ldmctl internal …`: the commands that containers and worker processes run, hidden from `ldmctl --help`.
 
-    ldmctl internal unit KIND --unit JSON [--resource JSON]     one planned work unit: what a Job's container runs
+    ldmctl internal unit KIND --unit JSON                       one planned work unit: what a Job's container runs
     torchrun --no-python ldmctl internal pretrain --resource JSON   one PretrainJob worker (each PyTorchJob replica)
     ldmctl internal progress-eval --resource JSON --step N      evaluate one training snapshot (the trainer starts it)
 
@@ -40,9 +40,6 @@ def _worker_signals() -> None:
 def unit_cmd(
     kind: str = typer.Argument(..., help="the unit's kind (ldm_core.pipeline.units.UNIT_KINDS), as in --unit"),
     unit: str = typer.Option(..., "--unit", help="the unit as JSON (ldm_core.pipeline.units.Unit)"),
-    resource: str | None = typer.Option(
-        None, "--resource", help="the owning resource (informational: the unit carries everything)"
-    ),
 ) -> None:
     """Run one work unit → its summary as a JSON line; exit status 1 on a transient failure, 2 on a
     permanent one (ldm_core.errors; the reason is also recorded at the unit's failure key)."""

@@ -7,7 +7,6 @@ of the finished episode — exactly Gymnasium's `AutoresetMode.SAME_STEP` conven
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from typing import Any
 
@@ -21,9 +20,7 @@ from gymnasium.vector.utils import batch_space
 from ldm_core.envs import wire
 from ldm_core.envs.wire import space_from_json
 from ldm_core.errors import PermanentError, TemporaryError
-
-DEFAULT_TIMEOUT_S = float(os.environ.get("LDM_ENV_TIMEOUT", "60"))
-STARTUP_TIMEOUT_S = float(os.environ.get("LDM_ENV_STARTUP_TIMEOUT", "300"))
+from ldm_core.settings import runtime
 
 
 class EnvServerError(TemporaryError, RuntimeError):
@@ -65,7 +62,7 @@ class Connection:
 
     def __init__(self, name: str, timeout: float | None = None) -> None:
         self.name = name
-        self.timeout = DEFAULT_TIMEOUT_S if timeout is None else timeout
+        self.timeout = runtime().env_timeout if timeout is None else timeout
         self.closed = False
         self.server_info: dict[str, Any] = {}
 
@@ -87,7 +84,7 @@ class Connection:
 
     def hello(self) -> dict[str, Any]:
         """Check the server's protocol version; returns its hello info."""
-        info = self.call("hello", None, timeout=max(self.timeout, STARTUP_TIMEOUT_S))
+        info = self.call("hello", None, timeout=max(self.timeout, runtime().env_startup_timeout))
         if info.get("protocol") != wire.PROTOCOL_VERSION:
             self.abort()
             raise EnvServerError(
@@ -234,7 +231,7 @@ class _Remote:
 
     def _connect(self, connection: Connection, make: dict[str, Any]) -> dict[str, Any]:
         self.connection = connection
-        reply = connection.call("make", make, timeout=max(connection.timeout, STARTUP_TIMEOUT_S))
+        reply = connection.call("make", make, timeout=max(connection.timeout, runtime().env_startup_timeout))
         self.remote_spec: dict[str, Any] = reply["spec"]
         return reply
 

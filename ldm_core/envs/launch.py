@@ -49,6 +49,7 @@ from ldm_core.envs.client import Connection, EnvServerError, LoopbackConnection,
 from ldm_core.envs.libraries import get_library
 from ldm_core.images import server_declaration
 from ldm_core.procs import parent_death_preexec
+from ldm_core.settings import runtime
 from ldm_core.specs import EnvLibrary
 
 SERVER_FILE = Path(server.__file__).resolve()
@@ -259,7 +260,7 @@ def _tcp_connection(address: str, name: str, timeout: float | None) -> Connectio
         raise ValueError(f"LDM_ENV_SERVER must look like tcp://host:port, got {address!r}")
     host, _, port = address[len("tcp://") :].rpartition(":")
     try:
-        sock = socket.create_connection((host.strip("[]"), int(port)), timeout=client.STARTUP_TIMEOUT_S)
+        sock = socket.create_connection((host.strip("[]"), int(port)), timeout=runtime().env_startup_timeout)
     except OSError as exc:
         raise EnvServerError(f"cannot reach the env server of {name} at {address}: {exc}") from None
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)

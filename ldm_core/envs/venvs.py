@@ -17,9 +17,8 @@ import sys
 from pathlib import Path
 
 from ldm_core.errors import TemporaryError
+from ldm_core.settings import runtime
 from ldm_core.specs import EnvLibrary
-
-PIP_TIMEOUT_S = float(os.environ.get("LDM_PIP_TIMEOUT", "900"))
 
 
 class VenvError(TemporaryError, RuntimeError):
@@ -28,7 +27,7 @@ class VenvError(TemporaryError, RuntimeError):
 
 def cache_root() -> Path:
     """Where library venvs live."""
-    return Path(os.environ.get("LDM_VENV_CACHE", Path.home() / ".cache" / "ldm" / "venvs")).expanduser()
+    return runtime().venv_cache.expanduser()
 
 
 def find_python(version: str) -> str:
@@ -85,9 +84,9 @@ def ensure_venv(lib: EnvLibrary) -> Path:
 
 def _run(cmd: list[str], what: str, lib: EnvLibrary) -> None:
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=PIP_TIMEOUT_S)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=runtime().pip_timeout)
     except subprocess.TimeoutExpired:
-        raise VenvError(f"library {lib.metadata.name}: {what} timed out after {PIP_TIMEOUT_S:.0f}s") from None
+        raise VenvError(f"library {lib.metadata.name}: {what} timed out after {runtime().pip_timeout:.0f}s") from None
     if proc.returncode != 0:
         tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
         raise VenvError(f"library {lib.metadata.name}: {what} failed (exit {proc.returncode}):\n{tail}")

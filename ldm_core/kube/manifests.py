@@ -247,7 +247,7 @@ def resource_arg(resource: Resource) -> str:
 def storage_env(storage: StorageRef, settings: ClusterSettings) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(env, envFrom) giving a container the store's endpoint and, from a Secret, its credentials.
 
-    The store's URI itself travels in the `--resource` document (the unit carries everything it needs).
+    The store's URI itself travels in the unit's or the `--resource` document.
     """
     env: list[dict[str, Any]] = []
     if storage.endpoint:
@@ -371,9 +371,10 @@ def trainer_container(
     image: str | None = None,
     name: str = "trainer",
     scheduling: Scheduling | None = None,
+    resource_doc: bool = True,
 ) -> dict[str, Any]:
-    """The LDM container running `ldmctl <command…> --resource <json> <args…>`; its resources from `scheduling`
-    (default: the resource's own)."""
+    """The LDM container running `ldmctl <command…> --resource <json> <args…>` (without `--resource` when not
+    `resource_doc`: a unit carries what it needs); its resources from `scheduling` (default: the resource's own)."""
     env, env_from = storage_env(resource.spec.storage, settings)
     env += [
         {"name": "HOME", "value": "/tmp"},
@@ -386,7 +387,7 @@ def trainer_container(
         "imagePullPolicy": settings.image_pull_policy,
         "workingDir": APP_DIR,
         "command": [LDMCTL, *command],
-        "args": ["--resource", resource_arg(resource), *args],
+        "args": [*(["--resource", resource_arg(resource)] if resource_doc else []), *args],
         "env": env,
         "resources": _resources(scheduling or resource.spec.scheduling, settings.trainer_resources),
         "securityContext": container_security(True, settings),
@@ -418,7 +419,10 @@ def unit_job(
     """
     resource = for_cluster(resource, settings)
     scheduling = scheduling or resource.spec.scheduling
-    trainer = trainer_container(["internal", "unit", kind], resource, args, settings, scheduling=scheduling)
+    # no --resource: a sweep's spec (every seed) would be in each of its trials' Jobs (issue 31 item 4)
+    trainer = trainer_container(
+        ["internal", "unit", kind], resource, args, settings, scheduling=scheduling, resource_doc=False
+    )
     sidecars = []
     meta = child_metadata(owner, unit_key, attempt, scheduling, settings)
     template_labels = {k: v for k, v in meta["labels"].items() if k not in KUEUE_LABELS}

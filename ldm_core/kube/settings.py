@@ -78,6 +78,15 @@ class ClusterSettings(BaseSettings):
     operator_workers: int = Field(default=4, ge=1)  # events mode: passes running at once (distinct resources)
     api_timeout_s: float = 30.0  # every Kubernetes API call the operator and ldmctl make
     stuck_after_s: float = 60.0  # a child unready this long has its pods checked for a waiting reason
+    # The operator's watches (ldm_operator.handlers): a watch request is renewed after watch_timeout s; a stream
+    # silent (no event, no bookmark) past watch_inactivity_s is dead and reconnected (Kopf's issues #1276, #996);
+    # lists come in pages of list_chunk objects.
+    watch_timeout: int = 300
+    watch_inactivity_s: float = 70.0
+    list_chunk: int = Field(default=500, ge=1)
+    liveness: str = "http://0.0.0.0:8080/healthz"  # the operator's liveness endpoint
+    verbose: bool = False  # Kopf's verbose logging
+    namespace: str = ""  # the one namespace the operator watches (and its uninstall hook releases); "" = all
 
     @classmethod
     def settings_customise_sources(

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 
 from ldm_core import layout
 from ldm_core.errors import PermanentError
+from ldm_core.settings import runtime
 from ldm_core.specs import StorageRef
 from ldm_core.storage import Store, open_store
 
@@ -22,7 +22,7 @@ class FoundDataset:
 
 def configured_store() -> str:
     """The store the CLI works with: $LDM_STORE, else the specs' default (`./ldm-store`)."""
-    return os.environ.get("LDM_STORE") or StorageRef().uri
+    return runtime().store or StorageRef().uri
 
 
 def list_datasets(store: Store) -> list[FoundDataset]:

@@ -176,10 +176,22 @@ def store_of(ref: StorageRef) -> Store:
     return open_store(ref.uri, endpoint=ref.endpoint, region=ref.region)
 
 
-def library_doc(library: EnvLibrary) -> dict[str, Any]:
-    """An EnvLibrary as the JSON a unit carries (status dropped)."""
+_ENUMERATION = {
+    "envIds",
+    "envPrefix",
+    "envRegex",
+    "exclude",
+    "maxEnvs",
+}  # which envs a library has, not how to make one
+
+
+def library_doc(library: EnvLibrary, env_id: str | None = None) -> dict[str, Any]:
+    """An EnvLibrary as the JSON a unit carries (status dropped). With `env_id` (a trial's one env) its enumeration
+    (ids, prefix, regex, exclusions) is replaced by that env: a trial's Job stays small whatever the library lists."""
     doc = library.model_dump(mode="json", exclude={"status"}, exclude_none=True)
     doc["metadata"] = {k: v for k, v in doc["metadata"].items() if k in ("name", "labels", "annotations")}
+    if env_id is not None:
+        doc["spec"] = {**{k: v for k, v in doc["spec"].items() if k not in _ENUMERATION}, "envIds": [env_id]}
     return doc
 
 
@@ -205,7 +217,7 @@ def probe_unit(library: EnvLibrary, storage: StorageRef) -> Unit:
 def trial_unit(trial: TrialArgs) -> Unit:
     """One trial of a sweep as a unit (a changed budget is a new trial)."""
     args = trial.model_dump(mode="json", exclude_none=True)
-    args["library"] = library_doc(trial.library)
+    args["library"] = library_doc(trial.library, trial.env_id)
     return Unit(
         "trial",
         trial.id,
@@ -217,23 +229,24 @@ def trial_unit(trial: TrialArgs) -> Unit:
 
 def trial_units(sweep: CandidateSweep, library: EnvLibrary, pairs: Sequence[tuple[str, str]]) -> list[Unit]:
     """The trials of a sweep, every seed of each (env id, candidate) pair, as units (with the sweep's
-    `tensorboard`, each writes SB3's TensorBoard logs). Their library and storage documents are built once and
-    shared: a sweep of 10,000 trials is planned on every pass."""
+    `tensorboard`, each writes SB3's TensorBoard logs). Their storage document, and the library's of each env, are
+    built once and shared: a sweep of 10,000 trials is planned on every pass."""
     s, name = sweep.spec, sweep.metadata.name
     base = _args(
         "trial",
         sweep=name,
-        library=library_doc(library),
         budget=s.budget,
         num_envs=s.numEnvs,
         storage=_storage_doc(s.storage),
         **({"tensorboard": True} if s.tensorboard else {}),
     )
     out = []
+    docs: dict[str, dict[str, Any]] = {}
     for env_id, candidate in pairs:
+        lib = docs.setdefault(env_id, library_doc(library, env_id))
         for seed in s.seeds:
             tid = layout.trial_id(env_id, candidate, seed, s.budget, s.numEnvs)
-            args = {**base, "env_id": env_id, "candidate": candidate, "seed": seed}
+            args = {**base, "library": lib, "env_id": env_id, "candidate": candidate, "seed": seed}
             out.append(Unit("trial", tid, args, layout.trial_key(name, tid), layout.trial_failure_key(name, tid)))
     return out
 

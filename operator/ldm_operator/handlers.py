@@ -9,7 +9,6 @@ level-based: after a restart, the first pass sees the cluster as it is and conti
 from __future__ import annotations
 
 import logging
-import os
 from typing import Any
 
 import kopf
@@ -40,14 +39,14 @@ def configure(settings: kopf.OperatorSettings, **_: Any) -> None:
     settings.persistence.finalizer = FINALIZER
     settings.persistence.progress_storage = kopf.AnnotationsProgressStorage(prefix=API_GROUP)
     settings.persistence.diffbase_storage = kopf.AnnotationsDiffBaseStorage(prefix=API_GROUP)
-    settings.watching.server_timeout = int(os.environ.get("LDM_WATCH_TIMEOUT", "300"))
+    settings.watching.server_timeout = SETTINGS.watch_timeout
     settings.watching.client_timeout = settings.watching.server_timeout + SETTINGS.api_timeout_s
     settings.watching.connect_timeout = SETTINGS.api_timeout_s
     # A stream that delivers nothing (not even the API server's bookmark, about one a minute) for this long is
     # dead, whatever its connection says (Kopf's issues #1276, #996): Kopf reconnects it from its resourceVersion.
-    settings.watching.inactivity_timeout = float(os.environ.get("LDM_WATCH_INACTIVITY_S", "70"))
+    settings.watching.inactivity_timeout = SETTINGS.watch_inactivity_s
     # Lists (at start-up, after a 410) come in pages: a sweep of 10,000 trials is not one response of every Job
-    settings.watching.chunk_size = int(os.environ.get("LDM_LIST_CHUNK", "500"))
+    settings.watching.chunk_size = SETTINGS.list_chunk
     settings.networking.request_timeout = SETTINGS.api_timeout_s
     settings.networking.connect_timeout = SETTINGS.api_timeout_s
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import sys
 
+from ldm_core.kube.settings import ClusterSettings
 from ldm_operator import kube
 
 
@@ -25,7 +26,7 @@ def main() -> int:
     release_ns = os.environ["LDM_RELEASE_NAMESPACE"]
     deployment = os.environ["LDM_OPERATOR_DEPLOYMENT"]
     kube.stop_deployment(release_ns, deployment, wait_s=float(os.environ.get("LDM_STOP_WAIT_S", "120")))
-    released = kube.release_finalizers(os.environ.get("LDM_NAMESPACE", ""))
+    released = kube.release_finalizers(ClusterSettings.from_env().namespace)
     for name in released:
         print(f"released {name}")
     print(

@@ -84,7 +84,7 @@ def test_every_rendered_command_is_a_hidden_ldmctl_command(what: str, command: l
     assert path[1].hidden, "the internal group must stay out of `ldmctl --help`"
     if path[2].name == "unit":
         kind = ctx.params["kind"]
-        assert Unit.from_json(ctx.params["unit"]).kind == kind and json.loads(ctx.params["resource"])["kind"]
+        assert Unit.from_json(ctx.params["unit"]).kind == kind and "--resource" not in args  # the unit is enough
     else:
         assert json.loads(ctx.params["resource"])["spec"]["nodes"] == 2
 

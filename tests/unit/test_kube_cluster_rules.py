@@ -326,3 +326,29 @@ def test_kueue_queue_priority_and_queued_children() -> None:
         assert queued(held) and not waiting_unready(held)
     admitted = {**child, "status": {"conditions": [{"type": "QuotaReserved", "status": "True"}]}}
     assert not queued(admitted)
+
+
+# --- object sizes -------------------------------------------------------------------------------------------
+def test_a_trials_job_does_not_grow_with_its_sweep_or_its_library() -> None:
+    """Rule: etcd takes objects up to 1.5 MiB and a Linux argument up to 128 KiB, and a relist returns every Job: a
+    trial's Job must not carry its sweep's spec (every seed) nor its library's whole env list (issue 31 item 4)."""
+    from ldm_core.pipeline.units import trial_units
+    from ldm_core.specs import CandidateSweep
+
+    def trial_job_bytes(seeds: int, env_ids: int) -> int:
+        ids = ["CartPole-v1", *(f"Listed-v{i}" for i in range(env_ids - 1))]
+        library = EnvLibrary(metadata={"name": "big"}, spec={"envIds": ids, "maxEnvs": env_ids})
+        sweep = CandidateSweep(
+            metadata={"name": "s"},
+            spec={"library": "big", "envs": ["CartPole-v1"], "candidates": ["C1"], "seeds": list(range(seeds))},
+        )
+        unit = trial_units(sweep, library, [("CartPole-v1", "C1")])[-1]
+        job = unit_job(owner("CandidateSweep", "s"), sweep, unit.id, 0, "trial", ["--unit", unit.arg()], S, library)
+        args = job["spec"]["template"]["spec"]["containers"][0]["args"]
+        assert "--resource" not in args and json.loads(unit.arg())["args"]["library"]["spec"]["envIds"] == [
+            "CartPole-v1"
+        ]
+        return len(json.dumps(job))
+
+    small, large = trial_job_bytes(seeds=3, env_ids=3), trial_job_bytes(seeds=10_000, env_ids=3_000)
+    assert large - small < 64  # the seed's digits in its names and unit, nothing more (was 53 KB and 103 KB)

@@ -11,14 +11,15 @@ from ldm_core.kube.lifecycle import child_state, decide, phase_conditions, pod_d
 from ldm_core.kube.manifests import (
     child_name,
     effective_storage,
+    for_cluster,
     probe_job,
     pytorchjob,
     trainjob,
-    unit_job,
     unit_manifest,
 )
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.kube.validate import manifest_errors
+from ldm_core.pipeline.units import refrun_unit
 from ldm_core.specs import EnvLibrary, PretrainJob, RefPolicyRun, StorageRef
 
 S = ClusterSettings(
@@ -101,7 +102,8 @@ def test_unit_job_security_and_storage() -> None:
         metadata={"name": "r"}, spec={"library": "classic-control", "envId": "CartPole-v1", "candidate": "C1"}
     )
     lib = EnvLibrary(metadata={"name": "classic-control"}, spec={"envIds": ["CartPole-v1"]})
-    job = unit_job(owner("RefPolicyRun", "r"), run, "refrun", 0, "refrun", [], S, lib)
+    # as the operator plans it: from the resource on the cluster (ldm_operator.reconcile)
+    job = unit_manifest(owner("RefPolicyRun", "r"), run, refrun_unit(for_cluster(run, S).spec, lib), 0, S)
     assert manifest_errors(job) == []
     pod = job["spec"]["template"]["spec"]
     assert pod["automountServiceAccountToken"] is False and job["spec"]["backoffLimit"] == 0
@@ -110,11 +112,12 @@ def test_unit_job_security_and_storage() -> None:
         assert sc["runAsNonRoot"] and not sc["allowPrivilegeEscalation"] and sc["readOnlyRootFilesystem"]
     trainer = pod["containers"][0]
     assert trainer["envFrom"] == [{"secretRef": {"name": "ldm-s3"}}]
-    assert '"uri":"s3://ldm/store"' in trainer["args"][1]  # the local default store became the chart's store
+    # the local default store became the chart's store, in the unit (no --resource: the unit carries everything)
+    assert trainer["args"][0] == "--unit" and '"uri":"s3://ldm/store"' in trainer["args"][1]
     assert "AWS_SECRET_ACCESS_KEY" not in str(job)  # credentials only by reference
     # No spec.image: the image `ldmctl library build` makes for the library, in the chart's registry.
     assert pod["initContainers"][0]["image"] == envlib_image_ref(lib, S.envlib_registry)
-    # LDM_STORE / LDM_DATASET / LDM_OUTPUT were set and read nowhere: the --resource document carries the store.
+    # LDM_STORE / LDM_DATASET / LDM_OUTPUT were set and read nowhere: the unit carries the store.
     assert not {e["name"] for e in trainer["env"]} & {"LDM_STORE", "LDM_DATASET", "LDM_OUTPUT"}
 
 

@@ -206,7 +206,8 @@ def test_a_progress_unit_renders_as_the_final_evaluations_job(tmp_path: Path) ->
         tmp_path,
         output="s3://ldm/models/pj",
         dataset="s3://ldm/datasets/d/manifest.json",
-        scheduling={"nodeSelector": {"pool": "cpu"}},
+        scheduling={"nodeSelector": {"pool": "gpu"}},
+        evaluation={"scheduling": {"nodeSelector": {"pool": "cpu"}}},
     )
     libs = {"classic-control": builtin_libraries()["classic-control"]}
     snap = units.progress_unit(pj, 4, libs)
@@ -223,7 +224,7 @@ def test_a_progress_unit_renders_as_the_final_evaluations_job(tmp_path: Path) ->
     assert container["image"] == final_pod["containers"][0]["image"] == S.trainer_image
     assert "initContainers" not in pod and "initContainers" not in final_pod
     assert "nvidia.com/gpu" not in json.dumps(container["resources"])  # CPU is enough for vector envs
-    assert pod["nodeSelector"] == {"pool": "cpu"}
+    assert pod["nodeSelector"] == {"pool": "cpu"}  # the evaluation's placement, not the training job's
     carried = units.Unit.from_json(container["args"][container["args"].index("--unit") + 1])
     assert carried == snap and carried.args["step"] == 4
     assert (
