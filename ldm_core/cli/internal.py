@@ -1,7 +1,7 @@
 """`ldmctl internal …`: the commands that containers and worker processes run, hidden from `ldmctl --help`.
 
     ldmctl internal unit KIND --unit JSON                       one planned work unit: what a Job's container runs
-    torchrun --no-python ldmctl internal pretrain --resource JSON   one PretrainJob worker (each PyTorchJob replica)
+    torchrun --no-python ldmctl internal unit pretrain --unit JSON  one rank of a PretrainJob (each training pod)
     ldmctl internal progress-eval --resource JSON --step N      evaluate one training snapshot (the trainer starts it)
 
 Each prints its result as one JSON line on stdout. The command lines are rendered by `ldm_core.kube.manifests`
@@ -15,7 +15,6 @@ SIGTERM (a pod deleted, torchrun stopping its workers) ends these as it ends a l
 
 from __future__ import annotations
 
-import os
 import sys
 
 import typer
@@ -26,8 +25,6 @@ from ldm_core.cli.common import print_json_line
 internal_app = typer.Typer(
     help="Entry points of containers and worker processes (not for interactive use).", no_args_is_help=True
 )
-
-ResourceOption = typer.Option(..., "--resource", help="the PretrainJob as a YAML/JSON file or a JSON string")
 
 
 @internal_app.callback()
@@ -45,7 +42,7 @@ def unit_cmd(
     permanent one (ldm_core.errors; the reason is also recorded at the unit's failure key)."""
     from ldm_core.errors import PermanentError, exit_code
     from ldm_core.pipeline.units import Unit
-    from ldm_core.pipeline.worker import run_unit
+    from ldm_core.pipeline.worker import rank, run_unit
 
     try:
         parsed = Unit.from_json(unit)
@@ -55,27 +52,13 @@ def unit_cmd(
     except Exception as exc:
         print(f"{kind} unit failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
         raise typer.Exit(exit_code(exc)) from None
-    print_json_line(summary)
-
-
-@internal_app.command("pretrain")
-def pretrain_cmd(
-    resource: str = ResourceOption,
-    no_progress: bool = typer.Option(False, "--no-progress", help="no progress bar"),
-) -> None:
-    """One PretrainJob worker: joins the DDP group described by the torchrun variables (alone without them);
-    rank 0 prints the summary."""
-    from ldm_core.specs.load import load_pretrain_job
-    from ldm_core.train.job import run_worker
-
-    summary = run_worker(load_pretrain_job(resource), progress=False if no_progress else None)
-    if int(os.environ.get("RANK", "0")) == 0:
+    if rank() == 0:  # a distributed unit's ranks each run this; one summary
         print_json_line(summary)
 
 
 @internal_app.command("progress-eval")
 def progress_eval_cmd(
-    resource: str = ResourceOption,
+    resource: str = typer.Option(..., "--resource", help="the PretrainJob as a YAML/JSON file or a JSON string"),
     step: int = typer.Option(..., "--step", min=0, help="the step whose snapshot is evaluated"),
     device: str = typer.Option("cpu", "--device", help="torch device"),
 ) -> None:

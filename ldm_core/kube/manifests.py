@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import functools
-import json
 import math
 import posixpath
 from typing import Any, TypeVar, cast
@@ -18,6 +17,7 @@ from typing import Any, TypeVar, cast
 from ldm_core.evaluate.progress import SNAPSHOTS_ONLY_ENV
 from ldm_core.kube.settings import ClusterSettings
 from ldm_core.layout import dns_slug, short_digest
+from ldm_core.pipeline.units import pretrain_unit
 from ldm_core.specs import GROUP_VERSION, EnvLibrary, PretrainJob, Resource, Scheduling, SpecError, StorageRef
 
 MANAGED_BY = "ldm-operator"
@@ -237,17 +237,10 @@ def for_cluster(resource: R, settings: ClusterSettings) -> R:
     return cast(R, resource.model_copy(update={"spec": spec, "status": type(resource.status)()}))
 
 
-def resource_arg(resource: Resource) -> str:
-    """Compact JSON of a resource for a container's `--resource` argument."""
-    doc = resource.model_dump(mode="json", exclude_none=True, exclude={"status"})
-    doc["metadata"] = {k: v for k, v in doc["metadata"].items() if k in ("name", "namespace", "labels")}
-    return json.dumps(doc, separators=(",", ":"), sort_keys=True)
-
-
 def storage_env(storage: StorageRef, settings: ClusterSettings) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """(env, envFrom) giving a container the store's endpoint and, from a Secret, its credentials.
 
-    The store's URI itself travels in the unit's or the `--resource` document.
+    The store's URI itself travels in the unit.
     """
     env: list[dict[str, Any]] = []
     if storage.endpoint:
@@ -371,10 +364,10 @@ def trainer_container(
     image: str | None = None,
     name: str = "trainer",
     scheduling: Scheduling | None = None,
-    resource_doc: bool = True,
 ) -> dict[str, Any]:
-    """The LDM container running `ldmctl <command…> --resource <json> <args…>` (without `--resource` when not
-    `resource_doc`: a unit carries what it needs); its resources from `scheduling` (default: the resource's own)."""
+    """The LDM container running `ldmctl <command…> <args…>` for `resource` (the unit in `args` carries everything
+    the work needs; the container gets the store's endpoint and credentials); its resources from `scheduling`
+    (default: the resource's own)."""
     env, env_from = storage_env(resource.spec.storage, settings)
     env += [
         {"name": "HOME", "value": "/tmp"},
@@ -387,7 +380,7 @@ def trainer_container(
         "imagePullPolicy": settings.image_pull_policy,
         "workingDir": APP_DIR,
         "command": [LDMCTL, *command],
-        "args": [*(["--resource", resource_arg(resource)] if resource_doc else []), *args],
+        "args": args,
         "env": env,
         "resources": _resources(scheduling or resource.spec.scheduling, settings.trainer_resources),
         "securityContext": container_security(True, settings),
@@ -419,10 +412,7 @@ def unit_job(
     """
     resource = for_cluster(resource, settings)
     scheduling = scheduling or resource.spec.scheduling
-    # no --resource: a sweep's spec (every seed) would be in each of its trials' Jobs (issue 31 item 4)
-    trainer = trainer_container(
-        ["internal", "unit", kind], resource, args, settings, scheduling=scheduling, resource_doc=False
-    )
+    trainer = trainer_container(["internal", "unit", kind], resource, args, settings, scheduling=scheduling)
     sidecars = []
     meta = child_metadata(owner, unit_key, attempt, scheduling, settings)
     template_labels = {k: v for k, v in meta["labels"].items() if k not in KUEUE_LABELS}
@@ -491,15 +481,21 @@ def probe_job(owner: dict[str, Any], library: EnvLibrary, attempt: int, settings
 
 def _training_container(job: PretrainJob, settings: ClusterSettings, name: str) -> dict[str, Any]:
     """The container every node of a distributed PretrainJob runs, on either backend: `torchrun --no-python ldmctl
-    internal pretrain` (torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK, PET_MASTER_* that the
-    training controller sets; each process runs ldmctl itself), GPUs per node as requests = limits."""
+    internal unit pretrain --unit <the pretrain unit>` (torchrun reads PET_NNODES, PET_NPROC_PER_NODE, PET_NODE_RANK,
+    PET_MASTER_* that the training controller sets; each process runs ldmctl itself), GPUs per node as requests =
+    limits. The entry point and its failure records are those of every unit (rank 0 holds the unit's lease)."""
     spec = job.spec
     resources = {k: dict(v) for k, v in _resources(spec.scheduling, settings.pretrain_resources).items()}
     if spec.gpusPerNode:
         for part in ("requests", "limits"):
             resources.setdefault(part, {})["nvidia.com/gpu"] = str(spec.gpusPerNode)
     container = trainer_container(
-        ["internal", "pretrain"], job, [], settings, image=spec.image or settings.pretrain_image, name=name
+        ["internal", "unit", "pretrain"],
+        job,
+        ["--unit", pretrain_unit(job).arg()],
+        settings,
+        image=spec.image or settings.pretrain_image,
+        name=name,
     )
     container["command"] = ["torchrun", "--no-python", *container["command"]]
     container["resources"] = resources

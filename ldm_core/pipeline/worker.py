@@ -9,10 +9,14 @@ imports this module (tests/unit/test_walls.py).
 A failure is recorded at the unit's `failure_key` with `deterministic` true when the error is permanent
 (`ldm_core.errors`: an invalid spec, an incompatible candidate, an env the library lacks, a run that learns
 nothing); the planner then fails the owner with that reason instead of retrying.
+
+A distributed pretrain unit runs in every rank of its DDP group (torchrun starts `ldmctl internal unit pretrain` once
+per process): rank 0 holds the unit's lease and writes its records; the other ranks (`RANK` > 0) run under it.
 """
 
 from __future__ import annotations
 
+import os
 import traceback
 from collections.abc import Callable, Mapping
 from typing import Any, cast
@@ -171,6 +175,8 @@ def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
     store = u.store()
     if is_done(u, store):
         return {"unit": u.id, "skipped": "already done", "result": store.url(u.done_key)}
+    if rank() > 0:  # a distributed unit's other ranks: rank 0 holds the lease and writes the records
+        return RUNNERS[u.kind](u, store)
     from ldm_core.leases import run_claimed
 
     try:  # under the unit's lease: two runs of one spec never run a unit twice (ldm_core.leases)
@@ -191,6 +197,11 @@ def run_unit(unit: Unit | Mapping[str, Any] | str) -> dict[str, Any]:
     if u.failure_key:
         store.delete(u.failure_key)
     return summary
+
+
+def rank() -> int:
+    """This process's rank in a DDP group (torchrun's `RANK`); 0 alone."""
+    return int(os.environ.get("RANK", "0"))
 
 
 def failure_record(unit: Unit, exc: BaseException) -> dict[str, Any]:

@@ -3,8 +3,9 @@
 Locally the job runs as `processes(spec)` processes: `nodes × gpusPerNode` on GPUs, `nodes` CPU processes when
 gpusPerNode is 0 (each one a gloo rank, as the nodes of a cluster would be). One process runs in this
 interpreter; several are spawned with the torchrun variables set (`distributed.spawn_local`). On a cluster
-the operator turns the resource into a PyTorchJob whose workers run `ldmctl internal pretrain`, i.e.
-`run_worker` here.
+the operator turns the resource into a Job, TrainJob or PyTorchJob whose pods run `torchrun --no-python ldmctl
+internal unit pretrain --unit …` (the pretrain unit, as the local executor runs it: `run_pretrain_job`, which is
+`run_worker` under torchrun).
 """
 
 from __future__ import annotations

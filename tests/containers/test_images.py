@@ -74,8 +74,8 @@ def test_trainer_and_pretrain_images(images: Images) -> None:
         ).split()
         assert versions[0].split("+")[0] == pinned_torch() and versions[1] == "1000"
     # a PyTorchJob replica's command: torchrun starts `ldmctl` itself (--no-python)
-    out = run(images.pretrain, "--no-python", "ldmctl", "internal", "pretrain", "--help", entrypoint="torchrun")
-    assert "--resource" in out
+    out = run(images.pretrain, "--no-python", "ldmctl", "internal", "unit", "--help", entrypoint="torchrun")
+    assert "--unit" in out
 
 
 def test_envlib_image_serves_on_loopback_and_is_probed_on_the_pod_address_read_only(images: Images) -> None:

@@ -213,7 +213,7 @@ def test_pretrainjob_creates_pytorchjob_and_mirrors_status(cluster: Cluster, ope
         assert container["resources"]["requests"]["nvidia.com/gpu"] == "8"
         assert container["resources"]["limits"]["nvidia.com/gpu"] == "8"
         assert (
-            json.loads(container["args"][container["args"].index("--resource") + 1])["spec"]["dataset"]
+            json.loads(container["args"][container["args"].index("--unit") + 1])["args"]["job"]["spec"]["dataset"]
             == "s3://bucket/datasets/d/manifest.json"
         )
         assert pod["priorityClassName"] == "high" and pod["nodeSelector"] == {"gpu": "h100"}

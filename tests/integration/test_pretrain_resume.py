@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 from safetensors.torch import load_file
 
+from ldm_core.pipeline.units import pretrain_unit
+from ldm_core.specs.load import load_pretrain_job
 from ldm_core.storage import open_store
 from ldm_core.testing.sample_data import write_rollout_dataset
 from ldm_core.train.checkpoint import LATEST
@@ -45,9 +47,11 @@ def _resource(dataset: str, output: Path) -> str:
 
 def _worker(resource: str) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    # what a PyTorchJob replica runs (`ldmctl internal pretrain`), as `python -m ldm_core.cli` of this interpreter
+    # what a training pod runs (`ldmctl internal unit pretrain`), as `python -m ldm_core.cli` of this interpreter;
+    # a SIGKILLed worker's lease is taken over by the next (its holder, a process of this host, is gone)
+    unit = pretrain_unit(load_pretrain_job(resource)).arg()
     return subprocess.Popen(
-        [sys.executable, "-m", "ldm_core.cli", "internal", "pretrain", "--resource", resource, "--no-progress"],
+        [sys.executable, "-m", "ldm_core.cli", "internal", "unit", "pretrain", "--unit", unit],
         env=env,
         cwd=REPO,
         stdout=subprocess.PIPE,

@@ -5,6 +5,7 @@ trainer starts for evaluation during training, names a hidden command of the one
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -80,13 +81,12 @@ def test_every_rendered_command_is_a_hidden_ldmctl_command(what: str, command: l
         assert command[0] == "ldmctl", what
         argv = [*command[1:], *args]
     path, ctx = resolve(argv)
-    assert [c.name for c in path[1:3]] == ["internal", "pretrain" if "pretrain" in what else "unit"], what
+    assert [c.name for c in path[1:3]] == ["internal", "unit"], what  # every child runs a unit, training too
     assert path[1].hidden, "the internal group must stay out of `ldmctl --help`"
-    if path[2].name == "unit":
-        kind = ctx.params["kind"]
-        assert Unit.from_json(ctx.params["unit"]).kind == kind and "--resource" not in args  # the unit is enough
-    else:
-        assert json.loads(ctx.params["resource"])["spec"]["nodes"] == 2
+    unit = Unit.from_json(ctx.params["unit"])
+    assert unit.kind == ctx.params["kind"] and "--resource" not in args  # the unit is enough
+    if unit.kind == "pretrain":
+        assert unit.args["job"]["spec"]["nodes"] == 2
 
 
 def test_progress_evaluation_command_parses() -> None:
@@ -110,5 +110,34 @@ def test_internal_is_hidden_from_help() -> None:
     assert "apply" in top.output  # the listing itself is there
     inner = runner.invoke(app, ["internal", "--help"], terminal_width=200)
     assert inner.exit_code == 0
-    for name in ("unit", "pretrain", "progress-eval"):
+    for name in ("unit", "progress-eval"):
         assert name in inner.output
+
+
+@pytest.mark.parametrize("rank", ["0", "1"])
+def test_a_training_ranks_deterministic_error_is_recorded_once_by_rank_0(
+    rank: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every training pod runs `ldmctl internal unit pretrain` (issue 31 item 6): a deterministic error exits 2 and,
+    on rank 0 (which holds the unit's lease), is recorded as such, so the planner fails the job instead of retrying
+    it; the other ranks leave the records to rank 0."""
+    from ldm_core.pipeline.units import pretrain_unit
+    from ldm_core.specs.load import load_pretrain_job
+    from ldm_core.storage import open_store
+
+    open_store(str(tmp_path)).put_json("datasets/bad/manifest.json", {"runs": "not a list"})
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": "bad"},
+        "spec": {"dataset": f"{tmp_path}/datasets/bad/manifest.json", "output": f"{tmp_path}/models/bad"},
+    }
+    unit = pretrain_unit(load_pretrain_job(json.dumps(doc)))
+    monkeypatch.setenv("RANK", rank)
+    result = CliRunner().invoke(app, ["internal", "unit", "pretrain", "--unit", unit.arg()])
+    assert result.exit_code == 2, result.output
+    output = open_store(f"{tmp_path}/models/bad")
+    if rank == "0":
+        assert output.get_json(unit.failure_key)["deterministic"] is True
+    else:
+        assert not output.exists(unit.failure_key)

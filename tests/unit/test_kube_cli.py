@@ -103,7 +103,7 @@ def test_apply_dry_run_children_renders_what_the_operator_creates_first(tmp_path
     assert pod["containers"][0]["envFrom"] == [{"secretRef": {"name": "ldm-s3"}}]
     assert ptjob["metadata"]["name"][0].isalpha()
     trainer = ptjob["spec"]["trainer"]
-    resource = json.loads(trainer["args"][trainer["args"].index("--resource") + 1])
+    resource = json.loads(trainer["args"][trainer["args"].index("--unit") + 1])["args"]["job"]
     assert resource["spec"]["output"] == "s3://ldm/store/models/ldm"
 
 

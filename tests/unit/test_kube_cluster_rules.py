@@ -182,7 +182,7 @@ def test_pytorchjob_restarts_as_a_whole_and_frees_its_gpus() -> None:
 # --- relative URIs ------------------------------------------------------------------------------------------
 def _resource_arg(obj: dict) -> dict:
     container = obj["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]["containers"][0]
-    return json.loads(container["args"][container["args"].index("--resource") + 1])
+    return json.loads(container["args"][container["args"].index("--unit") + 1])["args"]["job"]
 
 
 def test_relative_pretrain_output_is_rebased_onto_the_chart_store() -> None:
