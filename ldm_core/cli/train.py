@@ -28,8 +28,9 @@ def register(app: typer.Typer) -> None:
         dataset: str = typer.Option(
             None,
             "--dataset",
-            help="URI of the dataset manifest (or its folder); "
-            "default: the newest curated dataset of the store ($LDM_STORE or ./ldm-store)",
+            help="URI of the dataset manifest (or its folder); default: the newest curated dataset of the store — "
+            "with --local of this machine's ($LDM_STORE or ./ldm-store), on a cluster of the chart's, chosen by "
+            "the operator when the job starts (status.dataset)",
         ),
         name: str = typer.Option("ldm", "--name", help="name of the PretrainJob", callback=dns_names),
         output_uri: str = typer.Option(
@@ -61,7 +62,7 @@ def register(app: typer.Typer) -> None:
         from ldm_core.layout import model_output_uri
         from ldm_core.pipeline.datasets import NoDataset, configured_store, newest_dataset, store_root
 
-        if dataset is None:
+        if dataset is None and local:
             try:
                 newest, found = newest_dataset(configured_store())
             except NoDataset as exc:
@@ -72,8 +73,10 @@ def register(app: typer.Typer) -> None:
                 + ", ".join(d.name for d in found),
                 highlight=False,
             )
+        elif dataset is None:
+            console.print("dataset: the newest curated one in the cluster's store, chosen when the job starts")
         if output_uri is None:
-            output_uri = model_output_uri(store_root(dataset) or configured_store(), name)
+            output_uri = model_output_uri((store_root(dataset) if dataset else None) or configured_store(), name)
         doc = build_resource(
             name,
             {

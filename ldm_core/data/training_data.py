@@ -140,7 +140,7 @@ def open_training_data(
     micro = spec.microBatchSize or max(1, spec.batch // world)
     accum = _accum(spec, micro, world)
     endpoint, region = spec.storage.endpoint, spec.storage.region
-    manifest = open_manifest(spec.dataset, endpoint=endpoint, region=region)
+    manifest = open_manifest(spec.dataset_uri, endpoint=endpoint, region=region)
     store = open_store(manifest.store, endpoint=endpoint, region=region)
     manifests, runs = read_runs(manifest, store)
     if not runs:

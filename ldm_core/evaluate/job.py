@@ -226,7 +226,7 @@ def run_evaluation(
     model_uri, store = resolve_model(spec.output)
     result = evaluate_model(
         model_uri,
-        spec.dataset,
+        spec.dataset_uri,
         spec.evaluation or EvaluationSpec(),
         store,
         resource.metadata.name,

@@ -130,7 +130,7 @@ def evaluate_snapshot(spec: Any, step: int, device: str = "cpu", make_env: Any =
     sub = store.sub(progress_prefix(step))
     result = evaluate_model(
         sub.url(MODEL),
-        spec.dataset,
+        spec.dataset_uri,
         spec.evaluation or EvaluationSpec(),
         sub,
         progress_evaluation_name(step),

@@ -452,7 +452,7 @@ def unit_manifest(
     else a Job running `ldmctl internal unit <kind> --unit <json>`, with the unit's library's env server as its
     sidecar."""
     if unit.kind == "pretrain":
-        job = cast(PretrainJob, resource)
+        job = cast(PretrainJob, unit.parsed().job)  # as planned: e.g. its dataset chosen by the planner
         if job.spec.nodes == 1:
             return pretrain_job(owner, job, attempt, settings)
         return (pytorchjob if settings.pretrain_backend == PYTORCHJOB else trainjob)(owner, job, attempt, settings)

@@ -256,6 +256,7 @@ class LocalExecutor:
             self.items,
             default_parallelism=self.pool.width,
             evaluate_snapshots=False,
+            status=self.steps[owner].status if owner in self.steps else {},
         )
 
     def _apply(self, owner: tuple[str, str], step: machine.Step) -> bool:

@@ -38,6 +38,7 @@ from typing import Any, Literal
 from ldm_core import layout
 from ldm_core.pipeline import plan
 from ldm_core.pipeline import units as U
+from ldm_core.pipeline.datasets import list_datasets
 from ldm_core.specs import CandidateSweep, EnvLibrary, PretrainJob, RefPolicyRun, Resource, SpecError, StorageRef
 from ldm_core.storage import ObjectNotFound, Store
 
@@ -115,6 +116,9 @@ class Observed:
     # At most this many units started by one step (None: all that `parallelism` allows). The operator bounds what
     # one pass renders and creates (a sweep of 10,000 trials) and steps again at once for the rest.
     launch_per_step: int | None = None
+    # The resource's status as the executor last recorded it: what earlier steps chose and must keep (the dataset of
+    # a PretrainJob without spec.dataset).
+    status: Mapping[str, Any] = field(default_factory=dict)
 
 
 # --- unit bookkeeping ---------------------------------------------------------------------------------------
@@ -465,7 +469,7 @@ def refrun_step(run: RefPolicyRun, obs: Observed) -> Step:
 # --- PretrainJob --------------------------------------------------------------------------------------------
 def dataset_location(job: PretrainJob) -> tuple[StorageRef, str]:
     """(the store holding the job's dataset, the key of its manifest) from `spec.dataset`."""
-    uri = job.spec.dataset.rstrip("/")
+    uri = job.spec.dataset_uri.rstrip("/")
     if not uri.endswith(".json"):
         uri += "/manifest.json"
     marker = "/" + layout.DATASETS
@@ -584,6 +588,30 @@ def _alongside(main: Step, snapshots: Step | None) -> Step:
 
 
 def pretrain_step(job: PretrainJob, obs: Observed) -> Step:
+    """PretrainJob: (no `spec.dataset`: the newest curated dataset of its store, `_chosen_dataset`) → the stages of
+    `_pretrain_stages`."""
+    if job.spec.dataset is not None:
+        return _pretrain_stages(job, obs)
+    chosen = obs.status.get("dataset")
+    if not chosen:
+        store = obs.open_store(job.spec.storage)
+        found = list_datasets(store)
+        if not found:
+            return Step(
+                "Pending",
+                "NoDataset",
+                f"no curated dataset in {store.url(layout.DATASETS)} yet (a CandidateSweep or `ldmctl dataset build` "
+                "writes one); waiting for one, or give spec.dataset",
+                "dataset",
+            )
+        chosen = found[-1].uri
+    resolved = job.model_copy(update={"spec": job.spec.model_copy(update={"dataset": chosen})})
+    step = _pretrain_stages(resolved, obs)
+    step.status = {"dataset": chosen, **step.status}  # kept: every later step trains on the same one
+    return step
+
+
+def _pretrain_stages(job: PretrainJob, obs: Observed) -> Step:
     """PretrainJob: (its sweeps succeeded → curate its dataset) → pretrain (a PyTorchJob on a cluster) →
     evaluate by `spec.evaluation` (report included) → Succeeded.
 

@@ -209,7 +209,7 @@ STAGES = ("onboard", "sweeps", "dataset", "pretrain", "evaluate")
 
 def dataset_name(job: PretrainJob) -> str:
     """The dataset a pipeline's PretrainJob reads: the folder name of `spec.dataset` (…/datasets/<name>/…)."""
-    parts = job.spec.dataset.rstrip("/").split("/")
+    parts = (job.spec.dataset or "").rstrip("/").split("/")
     if parts[-1].endswith(".json"):
         parts = parts[:-1]
     if len(parts) < 2 or parts[-2] != "datasets":

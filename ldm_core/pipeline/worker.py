@@ -135,7 +135,7 @@ def _run_evaluate(unit: Unit, store: Store) -> dict[str, Any]:
     model_uri, out = resolve_model(a.job.spec.output)
     result = evaluate_model(
         model_uri,
-        a.job.spec.dataset,
+        a.job.spec.dataset_uri,
         a.job.spec.evaluation or EvaluationSpec(),
         out,
         a.job.metadata.name,

@@ -6,6 +6,7 @@ from typing import Literal
 
 from pydantic import Field, model_validator
 
+from ldm_core.errors import PermanentError
 from ldm_core.specs.common import GROUP_VERSION, GroupVersion, Metadata, Scheduling, Status, StorageRef, Strict
 from ldm_core.specs.fields import DnsLabel, StoreUri
 
@@ -32,7 +33,11 @@ class EvaluationSpec(Strict):
 class PretrainJobSpec(Strict):
     """Model, data, optimisation and placement of one pretraining job."""
 
-    dataset: StoreUri = Field(description="URI of the dataset manifest written by `ldmctl dataset build`")
+    dataset: StoreUri | None = Field(
+        default=None,
+        description="URI of the dataset manifest written by `ldmctl dataset build`; unset: the newest curated "
+        "dataset in `storage`, resolved when the job starts and recorded in status.dataset",
+    )
     sweeps: list[DnsLabel] = Field(
         default_factory=list,
         description="CandidateSweeps whose reference runs are curated into `dataset` "
@@ -109,6 +114,21 @@ class PretrainJobSpec(Strict):
         if self.batchSize is None:
             self.batchSize = PRESET_BATCH.get(self.preset, DEFAULT_BATCH)
         return self
+
+    @model_validator(mode="after")
+    def _sweeps_name_the_dataset(self) -> PretrainJobSpec:
+        if self.sweeps and self.dataset is None:
+            raise ValueError("spec.dataset: required with spec.sweeps (the dataset their runs are curated into)")
+        return self
+
+    @property
+    def dataset_uri(self) -> str:
+        """`dataset`, which every unit's job has (the planner resolves an unset one before it plans a unit)."""
+        if self.dataset is None:
+            raise PermanentError(
+                "spec.dataset: not resolved (the newest curated dataset of spec.storage is chosen first)"
+            )
+        return self.dataset
 
     @property
     def batch(self) -> int:

@@ -313,7 +313,7 @@ class Trainer:
                 summary["progress"] = progress.write_progress_report(
                     self.store, posixpath.basename(self.store.uri.rstrip("/"))
                 )
-            summary["model"] = save_final_model(self.model, self.store, self.spec.dataset)
+            summary["model"] = save_final_model(self.model, self.store, self.spec.dataset_uri)
             summary["metrics"] = self.store.url("metrics.jsonl")
             self.metrics.close()  # type: ignore[union-attr]
             self.store.put_json(layout.SUMMARY, summary)

@@ -174,8 +174,12 @@ def run_pass(
             default_parallelism=None,
             # poll mode (the bench's baseline, the previous design) waits a tick between passes: no bound there
             launch_per_step=LAUNCH_PER_PASS if settings.operator_mode == "events" else None,
+            status=body.get("status") or {},
         )
         step = machine.step(resource, obs)
+        chosen = step.status.get("dataset") if isinstance(resource, PretrainJob) else None
+        if chosen and resource.spec.dataset is None and chosen != obs.status.get("dataset"):
+            event("Normal", "DatasetResolved", f"spec.dataset unset: the newest curated dataset in the store, {chosen}")
         for action in step.actions:
             if isinstance(action, machine.WriteJSON):
                 store_of(action.storage).put_json(action.key, action.value)

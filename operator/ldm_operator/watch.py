@@ -297,7 +297,7 @@ def reconcile(uid: str) -> float | None:
         if new:
             created.append(obj)
 
-    outcome = run_pass(body, SETTINGS, event, LOOKUP, index_created)
+    outcome = run_pass({**body, "status": status}, SETTINGS, event, LOOKUP, index_created)
     new = status_of({**body, "status": status}, outcome)
     log.debug(
         "pass of %s/%s: %s %s %r",

@@ -407,17 +407,31 @@ def test_sweep_probe_trials_restart_ranking_refruns(cluster: Cluster, operator: 
 def test_ldmctl_pretrain_get_delete_against_the_api(cluster: Cluster, operator: Operator, tmp_path: Path):
     env = {**os.environ, "KUBECONFIG": str(operator.kubeconfig)}
     cli = [str(Path(sys.executable).parent / "ldmctl")]
-    # the design card's command; the dataset: the newest curated one of the configured store ($LDM_STORE)
-    (tmp_path / "datasets" / "d").mkdir(parents=True)
-    (tmp_path / "datasets" / "d" / "manifest.json").write_text(json.dumps({"name": "d", "created": "2026"}))
+    # The design card's command on a laptop with a kubeconfig and no store of its own (issue 26 item 0): the dataset
+    # is the newest curated one in the cluster's store (the operator's LDM_STORAGE_URI), chosen by the operator.
+    store = Path(operator.extra["LDM_STORAGE_URI"])
+    for name, created in (("old", "2026-01-01"), ("new", "2026-02-01")):
+        (store / "datasets" / name).mkdir(parents=True)
+        (store / "datasets" / name / "manifest.json").write_text(json.dumps({"name": name, "created": created}))
+    laptop = tmp_path / "laptop"
+    laptop.mkdir()
     subprocess.run(
         [*cli, "pretrain", "--name", "cli-pt", "--nodes", "2", "--gpus", "8", "--preset", "tiny"],
-        env={**env, "LDM_STORE": str(tmp_path)},
+        env={**env, "LDM_STORE": str(laptop / "no-store")},
+        cwd=laptop,
         check=True,
         capture_output=True,
     )
+    assert not (laptop / "no-store").exists() and not (laptop / "ldm-store").exists()  # no store read or written
     pj = cluster.get(GROUP_VERSION, "PretrainJob", "cli-pt")
+    assert "dataset" not in pj["spec"]
     job = wait_for("the PyTorchJob", lambda: children(cluster, "kubeflow.org/v1", "PyTorchJob", pj))[0]
+    newest = str(store / "datasets" / "new" / "manifest.json")
+    unit = json.loads(job["spec"]["pytorchReplicaSpecs"]["Master"]["template"]["spec"]["containers"][0]["args"][1])
+    assert unit["args"]["job"]["spec"]["dataset"] == newest
+    status = wait_for("status.dataset", lambda: cluster.get(GROUP_VERSION, "PretrainJob", "cli-pt").get("status"))
+    assert status.get("dataset") == newest
+    assert any(e["reason"] == "DatasetResolved" and newest in e["message"] for e in events_for(cluster, pj))
     assert job["spec"]["nprocPerNode"] == "8" and job["spec"]["pytorchReplicaSpecs"]["Worker"]["replicas"] == 1
     wait_for("phase Running", lambda: phase_of(cluster, pj, "Running"))
     table = subprocess.run([*cli, "get", "ptjob"], env=env, check=True, capture_output=True, text=True).stdout

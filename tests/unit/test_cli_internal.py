@@ -18,7 +18,7 @@ from ldm_core.cli import app
 from ldm_core.evaluate.progress import eval_command, resource_json
 from ldm_core.kube.manifests import probe_job, unit_manifest
 from ldm_core.kube.settings import ClusterSettings
-from ldm_core.pipeline.units import UNIT_KINDS, Unit
+from ldm_core.pipeline.units import UNIT_KINDS, Unit, pretrain_unit
 from ldm_core.specs import EnvLibrary, PretrainJob
 
 S = ClusterSettings(storage_uri="s3://ldm/store")
@@ -55,7 +55,11 @@ def rendered() -> list[tuple[str, list[str], list[str]]]:
     out = []
     storage = {"uri": "s3://ldm/store"}
     for kind in UNIT_KINDS:
-        unit = Unit(kind, f"{kind}-1", {"storage": storage}, f"done/{kind}", f"failed/{kind}")
+        unit = (
+            pretrain_unit(JOB)
+            if kind == "pretrain"
+            else Unit(kind, f"{kind}-1", {"storage": storage}, f"done/{kind}", f"failed/{kind}")
+        )
         for backend in ("trainjob", "pytorchjob") if kind == "pretrain" else ("trainjob",):
             settings = S.model_copy(update={"pretrain_backend": backend})
             for c in containers(unit_manifest(OWNER, JOB, unit, 0, settings)):
@@ -121,7 +125,6 @@ def test_a_training_ranks_deterministic_error_is_recorded_once_by_rank_0(
     """Every training pod runs `ldmctl internal unit pretrain` (issue 31 item 6): a deterministic error exits 2 and,
     on rank 0 (which holds the unit's lease), is recorded as such, so the planner fails the job instead of retrying
     it; the other ranks leave the records to rank 0."""
-    from ldm_core.pipeline.units import pretrain_unit
     from ldm_core.specs.load import load_pretrain_job
     from ldm_core.storage import open_store
 

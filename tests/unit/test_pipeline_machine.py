@@ -264,3 +264,35 @@ def test_operator_planning_imports_stay_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_pretrainjob_without_a_dataset_trains_on_the_newest_curated_one_and_keeps_it(tmp_path):
+    """Issue 26 item 0: no spec.dataset → the newest curated dataset of spec.storage, chosen once (status.dataset;
+    a newer one appearing later does not change it); none yet → Pending, waiting for one."""
+    doc = {
+        "apiVersion": "ldm.dev/v1alpha1",
+        "kind": "PretrainJob",
+        "metadata": {"name": "pj"},
+        "spec": {"output": str(tmp_path / "models" / "pj"), "storage": {"uri": str(tmp_path)}},
+    }
+    job = parse_document(doc)
+    waiting = machine.step(job, observed())
+    assert (waiting.phase, waiting.reason, waiting.actions) == ("Pending", "NoDataset", [])
+    store = LocalStore(tmp_path)
+    for name, created in (("a", "2026-01-01"), ("b", "2026-02-01")):
+        store.put_json(layout.dataset_key(name), {"name": name, "created": created})
+    step = machine.step(job, observed())
+    newest = store.url(layout.dataset_key("b"))
+    assert step.status["dataset"] == newest
+    (train,) = [a.unit for a in step.actions if isinstance(a, machine.RunUnit)]
+    assert train.kind == "pretrain" and train.args["job"]["spec"]["dataset"] == newest
+    store.put_json(layout.dataset_key("c"), {"name": "c", "created": "2026-03-01"})
+    obs = observed()
+    kept = machine.step(job, machine.Observed(obs.open_store, obs.library, status={"dataset": newest}))
+    assert kept.status["dataset"] == newest  # chosen once: a re-run is reproducible
+
+
+def test_a_pretrainjob_curating_sweeps_names_its_dataset():
+    doc = {"apiVersion": "ldm.dev/v1alpha1", "kind": "PretrainJob", "metadata": {"name": "pj"}}
+    with pytest.raises(SpecError, match="spec.dataset: required with spec.sweeps"):
+        parse_document({**doc, "spec": {"sweeps": ["s"]}})

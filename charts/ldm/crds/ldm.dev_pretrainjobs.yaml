@@ -61,8 +61,10 @@ spec:
             type: object
             properties:
               dataset:
-                description: URI of the dataset manifest written by `ldmctl dataset build`
                 type: string
+                nullable: true
+                description: 'URI of the dataset manifest written by `ldmctl dataset build`; unset: the newest curated dataset
+                  in `storage`, resolved when the job starts and recorded in status.dataset'
               sweeps:
                 description: 'CandidateSweeps whose reference runs are curated into `dataset` (<storage.uri>/datasets/<name>/manifest.json)
                   once they succeeded; empty: `dataset` must exist'
@@ -393,8 +395,6 @@ spec:
                         additionalProperties:
                           type: string
                     nullable: true
-            required:
-            - dataset
           status:
             description: Observed state; written by the executors, never by users.
             type: object
