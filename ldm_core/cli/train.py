@@ -2,12 +2,78 @@
 
 from __future__ import annotations
 
+import inspect
+import types
+import typing
+from typing import Any
+
 import typer
 import yaml
 
 from ldm_core.cli.bench import PairsOption, bench_app
 from ldm_core.cli.common import console, dns_names, fail, out, print_json_line
 from ldm_core.specs.load import SpecError, parse_document
+
+# `ldmctl pretrain`'s spec flags: flag → PretrainJobSpec field. Type, choices and help come from the field, so a
+# spec change shows in the CLI (torchtitan's configs as the model); the flags are those a user types most.
+SPEC_FLAGS: dict[str, str] = {
+    "--dataset": "dataset",
+    "--output-uri": "output",
+    "--preset": "preset",
+    "--context": "context",
+    "--steps": "steps",
+    "--batch-size": "batchSize",
+    "--micro-batch-size": "microBatchSize",
+    "--lr": "lr",
+    "--warmup": "warmupSteps",
+    "--sampling": "sampling",
+    "--temperature": "temperature",
+    "--seed": "seed",
+    "--checkpoint-every": "checkpointEvery",
+    "--workers": "loaderWorkers",
+    "--compile": "compile",
+    "--nodes": "nodes",
+    "--gpus": "gpusPerNode",
+    "--image": "image",
+}
+# what the CLI says beyond the field's own description
+FLAG_NOTES = {
+    "dataset": " (the chart's store on a cluster; with --local this machine's: $LDM_STORE or ./ldm-store)",
+    "output": " (default: <the dataset's store>/models/<name>)",
+    "nodes": " (locally: processes when --gpus is 0)",
+}
+
+
+def _flag_type(annotation: Any) -> tuple[type, list[str] | None]:
+    """(the click-level type, its choices) of a spec field's annotation: Optional unwrapped, a Literal's values."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) is typing.Literal:
+        return str, [str(a) for a in typing.get_args(annotation)]
+    if args and typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return _flag_type(args[0])
+    return (annotation if annotation in (int, float, bool) else str), None
+
+
+def spec_options() -> list[inspect.Parameter]:
+    """The keyword parameters (Typer options) of `ldmctl pretrain` derived from PretrainJobSpec's fields; each
+    defaults to None (left to the spec's default)."""
+    from ldm_core.specs import PretrainJobSpec
+
+    params = []
+    for flag, name in SPEC_FLAGS.items():
+        field = PretrainJobSpec.model_fields[name]
+        kind, choices = _flag_type(field.annotation)
+        default = field.get_default(call_default_factory=True)
+        help_ = (field.description or name) + FLAG_NOTES.get(name, "")
+        if default not in (None, "", [], {}) and name not in FLAG_NOTES:
+            help_ += f" (default {default})"
+        decls = [f"{flag}/--no-{flag[2:]}"] if kind is bool else [flag]
+        option = typer.Option(None, *decls, help=help_)
+        annotation = typing.Literal[tuple(choices)] if choices else kind
+        params.append(
+            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation | None)
+        )
+    return params
 
 
 def build_resource(name: str, spec: dict) -> dict:
@@ -20,108 +86,65 @@ def build_resource(name: str, spec: dict) -> dict:
     }
 
 
+def _pretrain(name: str, local: bool, dry_run: bool, output_format: str, **spec: Any) -> None:
+    """Build a PretrainJob from flags and run it here (--local) or submit it to the cluster."""
+    from ldm_core.layout import model_output_uri
+    from ldm_core.pipeline.datasets import NoDataset, configured_store, newest_dataset, store_root
+
+    dataset = spec.get("dataset")
+    if dataset is None and local:
+        try:
+            newest, found = newest_dataset(configured_store())
+        except NoDataset as exc:
+            fail(exc)
+        dataset = spec["dataset"] = newest.uri
+        console.print(
+            f"dataset: {newest.name} ({dataset}), the newest of {len(found)} in the store: "
+            + ", ".join(d.name for d in found),
+            highlight=False,
+        )
+    elif dataset is None:
+        console.print("dataset: the newest curated one in the cluster's store, chosen when the job starts")
+    if spec.get("output") is None:
+        spec["output"] = model_output_uri((store_root(dataset) if dataset else None) or configured_store(), name)
+    try:
+        resource = parse_document(build_resource(name, spec), source="ldmctl pretrain")
+    except SpecError as exc:
+        fail(exc)
+    if local:
+        if dry_run:
+            out.print(
+                yaml.safe_dump(resource.model_dump(mode="json", exclude={"status"}, exclude_none=True), sort_keys=False)
+            )
+            return
+        from ldm_core.specs import PretrainJob
+        from ldm_core.train.job import run_pretrain_job
+
+        assert isinstance(resource, PretrainJob)  # `build_resource` writes a PretrainJob
+        console.print(f"[bold]PretrainJob/{name}[/]: running locally")
+        print_json_line(run_pretrain_job(resource))
+        return
+    from ldm_core.cli.apply import submit
+
+    submit([resource], dry_run=dry_run, output=output_format, children=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add this area's commands (and its `bench` commands) to the CLI."""
 
-    @app.command()
     def pretrain(
-        dataset: str = typer.Option(
-            None,
-            "--dataset",
-            help="URI of the dataset manifest (or its folder); default: the newest curated dataset of the store — "
-            "with --local of this machine's ($LDM_STORE or ./ldm-store), on a cluster of the chart's, chosen by "
-            "the operator when the job starts (status.dataset)",
-        ),
         name: str = typer.Option("ldm", "--name", help="name of the PretrainJob", callback=dns_names),
-        output_uri: str = typer.Option(
-            None,
-            "--output-uri",
-            help="URI for checkpoints, metrics, final model (default: <the dataset's store>/models/<name>)",
-        ),
-        preset: str = typer.Option("308M", "--preset", help="model preset: tiny, 32M, 70M, 308M, 736M"),
-        context: int = typer.Option(None, "--context", help="context length (default: the preset's)"),
-        steps: int = typer.Option(None, "--steps", help="optimiser steps"),
-        batch_size: int = typer.Option(None, "--batch-size", help="global batch in sequences"),
-        micro_batch_size: int = typer.Option(None, "--micro-batch-size", help="per-process batch"),
-        lr: float = typer.Option(None, "--lr", help="learning rate"),
-        warmup: int = typer.Option(None, "--warmup", help="linear warmup steps"),
-        sampling: str = typer.Option(None, "--sampling", help="runs | transitions | temperature"),
-        temperature: float = typer.Option(None, "--temperature", help="with --sampling temperature"),
-        seed: int = typer.Option(None, "--seed"),
-        checkpoint_every: int = typer.Option(None, "--checkpoint-every", help="steps between checkpoints"),
-        workers: int = typer.Option(None, "--workers", help="loader worker processes"),
-        compile_: bool = typer.Option(None, "--compile/--no-compile", help="torch.compile the model"),
-        nodes: int = typer.Option(None, "--nodes", help="nodes (locally: processes when --gpus is 0)"),
-        gpus: int = typer.Option(None, "--gpus", help="GPUs per node (0: CPU, gloo)"),
-        image: str = typer.Option(None, "--image", help="container image (cluster)"),
         local: bool = typer.Option(False, "--local", help="run on this machine"),
         dry_run: bool = typer.Option(False, "--dry-run", help="print what would be created, run nothing"),
-        output: str = typer.Option("", "-o", "--output", help="with --dry-run: yaml"),
+        output_format: str = typer.Option("", "-o", "--output", help="with --dry-run: yaml"),
+        **spec: Any,
     ) -> None:
         """Build a PretrainJob from flags and run it here (--local) or submit it to the cluster."""
-        from ldm_core.layout import model_output_uri
-        from ldm_core.pipeline.datasets import NoDataset, configured_store, newest_dataset, store_root
+        _pretrain(name, local, dry_run, output_format, **spec)
 
-        if dataset is None and local:
-            try:
-                newest, found = newest_dataset(configured_store())
-            except NoDataset as exc:
-                fail(exc)
-            dataset = newest.uri
-            console.print(
-                f"dataset: {newest.name} ({dataset}), the newest of {len(found)} in the store: "
-                + ", ".join(d.name for d in found),
-                highlight=False,
-            )
-        elif dataset is None:
-            console.print("dataset: the newest curated one in the cluster's store, chosen when the job starts")
-        if output_uri is None:
-            output_uri = model_output_uri((store_root(dataset) if dataset else None) or configured_store(), name)
-        doc = build_resource(
-            name,
-            {
-                "dataset": dataset,
-                "output": output_uri,
-                "preset": preset,
-                "context": context,
-                "steps": steps,
-                "batchSize": batch_size,
-                "microBatchSize": micro_batch_size,
-                "lr": lr,
-                "warmupSteps": warmup,
-                "sampling": sampling,
-                "temperature": temperature,
-                "seed": seed,
-                "checkpointEvery": checkpoint_every,
-                "loaderWorkers": workers,
-                "compile": compile_,
-                "nodes": nodes,
-                "gpusPerNode": gpus,
-                "image": image,
-            },
-        )
-        try:
-            resource = parse_document(doc, source="ldmctl pretrain")
-        except SpecError as exc:
-            fail(exc)
-        if local:
-            if dry_run:
-                out.print(
-                    yaml.safe_dump(
-                        resource.model_dump(mode="json", exclude={"status"}, exclude_none=True), sort_keys=False
-                    )
-                )
-                return
-            from ldm_core.specs import PretrainJob
-            from ldm_core.train.job import run_pretrain_job
-
-            assert isinstance(resource, PretrainJob)  # `build_resource` writes a PretrainJob
-            console.print(f"[bold]PretrainJob/{name}[/]: running locally")
-            print_json_line(run_pretrain_job(resource))
-            return
-        from ldm_core.cli.apply import submit
-
-        submit([resource], dry_run=dry_run, output=output, children=True)
+    own = list(inspect.signature(pretrain).parameters.values())[:-1]
+    pretrain.__signature__ = inspect.Signature([*own, *spec_options()])  # type: ignore[attr-defined]
+    app.command()(pretrain)
 
     @bench_app.command("loader")
     def bench_loader_cmd(

@@ -44,21 +44,21 @@ class PretrainJobSpec(Strict):
         "(<storage.uri>/datasets/<name>/manifest.json) once they succeeded; empty: `dataset` must exist",
     )
     output: StoreUri = Field(default="./ldm-store/models/ldm", description="URI for checkpoints and metrics")
-    preset: Literal["tiny", "32M", "70M", "308M", "736M"] = "308M"
+    preset: Literal["tiny", "32M", "70M", "308M", "736M"] = Field(default="308M", description="model preset")
     context: int | None = Field(default=None, ge=2, description="override of the preset's context length")
     actionEncoding: Literal["mu-law", "linear"] = Field(
         default="mu-law",
         description="continuous-action code: the paper's fixed μ-law grid with the bins outside "
         "the Box masked, or linear bins inside the Box (docs/pretraining.md)",
     )
-    steps: int = Field(default=100_000, ge=1)
+    steps: int = Field(default=100_000, ge=1, description="optimiser steps")
     batchSize: int | None = Field(
         default=None,
         ge=1,
         description="global batch in sequences; default: the preset's (1024; 384 for 736M, as in the paper)",
     )
     microBatchSize: int | None = Field(default=None, ge=1, description="per-process batch; accumulation fills the rest")
-    lr: float = Field(default=2.5e-4, gt=0)
+    lr: float = Field(default=2.5e-4, gt=0, description="peak learning rate")
     betas: tuple[float, float] = (0.9, 0.999)
     eps: float = Field(default=1e-8, gt=0)
     weightDecay: float = Field(
@@ -67,13 +67,13 @@ class PretrainJobSpec(Strict):
         description="AdamW decay of the matmul weights (torch's default; "
         "norms, biases and lookup tables: none; docs/choices.md)",
     )
-    warmupSteps: int = Field(default=0, ge=0)
+    warmupSteps: int = Field(default=0, ge=0, description="linear warm-up steps")
     gradClip: float | None = Field(default=1.0, gt=0)
     sampling: Literal["runs", "transitions", "temperature"] = Field(
         default="runs", description="run weights: uniform over runs, ∝ transitions, or ∝ transitions^(1/temperature)"
     )
     temperature: float = Field(default=1.0, gt=0, description="with sampling=temperature: 1 = transitions, ∞ = runs")
-    seed: int = 0
+    seed: int = Field(default=0, description="seed of the initialisation and the sampling")
     checkpointEvery: int = Field(default=1000, ge=1, description="optimiser steps between checkpoints")
     keepCheckpoints: int = Field(default=3, ge=1, description="checkpoints kept (the newest)")
     loaderWorkers: int = Field(default=0, ge=0, description="window-assembly worker processes per rank (0: inline)")
@@ -100,10 +100,10 @@ class PretrainJobSpec(Strict):
         ge=1,
         description="on a cluster, the most evaluations of intermediate checkpoints (one Job each) running at once",
     )
-    compile: bool = False
-    nodes: int = Field(default=1, ge=1)
-    gpusPerNode: int = Field(default=0, ge=0, description="0: CPU (gloo)")
-    image: str | None = None
+    compile: bool = Field(default=False, description="torch.compile the model")
+    nodes: int = Field(default=1, ge=1, description="nodes of the training job")
+    gpusPerNode: int = Field(default=0, ge=0, description="GPUs per node; 0: CPU (gloo)")
+    image: str | None = Field(default=None, description="container image of the training pods (a cluster)")
     evaluation: EvaluationSpec | None = None
     storage: StorageRef = Field(default_factory=StorageRef)
     scheduling: Scheduling = Field(default_factory=Scheduling)

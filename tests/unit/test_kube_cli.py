@@ -8,7 +8,9 @@ import sys
 from pathlib import Path
 
 import yaml
+from typer.testing import CliRunner
 
+from ldm_core.cli import app
 from ldm_core.kube.validate import manifest_errors
 
 LDMCTL = str(Path(sys.executable).parent / "ldmctl")
@@ -172,3 +174,22 @@ def test_apply_dry_run_children_with_the_pytorchjob_backend(tmp_path: Path) -> N
     assert manifest_errors(ptjob) == []
     replicas = ptjob["spec"]["pytorchReplicaSpecs"]
     assert (replicas["Master"]["replicas"], replicas["Worker"]["replicas"]) == (1, 1)
+
+
+def test_pretrain_flags_are_derived_from_the_spec() -> None:
+    """`ldmctl pretrain`'s spec flags take type, choices and help from PretrainJobSpec (issue 25 item 6): a preset
+    added to the spec is a choice of --preset with no CLI edit, and a bad value is a usage error (exit 2)."""
+    from typing import get_args
+
+    from ldm_core.cli.train import SPEC_FLAGS
+    from ldm_core.specs import PretrainJobSpec
+
+    assert set(SPEC_FLAGS.values()) <= set(PretrainJobSpec.model_fields)
+    runner = CliRunner()
+    shown = runner.invoke(app, ["pretrain", "--help"], env={"COLUMNS": "250"}).output
+    presets = get_args(PretrainJobSpec.model_fields["preset"].annotation)
+    assert "|".join(presets) in shown and PretrainJobSpec.model_fields["steps"].description in shown
+    bad = runner.invoke(app, ["pretrain", "--preset", "9B", "--local", "--dry-run"])
+    assert bad.exit_code == 2 and "--preset" in bad.output
+    ok = runner.invoke(app, [*PRETRAIN_2X8, "--steps", "7", "--no-compile", "--dry-run", "-o", "yaml"])
+    assert ok.exit_code == 0 and "steps: 7" in ok.output and "compile: false" in ok.output, ok.output

@@ -78,6 +78,7 @@ spec:
                 type: string
                 default: ./ldm-store/models/ldm
               preset:
+                description: model preset
                 enum:
                 - tiny
                 - 32M
@@ -100,6 +101,7 @@ spec:
                 type: string
                 default: mu-law
               steps:
+                description: optimiser steps
                 minimum: 1
                 type: integer
                 default: 100000
@@ -114,6 +116,7 @@ spec:
                 nullable: true
                 description: per-process batch; accumulation fills the rest
               lr:
+                description: peak learning rate
                 minimum: 0
                 exclusiveMinimum: true
                 type: number
@@ -139,6 +142,7 @@ spec:
                 type: number
                 default: 0.01
               warmupSteps:
+                description: linear warm-up steps
                 minimum: 0
                 type: integer
                 default: 0
@@ -163,6 +167,7 @@ spec:
                 type: number
                 default: 1.0
               seed:
+                description: seed of the initialisation and the sampling
                 type: integer
                 default: 0
               checkpointEvery:
@@ -210,20 +215,23 @@ spec:
                 type: integer
                 default: 2
               compile:
+                description: torch.compile the model
                 type: boolean
                 default: false
               nodes:
+                description: nodes of the training job
                 minimum: 1
                 type: integer
                 default: 1
               gpusPerNode:
-                description: '0: CPU (gloo)'
+                description: 'GPUs per node; 0: CPU (gloo)'
                 minimum: 0
                 type: integer
                 default: 0
               image:
                 type: string
                 nullable: true
+                description: container image of the training pods (a cluster)
               evaluation:
                 description: 'The paper''s evaluation protocol: fresh rollouts per env, context kept across a rollout''s episodes.'
                 type: object
