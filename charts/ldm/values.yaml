@@ -36,6 +36,9 @@ workUnits:
   # sizeLimit of every work-unit pod's /tmp emptyDir: a pod that fills more is evicted alone, never its node's
   # other pods under disk pressure.
   tmpSizeLimit: 10Gi
+  # Work units of one sweep in flight at once when its spec.parallelism is unset (trials, then reference runs): a
+  # sweep of 10,000 trials is not 10,000 pending pods at once. 0 = no cap.
+  parallelism: 64
 
 # Namespace the operator watches; empty: every namespace (ClusterRole instead of Role).
 watchNamespace: ""

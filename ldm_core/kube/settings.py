@@ -69,6 +69,8 @@ class ClusterSettings(BaseSettings):
     # Pods run as this uid; None leaves it to the image / the platform (OpenShift assigns one per namespace).
     run_as_user: int | None = None
     unit_deadline_s: int = 0  # activeDeadlineSeconds of every work-unit Job; 0 = none
+    # units of one sweep in flight at once when its spec.parallelism is unset (chart: workUnits.parallelism); 0 = no cap
+    default_parallelism: int = Field(default=0, ge=0)
     pretrain_deadline_s: int = 0  # activeDeadlineSeconds of a training job (runPolicy of a PyTorchJob); 0 = none
     # "events": passes triggered by watch events (ldm_operator.watch); "poll": one timer per resource every
     # operator_interval, LISTing its children each pass (the old design, kept as `ldmctl bench operator`'s baseline)

@@ -18,7 +18,7 @@ the API server) → phase Failed with the reason, never retried; a transient one
 backoff until its retries are exhausted (`UnitState("exhausted")`), then Failed.
 
 `spec.parallelism` caps the units (trials; then reference runs) of a sweep in flight at once, on both executors;
-without it the executor's default applies (local: one per core; cluster: unlimited).
+without it the executor's default applies (local: one per core; cluster: the chart's `workUnits.parallelism`).
 A PretrainJob's `evaluateEvery` snapshots are evaluated as units (`progress`, at most `spec.evaluateParallelism`
 in flight) where the trainer only saves them (a cluster); where the trainer evaluates its own, the executor says so
 (`Observed.evaluate_snapshots`, false for the local one) and the planner plans none.

@@ -44,7 +44,10 @@ class CandidateSweepSpec(Strict):
         description="curated dataset built from the sweep's reference runs (default: the sweep's name)",
     )
     parallelism: int | None = Field(
-        default=None, ge=1, description="work units running at once (local default: one per core)"
+        default=None,
+        ge=1,
+        description="work units running at once (default: locally one per core, on a cluster the chart's "
+        "workUnits.parallelism)",
     )
     curation: Curation = Field(default_factory=Curation)
     tensorboard: bool = Field(

@@ -80,6 +80,7 @@ def status_of(body: dict[str, Any], outcome: Outcome) -> dict[str, Any]:
 
 
 STORAGE_ERROR = "StorageError"
+EVENT_NAMES = 5  # children named in one pass's summary Event
 
 
 def storage_outcome(body: dict[str, Any], exc: Exception) -> Outcome:
@@ -171,7 +172,7 @@ def run_pass(
             units=states,
             phases=phases,
             resources=related,
-            default_parallelism=None,
+            default_parallelism=settings.default_parallelism or None,
             # poll mode (the bench's baseline, the previous design) waits a tick between passes: no bound there
             launch_per_step=LAUNCH_PER_PASS if settings.operator_mode == "events" else None,
             status=body.get("status") or {},
@@ -180,6 +181,7 @@ def run_pass(
         chosen = step.status.get("dataset") if isinstance(resource, PretrainJob) else None
         if chosen and resource.spec.dataset is None and chosen != obs.status.get("dataset"):
             event("Normal", "DatasetResolved", f"spec.dataset unset: the newest curated dataset in the store, {chosen}")
+        made: list[str] = []  # "<kind> <name> for unit <id>" of this pass: one summary Event, not one per child
         for action in step.actions:
             if isinstance(action, machine.WriteJSON):
                 store_of(action.storage).put_json(action.key, action.value)
@@ -195,7 +197,10 @@ def run_pass(
                         "Warning", "Retrying", f"unit {action.unit.id}: attempt {attempt + 1} after {decision.reason}"
                     )
                 elif new:
-                    event("Normal", "Created", f"{obj['kind']} {obj['metadata']['name']} for unit {action.unit.id}")
+                    made.append(f"{obj['kind']} {obj['metadata']['name']} for unit {action.unit.id}")
+        if made:
+            more = f" (and {len(made) - EVENT_NAMES} more)" if len(made) > EVENT_NAMES else ""
+            event("Normal", "Created", f"{len(made)} created: " + "; ".join(made[:EVENT_NAMES]) + more)
     except SpecError as exc:
         return Outcome("Failed", "", "InvalidSpec", str(exc))
     except Rejected as exc:

@@ -73,7 +73,7 @@ def _jobs(kube: Kube, uid: str) -> list[dict[str, Any]]:
 
 
 def _created_events(kube: Kube, uid: str) -> list[dict[str, Any]]:
-    """The operator's `Created` Events of a resource (one per child it created), kept after the resource is gone."""
+    """The operator's `Created` Events of a resource (one per pass that created children), kept after it is gone."""
     events = kube.get("events").get("items", [])
     return [e for e in events if e["involvedObject"].get("uid") == uid and e.get("reason") == "Created"]
 

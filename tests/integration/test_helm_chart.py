@@ -155,6 +155,9 @@ def test_deployment_env_configures_the_operator_settings() -> None:
     volume = {"persistentVolumeClaim": {"claimName": "shard-cache"}}
     custom = ClusterSettings.from_env(operator_env({**CUSTOM, "pretrain": {"cacheVolume": volume}}))
     assert custom.pretrain_cache_volume == volume
+    assert settings.default_parallelism == 64  # a sweep without spec.parallelism is not every trial at once
+    assert settings.watch_inactivity_s == 70.0 and settings.list_chunk == 500
+    assert settings.namespace == "research" and settings.verbose is True  # watchNamespace, operator.verbose
 
 
 def test_empty_envlib_registry_means_local_images() -> None:

@@ -129,7 +129,7 @@ spec:
                 minimum: 1
                 type: integer
                 nullable: true
-                description: 'work units running at once (local default: one per core)'
+                description: 'work units running at once (default: locally one per core, on a cluster the chart''s workUnits.parallelism)'
               curation:
                 description: How the sweep's reference runs are curated into its dataset (`ldm_core.autorl.curate`).
                 type: object

@@ -64,6 +64,7 @@ spec:
             - {name: LDM_IMAGE_PULL_SECRETS, value: {{ .Values.imagePullSecrets | default list | toJson | quote }}}
             - {name: LDM_SERVICE_ACCOUNT_NAME, value: {{ .Values.workUnits.serviceAccountName | quote }}}
             - {name: LDM_UNIT_DEADLINE_S, value: {{ .Values.workUnits.deadlineSeconds | quote }}}
+            - {name: LDM_DEFAULT_PARALLELISM, value: {{ .Values.workUnits.parallelism | quote }}}
             - {name: LDM_STORAGE_URI, value: {{ required "storage.uri is required (e.g. s3://ldm/store)" .Values.storage.uri | quote }}}
             - {name: LDM_S3_ENDPOINT, value: {{ .Values.storage.endpoint | quote }}}
             - {name: LDM_S3_REGION, value: {{ .Values.storage.region | quote }}}
