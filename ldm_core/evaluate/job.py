@@ -126,6 +126,7 @@ def evaluate_model(
             on_episode=on_episode,
             **extra,
         )
+        thresholds, random_returns = random_baseline(envs, spec, make_env)
     env_results = []
     for r in returns:
         env_key = f"{r.library}/{r.env_id}"  # not `key`: that is the record's key, written below
@@ -146,6 +147,8 @@ def evaluate_model(
                 runs_on_env=len(runs[env_key]),
                 error=r.error,
                 diagnosis=diagnosis,
+                reward_threshold=thresholds.get(env_key),
+                random_return=random_returns.get(env_key),
             )
         )
     result = EvaluationResult(
@@ -167,6 +170,33 @@ def evaluate_model(
 
         refresh_model_card(store, dataset_uri)
     return result
+
+
+def random_baseline(
+    envs: list[tuple[str, str]], spec: EvaluationSpec, make_env: Any = None
+) -> tuple[dict[str, float | None], dict[str, float]]:
+    """({'library/env': its registered reward_threshold}, {'library/env': a random policy's mean return}) under the
+    evaluation's protocol (rollouts, episodes, seeds, step cap): the threshold score's anchors."""
+    from ldm_core.evaluate.rollout import RandomActor, api_env, run_rollouts
+
+    thresholds: dict[str, float | None] = {}
+    opener = make_env or api_env
+
+    def open_env(library: str, env_id: str, seed: int) -> Any:
+        env = opener(library, env_id, seed)
+        threshold = getattr(env.spec, "reward_threshold", None) if env.spec is not None else None
+        thresholds[f"{library}/{env_id}"] = None if threshold is None else float(threshold)
+        return env
+
+    returns = run_rollouts(
+        RandomActor(spec.seed), envs, spec.rollouts, spec.episodes, spec.seed, spec.maxStepsPerEpisode, open_env
+    )
+    means = {}
+    for r in returns:
+        flat = [x for ro in r.returns for x in ro]
+        if r.error is None and flat:
+            means[f"{r.library}/{r.env_id}"] = sum(flat) / len(flat)
+    return thresholds, means
 
 
 @contextmanager

@@ -66,6 +66,8 @@ def env_table(result: EvaluationResult) -> Table:
     rows = []
     for e in sorted(result.envs, key=lambda e: (e.library, e.env_id)):
         note = e.error or ("reference == poor: not scored" if e.anchors.degenerate else "")
+        if e.beats_weak_reference:
+            note = (note + "; " if note else "") + "beats a weak reference"
         flat = [r for ro in e.episode_returns for r in ro]
         rows.append(
             [
@@ -78,6 +80,9 @@ def env_table(result: EvaluationResult) -> Table:
                 _pct(e.score),
                 _fmt(e.diagnosis.teacher_return if e.diagnosis else None),
                 _pct(e.teacher_score),
+                _fmt(e.random_return),
+                _fmt(e.reward_threshold),
+                _pct(e.threshold_score),
                 e.anchor_candidate or "",
                 note,
             ]
@@ -93,6 +98,9 @@ def env_table(result: EvaluationResult) -> Table:
             "normalized",
             "teacher",
             "vs teacher",
+            "random",
+            "threshold",
+            "vs threshold",
             "anchor candidate",
             "note",
         ],
@@ -217,6 +225,9 @@ def scores_csv(result: EvaluationResult) -> str:
             "agreement_model_states",
             "model_top_class",
             "model_edge_bins",
+            "random_return",
+            "reward_threshold",
+            "threshold_normalized",
         ]
     )
     for e in result.envs:
@@ -247,6 +258,7 @@ def scores_csv(result: EvaluationResult) -> str:
                 if d
                 else [None] * 6
             )
+            + [e.random_return, e.reward_threshold, e.threshold_score]
         )
     return buf.getvalue()
 
@@ -262,6 +274,10 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
         "being the anchor run's final deterministic policy — the one that relabelled the data — run by this same "
         "protocol (stored with the run when the protocols match): how much of its teacher the model recovers. "
         "The paper's score can pass 100% when the training curve's last 10% is below what the final policy does.",
+        'Threshold-normalised score ("vs threshold") = (LDM mean return − random) / (threshold − random): the '
+        "env's registered reward_threshold (the return Gymnasium says solves it) and a uniformly random policy "
+        "measured by this protocol — anchored outside the pipeline, so a degenerate reference cannot inflate it. "
+        'An env at ≥ 100% of reference but < 50% of its threshold is flagged "beats a weak reference".',
     ]
     missing = [e.key for e in result.envs if e.diagnosis is None or e.diagnosis.teacher_return is None]
     if missing:
@@ -278,6 +294,11 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
         notes.append(
             f"{len(below)} env(s) whose teacher does no better than the poor anchor: no teacher-normalised "
             f"score: {', '.join(below)}."
+        )
+    weak = [e.key for e in result.envs if e.beats_weak_reference]
+    if weak:
+        notes.append(
+            f"{len(weak)} env(s) beat a weak reference (≥ 100% of it, < 50% of the threshold): {', '.join(weak)}."
         )
     degenerate = [e.key for e in result.envs if e.error is None and e.anchors.degenerate]
     if degenerate:
@@ -296,6 +317,7 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
 def summary_dict(result: EvaluationResult, summary: Summary, teacher: Summary | None = None) -> dict[str, Any]:
     """Headline figures as JSON (`teacher`: the summary of the teacher-normalised scores)."""
     teacher = teacher or summarize(result.teacher_scores)
+    threshold = summarize(result.threshold_scores)
     return {
         "name": result.name,
         "model": result.model,
@@ -313,6 +335,10 @@ def summary_dict(result: EvaluationResult, summary: Summary, teacher: Summary | 
         "teacher_iqm": teacher.iqm,
         "teacher_iqm_ci95": list(teacher.iqm_ci) if teacher.iqm_ci else None,
         "teacher_scores": {e.key: e.teacher_score for e in result.envs},
+        "threshold_scored": threshold.scored,
+        "threshold_iqm": threshold.iqm,
+        "threshold_scores": {e.key: e.threshold_score for e in result.envs},
+        "beats_weak_reference": [e.key for e in result.envs if e.beats_weak_reference],
     }
 
 
@@ -320,7 +346,15 @@ def _ci(summary: Summary) -> str:
     return f" (95% CI {_pct(summary.iqm_ci[0])} – {_pct(summary.iqm_ci[1])})" if summary.iqm_ci else ""
 
 
-def _headline(summary: Summary, teacher: Summary) -> list[str]:
+def _headline(summary: Summary, teacher: Summary, threshold: Summary | None = None) -> list[str]:
+    scored = (
+        []
+        if threshold is None or not threshold.scored
+        else [
+            f"IQM of threshold-normalised scores: **{_pct(threshold.iqm)}**{_ci(threshold)} over {threshold.scored} "
+            "env(s) with a registered reward threshold"
+        ]
+    )
     return [
         f"Envs evaluated: **{summary.envs}** (scored: {summary.scored})",
         *[f"Envs at ≥ {p}% of reference: **{summary.counts[p]}** of {summary.envs}" for p in HEADLINE_PCT],
@@ -328,6 +362,7 @@ def _headline(summary: Summary, teacher: Summary) -> list[str]:
         "seed 0)",
         f"IQM of teacher-normalised scores: **{_pct(teacher.iqm)}**{_ci(teacher)} over {teacher.scored} env(s) "
         f"with a teacher; at ≥ 80% of their teacher: **{teacher.counts[80]}**",
+        *scored,
     ]
 
 
@@ -346,7 +381,7 @@ def render_markdown(
         f"# LDM evaluation report — {result.name}",
         f"Model `{result.model}` · dataset `{result.dataset}` · evaluated {result.created} ({result.wall_s:.0f} s)",
         "## Headline",
-        "\n".join(f"- {h}" for h in _headline(summary, teacher)),
+        "\n".join(f"- {h}" for h in _headline(summary, teacher, summarize(result.threshold_scores))),
         "## Performance-threshold curve",
         f"![threshold curve]({png_name})",
         "Number of envs whose normalized score is at least x% of reference (data: `threshold.csv`).",

@@ -57,6 +57,12 @@ class EnvResult(_Model):
     runs_on_env: int = 1
     error: str | None = Field(default=None, description="why the env could not be evaluated")
     diagnosis: Diagnosis | None = Field(default=None, description="teacher vs model (absent: no saved teacher)")
+    reward_threshold: float | None = Field(
+        default=None, description="the env's registered reward_threshold (Gymnasium's: the return that 'solves' it)"
+    )
+    random_return: float | None = Field(
+        default=None, description="mean return of a uniformly random policy, same protocol and seeds"
+    )
 
     @property
     def key(self) -> str:
@@ -91,6 +97,23 @@ class EnvResult(_Model):
             return None
         return normalized_score(m, Anchors(self.poor, d.teacher_return))
 
+    @property
+    def threshold_score(self) -> float | None:
+        """Threshold-normalised score (LDM − random) / (threshold − random): anchored outside the pipeline, by the
+        env's registered reward threshold and a random policy measured here; None without a threshold or a random
+        return, when the env failed, or when random already reaches the threshold."""
+        m, t, r = self.mean_return, self.reward_threshold, self.random_return
+        if m is None or t is None or r is None or t <= r:
+            return None
+        return normalized_score(m, Anchors(r, t))
+
+    @property
+    def beats_weak_reference(self) -> bool:
+        """The paper's score says the env is learned (≥ 100%) while the threshold score is below 50%: the
+        reference it is normalised by is itself weak."""
+        s, t = self.score, self.threshold_score
+        return s is not None and t is not None and s >= 1.0 and t < 0.5
+
 
 class EvaluationResult(_Model):
     """Everything measured in one evaluation of one model."""
@@ -115,3 +138,8 @@ class EvaluationResult(_Model):
     def teacher_scores(self) -> list[float | None]:
         """Teacher-normalised score per env, in `envs` order."""
         return [e.teacher_score for e in self.envs]
+
+    @property
+    def threshold_scores(self) -> list[float | None]:
+        """Threshold-normalised score per env, in `envs` order."""
+        return [e.threshold_score for e in self.envs]

@@ -26,7 +26,8 @@ import gymnasium as gym
 EnvFactory = Callable[[str, str, int], gym.Env]
 
 
-def _api_env(library: str, env_id: str, seed: int) -> gym.Env:
+def api_env(library: str, env_id: str, seed: int) -> gym.Env:
+    """The env `env_id` of `library` through the Environments API (the default `EnvFactory`)."""
     from ldm_core.envs.launch import make_env
 
     return make_env(library, env_id, seed=seed)
@@ -78,6 +79,33 @@ class Actor(Protocol):
         ...
 
 
+class RandomActor:
+    """A uniformly random policy: each slot samples its action space, seeded `seed + slot` (a re-run gives the same
+    returns). The threshold score's lower anchor (`ldm_core.evaluate.result.EnvResult.threshold_score`)."""
+
+    def __init__(self, seed: int) -> None:
+        """`seed`: the protocol's seed."""
+        self.seed = seed
+        self.spaces: list[gym.Space] = []
+
+    def reset(self, env_specs: Sequence[tuple[gym.Space, gym.Space]]) -> None:
+        """One seeded action space per slot."""
+        self.spaces = [space for _, space in env_specs]
+        for i, space in enumerate(self.spaces):
+            space.seed(self.seed + i)
+
+    def act(
+        self,
+        obs: Sequence[Any],
+        prev_action: Sequence[Any] | None,
+        prev_reward: Sequence[float],
+        prev_terminated: Sequence[bool],
+        prev_truncated: Sequence[bool],
+    ) -> list[Any]:
+        """A sampled action for every slot still running (None for the others)."""
+        return [None if o is None else space.sample() for o, space in zip(obs, self.spaces)]
+
+
 def _fail(slots: list[_Slot], target: EnvReturns, message: str) -> None:
     target.error = target.error or message
     for s in slots:
@@ -92,7 +120,7 @@ def run_rollouts(
     episodes: int = 10,
     seed: int = 1000,
     max_steps: int | None = None,
-    make_env: EnvFactory = _api_env,
+    make_env: EnvFactory = api_env,
     on_episode: Callable[[str, int, int, float], None] | None = None,
     on_slots: Callable[[list[str]], None] | None = None,
 ) -> list[EnvReturns]:

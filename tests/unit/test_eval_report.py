@@ -147,3 +147,36 @@ def test_cli_report_and_compare(tmp_path):
     assert (tmp_path / "cmp" / "compare" / "compare.png").is_file()
     res = runner.invoke(app, ["report", str(tmp_path / "nothing-here")])
     assert res.exit_code != 0 and "no model" in res.output
+
+
+def test_a_score_anchored_outside_the_pipeline_flags_a_weak_reference(tmp_path):
+    """Issue 27 item 4: (LDM − random) / (threshold − random), beside the paper's and the teacher's scores; an env at
+    ≥ 100% of its reference but < 50% of its threshold 'beats a weak reference'."""
+    weak = EnvResult(
+        library="classic-control",
+        env_id="CartPole-v1",
+        episode_returns=[[60.0, 60.0]],
+        poor=10.0,
+        reference=50.0,
+        reward_threshold=475.0,
+        random_return=22.0,
+    )
+    assert weak.score == pytest.approx(1.25) and weak.threshold_score == pytest.approx(38 / 453)
+    assert weak.beats_weak_reference
+    no_threshold = weak.model_copy(update={"reward_threshold": None})
+    solved_by_random = weak.model_copy(update={"random_return": 500.0})
+    assert no_threshold.threshold_score is None and solved_by_random.threshold_score is None
+    assert not no_threshold.beats_weak_reference
+    result = _result()
+    result = result.model_copy(update={"envs": [*result.envs, weak]})
+    store = open_store(str(tmp_path))
+    write_report(store, result)
+    prefix = report_prefix(result.name)
+    md = store.get_bytes(prefix + "report.md").decode()
+    assert "vs threshold" in md and "beats a weak reference" in md and "IQM of threshold-normalised scores" in md
+    summary = store.get_json(prefix + "summary.json")
+    assert summary["beats_weak_reference"] == ["classic-control/CartPole-v1"] and summary["threshold_scored"] == 1
+    row = next(
+        r for r in csv.DictReader(io.StringIO(store.get_bytes(prefix + "scores.csv").decode())) if r["reward_threshold"]
+    )
+    assert float(row["threshold_normalized"]) == pytest.approx(38 / 453)

@@ -97,3 +97,17 @@ def test_failing_env_fails_alone():
     )
     assert res[0].error and "NoSuchEnv-v9" in res[0].error and res[0].returns == []
     assert res[1].error is None and len(res[1].returns[0]) == 1
+
+
+def test_the_random_baseline_is_seeded_and_reads_the_registered_threshold():
+    """The threshold score's anchors (issue 27 item 4): a uniformly random policy under the protocol, the same
+    returns on a re-run, and Gymnasium's registered reward_threshold (CartPole-v1: 475)."""
+    from ldm_core.evaluate.job import random_baseline
+    from ldm_core.specs.pretrain import EvaluationSpec
+
+    spec = EvaluationSpec(rollouts=2, episodes=3, seed=7)
+    envs = [("classic-control", "CartPole-v1"), ("toy-text", "FrozenLake-v1")]
+    thresholds, returns = random_baseline(envs, spec)
+    assert thresholds["classic-control/CartPole-v1"] == 475.0 and thresholds["toy-text/FrozenLake-v1"] == 0.7
+    assert 8.0 <= returns["classic-control/CartPole-v1"] <= 60.0  # random CartPole: ~22 steps
+    assert random_baseline(envs, spec)[1] == returns
