@@ -372,7 +372,11 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
         held=True,
     )
     plurals = {info.plural for info in KIND_INFO.values()}
-    plurals |= {plural for group, version, plural in CHILD_KINDS.values() if kube.served(group, version, plural)}
+    try:
+        plurals |= {plural for group, version, plural in CHILD_KINDS.values() if kube.served(group, version, plural)}
+    except kubernetes.config.ConfigException as exc:  # retrying cannot help: stop, saying so (Kopf's login would)
+        why = f"no Kubernetes credentials (no in-cluster service account, no kubeconfig): {exc}"
+        raise kopf.PermanentError(why) from None
     FIRST_LISTS = FirstLists(plurals, DISPATCHER.release)
     streams.STREAMS.on_listed = on_listed
     streams.STREAMS.selects = _selected

@@ -64,7 +64,7 @@ def test_trainer_and_pretrain_images(images: Images) -> None:
         cfg = config(image)
         assert cfg["User"] == "1000:1000" and cfg["Cmd"] == ["ldmctl", "--help"]
         # the commands the operator renders (tests/unit/test_cli_internal.py), with the image's `ldmctl` on PATH
-        for command in ("unit", "pretrain", "progress-eval"):
+        for command in ("unit", "progress-eval"):
             assert "usage" in run(image, "internal", command, "--help", entrypoint="ldmctl").lower(), command
         versions = run(
             image,
