@@ -4,7 +4,7 @@ a restart of the operator's pod do to a sweep in flight (issue 31, issue 24 item
 The sweep's probe catalog is written into the store first (by the probe unit, run here), so the sweep goes straight
 to its trials: eight trial Jobs, the control plane's part of a sweep. Whether their pods run (the trainer image on
 the node) does not matter to these rules; the tests look at the Jobs the operator creates and the Events it posts.
-Not in .ci/cluster-tier.sh yet: it joins once it has passed on infra/cluster (`pytest -m cluster` runs it by hand).
+In .ci/cluster-tier.sh since it passed on infra/cluster (2026-12-22).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from helpers.images import Images
 from helpers.kube_cluster import NAMESPACE, ROOT, S3_SECRET, Kube, chart_values, operator_pods, ready, wait_for
 
 from ldm_core.envs.libraries import get_library
-from ldm_core.kube.manifests import LABEL_OWNER_UID
+from ldm_core.kube.manifests import LABEL_ATTEMPT, LABEL_OWNER_UID
 from ldm_core.pipeline import machine, units
 from ldm_core.pipeline.worker import run_unit
 from ldm_core.specs import GROUP_VERSION, CandidateSweep, StorageRef
@@ -72,6 +72,17 @@ def _jobs(kube: Kube, uid: str) -> list[dict[str, Any]]:
     return list(kube.get("jobs", selector=f"{LABEL_OWNER_UID}={uid}").get("items", []))
 
 
+def _first_trials(kube: Kube, uid: str) -> list[dict[str, Any]]:
+    """The sweep's first attempts of its trials (its trial pods run for real: a retry or the rank unit's Job may
+    follow them, which the rules below do not count)."""
+    return [
+        j
+        for j in _jobs(kube, uid)
+        if j["metadata"]["labels"].get(LABEL_ATTEMPT) == "0"
+        and j["spec"]["template"]["spec"]["containers"][0]["command"][-1] == "trial"
+    ]
+
+
 def _created_events(kube: Kube, uid: str) -> list[dict[str, Any]]:
     """The operator's `Created` Events of a resource (one per pass that created children), kept after it is gone."""
     events = kube.get("events").get("items", [])
@@ -87,9 +98,17 @@ def _started(kube: Kube, store: dict[str, str], name: str) -> tuple[str, list[di
     _probed(doc, store)
     kube.apply([doc])
     uid = kube.get("candidatesweep", name)["metadata"]["uid"]
-    jobs = wait_for(
-        f"the {TRIALS} trial Jobs of {name}", lambda: len(_jobs(kube, uid)) == TRIALS and _jobs(kube, uid), 120
-    )
+    try:
+        jobs = wait_for(
+            f"the {TRIALS} trial Jobs of {name}",
+            lambda: len(trials := _first_trials(kube, uid)) == TRIALS and trials,
+            120,
+        )
+    except pytest.fail.Exception:
+        names = [j["metadata"]["name"] for j in _jobs(kube, uid)]
+        pytest.fail(f"no {TRIALS} trial Jobs of {name} in 120 s: status {_status(kube, name)}, Jobs {names}")
+    # the pass that created them names them in one Event after its creates: counted from here on
+    wait_for(f"the Created Event of {name}'s trial Jobs", lambda: _created_events(kube, uid), 60)
     return uid, jobs
 
 
@@ -106,7 +125,7 @@ def test_an_operator_restart_mid_sweep_duplicates_nothing(
     kube.kubectl("delete", "pod", "-n", NAMESPACE, old, "--wait=true")
     wait_for("a new operator pod Ready", lambda: [p for p in operator_pods(kube) if ready(p)], 180)
     time.sleep(QUIET_S)
-    assert {j["metadata"]["uid"] for j in _jobs(kube, uid)} == before
+    assert {j["metadata"]["uid"] for j in _first_trials(kube, uid)} == before
     assert len(_created_events(kube, uid)) == created
     assert _status(kube, "restarted").get("phase") == "Running", _status(kube, "restarted")
     kube.kubectl("delete", "candidatesweep", "restarted", "-n", NAMESPACE, "--wait=false")
@@ -141,7 +160,7 @@ def test_a_sweep_created_again_under_its_name_runs_its_own_trials(
     kube.apply([_sweep("reborn", s3_env)])
     new_uid = kube.get("candidatesweep", "reborn")["metadata"]["uid"]
     assert new_uid != old_uid
-    new_jobs = wait_for("the new sweep's own trial Jobs", lambda: len(_jobs(kube, new_uid)) == TRIALS, 60)
+    new_jobs = wait_for("the new sweep's own trial Jobs", lambda: len(_first_trials(kube, new_uid)) == TRIALS, 60)
     assert new_jobs
     names = {j["metadata"]["name"] for j in _jobs(kube, new_uid)}
     assert not names & {j["metadata"]["name"] for j in old_jobs}
