@@ -53,4 +53,4 @@ def test_pretrain_local_dry_run_and_bad_flag() -> None:
     ok = CliRunner().invoke(app, ["pretrain", "--dataset", "./d", "--preset", "tiny", "--local", "--dry-run"])
     assert ok.exit_code == 0 and yaml.safe_load(ok.stdout)["spec"]["preset"] == "tiny"
     bad = CliRunner().invoke(app, ["pretrain", "--dataset", "./d", "--sampling", "uniform", "--local"])
-    assert bad.exit_code != 0 and "spec.sampling" in bad.output
+    assert bad.exit_code == 2 and "--sampling" in bad.output  # a choice of the spec's Literal, checked by the CLI
