@@ -21,6 +21,6 @@ rc=0
 # test_helm_lifecycle.py runs last (tests/cluster/conftest.py): it uninstalls the release the others share
 LDM_CLUSTER_REQUIRED=1 python -m pytest -m cluster tests/cluster/test_local_cluster.py tests/cluster/test_env_isolation.py \
   tests/cluster/test_restricted_pods.py tests/cluster/test_operator_lifecycle.py tests/cluster/test_node_failures.py \
-  tests/cluster/test_helm_lifecycle.py || rc=$?
+  tests/cluster/test_pipeline.py tests/cluster/test_helm_lifecycle.py || rc=$?
 echo "CI: cluster tests took $((SECONDS - t)) s"
 exit "$rc"

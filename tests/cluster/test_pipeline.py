@@ -67,7 +67,8 @@ def test_one_file_runs_the_pipeline_to_succeeded(
         spec = pod["spec"]
         (server,) = spec["initContainers"]
         assert server["image"] == library_image and server["restartPolicy"] == "Always"
-        assert server["startupProbe"]["tcpSocket"]["port"] == 5555
+        # the kubelet probes the health port on the pod address; the protocol (5555) is on loopback only
+        assert server["startupProbe"]["tcpSocket"]["port"] == 5556
         assert spec["restartPolicy"] == "Never" and spec["securityContext"]["runAsNonRoot"] is True
         for container in [server, *spec["containers"]]:
             assert container["securityContext"]["readOnlyRootFilesystem"] is True, container["name"]
