@@ -44,14 +44,15 @@ FLAG_NOTES = {
 }
 
 
-def _flag_type(annotation: Any) -> tuple[type, list[str] | None]:
-    """(the click-level type, its choices) of a spec field's annotation: Optional unwrapped, a Literal's values."""
+def _flag_type(annotation: Any) -> Any:
+    """The option's type for a spec field's annotation: Optional unwrapped, a Literal kept (its values are the
+    choices), int, float and bool as they are, anything else a string."""
     args = [a for a in typing.get_args(annotation) if a is not type(None)]
-    if typing.get_origin(annotation) is typing.Literal:
-        return str, [str(a) for a in typing.get_args(annotation)]
+    if typing.get_origin(annotation) is typing.Literal or annotation in (int, float, bool):
+        return annotation
     if args and typing.get_origin(annotation) in (typing.Union, types.UnionType):
         return _flag_type(args[0])
-    return (annotation if annotation in (int, float, bool) else str), None
+    return str
 
 
 def spec_options() -> list[inspect.Parameter]:
@@ -62,17 +63,14 @@ def spec_options() -> list[inspect.Parameter]:
     params = []
     for flag, name in SPEC_FLAGS.items():
         field = PretrainJobSpec.model_fields[name]
-        kind, choices = _flag_type(field.annotation)
+        kind = _flag_type(field.annotation)
         default = field.get_default(call_default_factory=True)
         help_ = (field.description or name) + FLAG_NOTES.get(name, "")
         if default not in (None, "", [], {}) and name not in FLAG_NOTES:
             help_ += f" (default {default})"
         decls = [f"{flag}/--no-{flag[2:]}"] if kind is bool else [flag]
         option = typer.Option(None, *decls, help=help_)
-        annotation = typing.Literal[tuple(choices)] if choices else kind
-        params.append(
-            inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=annotation | None)
-        )
+        params.append(inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=kind | None))
     return params
 
 

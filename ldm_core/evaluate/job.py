@@ -184,7 +184,7 @@ def random_baseline(
 
     def open_env(library: str, env_id: str, seed: int) -> Any:
         env = opener(library, env_id, seed)
-        threshold = getattr(env.spec, "reward_threshold", None) if env.spec is not None else None
+        threshold = getattr(env.spec, "reward_threshold", None)
         thresholds[f"{library}/{env_id}"] = None if threshold is None else float(threshold)
         return env
 

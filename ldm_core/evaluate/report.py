@@ -314,10 +314,13 @@ def _notes(result: EvaluationResult, summary: Summary) -> list[str]:
     return notes
 
 
-def summary_dict(result: EvaluationResult, summary: Summary, teacher: Summary | None = None) -> dict[str, Any]:
-    """Headline figures as JSON (`teacher`: the summary of the teacher-normalised scores)."""
+def summary_dict(
+    result: EvaluationResult, summary: Summary, teacher: Summary | None = None, threshold: Summary | None = None
+) -> dict[str, Any]:
+    """Headline figures as JSON (`teacher`, `threshold`: the summaries of the teacher- and threshold-normalised
+    scores)."""
     teacher = teacher or summarize(result.teacher_scores)
-    threshold = summarize(result.threshold_scores)
+    threshold = threshold or summarize(result.threshold_scores)
     return {
         "name": result.name,
         "model": result.model,
@@ -346,10 +349,10 @@ def _ci(summary: Summary) -> str:
     return f" (95% CI {_pct(summary.iqm_ci[0])} – {_pct(summary.iqm_ci[1])})" if summary.iqm_ci else ""
 
 
-def _headline(summary: Summary, teacher: Summary, threshold: Summary | None = None) -> list[str]:
+def _headline(summary: Summary, teacher: Summary, threshold: Summary) -> list[str]:
     scored = (
         []
-        if threshold is None or not threshold.scored
+        if not threshold.scored
         else [
             f"IQM of threshold-normalised scores: **{_pct(threshold.iqm)}**{_ci(threshold)} over {threshold.scored} "
             "env(s) with a registered reward threshold"
@@ -372,16 +375,18 @@ def render_markdown(
     png_name: str = "threshold.png",
     teacher: Summary | None = None,
     logs: Sequence[str] = (),
+    threshold: Summary | None = None,
 ) -> str:
     """The report as Markdown (`png_name`: where the curve image is; the HTML page passes it inlined; `logs`: the
     TensorBoard logs behind it, `ldm_core.autorl.tblogs.training_logs`)."""
     teacher = teacher or summarize(result.teacher_scores)
+    threshold = threshold or summarize(result.threshold_scores)
     diagnosis = diagnosis_table(result)
     parts = [
         f"# LDM evaluation report — {result.name}",
         f"Model `{result.model}` · dataset `{result.dataset}` · evaluated {result.created} ({result.wall_s:.0f} s)",
         "## Headline",
-        "\n".join(f"- {h}" for h in _headline(summary, teacher, summarize(result.threshold_scores))),
+        "\n".join(f"- {h}" for h in _headline(summary, teacher, threshold)),
         "## Performance-threshold curve",
         f"![threshold curve]({png_name})",
         "Number of envs whose normalized score is at least x% of reference (data: `threshold.csv`).",
@@ -405,13 +410,18 @@ _CSS = (
 
 
 def render_html(
-    result: EvaluationResult, summary: Summary, png: bytes, teacher: Summary | None = None, logs: Sequence[str] = ()
+    result: EvaluationResult,
+    summary: Summary,
+    png: bytes,
+    teacher: Summary | None = None,
+    logs: Sequence[str] = (),
+    threshold: Summary | None = None,
 ) -> str:
     """The report as one self-contained HTML page: the Markdown report (PNG inlined) converted by `markdown`."""
     import markdown
 
     img = "data:image/png;base64," + base64.b64encode(png).decode()
-    body = markdown.markdown(render_markdown(result, summary, img, teacher, logs), extensions=["tables"])
+    body = markdown.markdown(render_markdown(result, summary, img, teacher, logs, threshold), extensions=["tables"])
     return (
         f"<!doctype html><html><head><meta charset='utf-8'><title>LDM report — {html.escape(result.name)}"
         f"</title><style>{_CSS}</style></head><body>{body}</body></html>"
@@ -421,6 +431,7 @@ def render_html(
 def write_report(store: Store, result: EvaluationResult) -> dict[str, str]:
     """Write every report file of `result` to `store`; returns {file name: URI}."""
     summary, teacher = summarize(result.scores), summarize(result.teacher_scores)
+    threshold = summarize(result.threshold_scores)
     png = plot_curves(
         {result.name: summary.curve},
         summary.scored,
@@ -433,12 +444,12 @@ def write_report(store: Store, result: EvaluationResult) -> dict[str, str]:
         "threshold.png": png,
         "threshold.csv": curves_csv({result.name: summary.curve}).encode(),
         "scores.csv": scores_csv(result).encode(),
-        "report.md": render_markdown(result, summary, teacher=teacher, logs=logs).encode(),
-        "report.html": render_html(result, summary, png, teacher, logs).encode(),
+        "report.md": render_markdown(result, summary, teacher=teacher, logs=logs, threshold=threshold).encode(),
+        "report.html": render_html(result, summary, png, teacher, logs, threshold).encode(),
     }
     for name, data in files.items():
         store.put_bytes(prefix + name, data)
-    store.put_json(prefix + "summary.json", summary_dict(result, summary, teacher))
+    store.put_json(prefix + "summary.json", summary_dict(result, summary, teacher, threshold))
     return {name: store.url(prefix + name) for name in [*files, "summary.json"]}
 
 

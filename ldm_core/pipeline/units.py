@@ -176,23 +176,21 @@ def store_of(ref: StorageRef) -> Store:
     return open_store(ref.uri, endpoint=ref.endpoint, region=ref.region)
 
 
-_ENUMERATION = {
-    "envIds",
-    "envPrefix",
-    "envRegex",
-    "exclude",
-    "maxEnvs",
-}  # which envs a library has, not how to make one
+# which envs a library has, not how to make one
+_ENUMERATION = frozenset({"envIds", "envPrefix", "envRegex", "exclude", "maxEnvs"})
 
 
 def library_doc(library: EnvLibrary, env_id: str | None = None) -> dict[str, Any]:
-    """An EnvLibrary as the JSON a unit carries (status dropped). With `env_id` (a trial's one env) its enumeration
-    (ids, prefix, regex, exclusions) is replaced by that env: a trial's Job stays small whatever the library lists."""
+    """An EnvLibrary as the JSON a unit carries (status dropped); with `env_id`, narrowed to it (`for_env`)."""
     doc = library.model_dump(mode="json", exclude={"status"}, exclude_none=True)
     doc["metadata"] = {k: v for k, v in doc["metadata"].items() if k in ("name", "labels", "annotations")}
-    if env_id is not None:
-        doc["spec"] = {**{k: v for k, v in doc["spec"].items() if k not in _ENUMERATION}, "envIds": [env_id]}
-    return doc
+    return doc if env_id is None else for_env(doc, env_id)
+
+
+def for_env(doc: dict[str, Any], env_id: str) -> dict[str, Any]:
+    """A library document (`library_doc`) for a trial's one env: its enumeration (ids, prefix, regex, exclusions)
+    replaced by that env, so a trial's Job stays small whatever the library lists."""
+    return {**doc, "spec": {**{k: v for k, v in doc["spec"].items() if k not in _ENUMERATION}, "envIds": [env_id]}}
 
 
 def _storage_doc(ref: StorageRef) -> dict[str, Any]:
@@ -241,12 +239,12 @@ def trial_units(sweep: CandidateSweep, library: EnvLibrary, pairs: Sequence[tupl
         **({"tensorboard": True} if s.tensorboard else {}),
     )
     out = []
-    docs: dict[str, dict[str, Any]] = {}
+    full = library_doc(library)
+    docs = {env_id: for_env(full, env_id) for env_id in dict.fromkeys(env for env, _ in pairs)}
     for env_id, candidate in pairs:
-        lib = docs.setdefault(env_id, library_doc(library, env_id))
         for seed in s.seeds:
             tid = layout.trial_id(env_id, candidate, seed, s.budget, s.numEnvs)
-            args = {**base, "library": lib, "env_id": env_id, "candidate": candidate, "seed": seed}
+            args = {**base, "library": docs[env_id], "env_id": env_id, "candidate": candidate, "seed": seed}
             out.append(Unit("trial", tid, args, layout.trial_key(name, tid), layout.trial_failure_key(name, tid)))
     return out
 

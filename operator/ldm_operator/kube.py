@@ -86,23 +86,11 @@ def pretrain_backend(settings: ClusterSettings) -> str:
     if settings.pretrain_backend != "auto":
         return settings.pretrain_backend
     if _backend is None:
-        served = [backend for backend, kind in BACKEND_KINDS.items() if _served(kind)]
-        if served:
-            _backend = served[0]  # BACKEND_KINDS lists TrainJob first
-            log.info("PretrainJobs run as %s (served: %s)", BACKEND_KINDS[_backend], served)
+        served_now = [backend for backend, kind in BACKEND_KINDS.items() if served(*PLURALS[kind])]
+        if served_now:
+            _backend = served_now[0]  # BACKEND_KINDS lists TrainJob first
+            log.info("PretrainJobs run as %s (served: %s)", BACKEND_KINDS[_backend], served_now)
     return _backend or TRAINJOB
-
-
-def _served(kind: str) -> bool:
-    """Whether the API server serves `kind` (its group/version's discovery document lists its plural)."""
-    group, version, plural = PLURALS[kind]
-    try:
-        listed = _objects().get_api_resources(group, version, _request_timeout=timeout())
-    except kubernetes.client.ApiException as exc:
-        if exc.status == 404:
-            return False
-        raise
-    return any(r.name == plural for r in listed.resources or [])
 
 
 def create(obj: dict[str, Any]) -> tuple[dict[str, Any], bool]:

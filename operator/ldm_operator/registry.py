@@ -67,6 +67,7 @@ class Registry:
         self._resources: dict[str, Body] = {}  # uid → body
         self._names: dict[tuple[str, str, str], str] = {}  # (kind, namespace, name) → uid
         self._children: dict[tuple[str, str], dict[str, Body]] = {}  # (kind, owner uid) → child uid → body
+        self._child_kinds: set[str] = set()  # every kind of child seen (a handful: Job, TrainJob, …)
         self._child_owner: dict[str, tuple[str, str]] = {}  # child uid → (kind, owner uid)
         self._written: dict[str, Body] = {}  # uid → the status fields this process last wrote
         self._settled: set[str] = set()  # uids of finished resources: their children are not kept
@@ -131,8 +132,8 @@ class Registry:
             self._settled.add(uid)
             self._reopened.discard(uid)
             dropped = 0
-            for key in [k for k in self._children if k[1] == uid]:
-                for child in self._children.pop(key):
+            for kind in self._child_kinds:  # not a scan of every owner's group: O(kinds) per finished resource
+                for child in self._children.pop((kind, uid), {}):
                     self._child_owner.pop(child, None)
                     dropped += 1
         return dropped
@@ -177,6 +178,7 @@ class Registry:
         with self._lock:
             if owner in self._settled:
                 return owner, False
+            self._child_kinds.add(body["kind"])
             group = self._children.setdefault((body["kind"], owner), {})
             old = group.get(uid)
             group[uid] = body

@@ -61,6 +61,7 @@ CHILD_PLURALS = {plural for _, _, plural in CHILD_KINDS.values()}
 
 SETTINGS = ClusterSettings.from_env()
 DISPATCHER: Dispatcher | None = None
+SERVED_CHILD_KINDS: list[str] = []  # the child kinds the API server serves (API discovery at start-up)
 
 
 class _Indexed:
@@ -285,8 +286,7 @@ def reconcile(uid: str) -> float | None:
 
     status = REGISTRY.status(body)
     if finished(body, status):
-        REGISTRY.settle(uid)
-        return None
+        return None  # settled by its watch event (`on_resource`) or by the pass that finished it
     if REGISTRY.reopened(uid):
         _relist_children(body)
     created: list[Body] = []
@@ -344,10 +344,10 @@ def _relist_children(body: Body) -> None:
     """A finished resource's spec changed: its children, not kept while it was settled, are listed from the API
     (Jobs and training jobs, one LIST each by its uid label) and from the registry (its RefPolicyRuns)."""
     uid, listed = body["metadata"]["uid"], 0
-    for kind, (group, version, plural) in CHILD_KINDS.items():
-        if kind == "Job" or kube.served(group, version, plural):
-            for child in kube.children(kind, body):
-                listed += bool(REGISTRY.put_child({"apiVersion": f"{group}/{version}", "kind": kind, **child})[0])
+    for kind in SERVED_CHILD_KINDS:
+        group, version, _ = CHILD_KINDS[kind]
+        for child in kube.children(kind, body):
+            listed += bool(REGISTRY.put_child({"apiVersion": f"{group}/{version}", "kind": kind, **child})[0])
     for resource in REGISTRY.resources():
         if owner_uid(resource) == uid:
             listed += bool(REGISTRY.put_child(resource)[0])
@@ -361,7 +361,7 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
     """Server-side selectors on the child watches (only our children are listed and streamed), then the
     dispatcher's workers, held until every watch has listed (`FirstLists`: the LDM kinds, and the child kinds the
     API server serves — Kopf watches no kind whose CRD is not installed)."""
-    global DISPATCHER, FIRST_LISTS
+    global DISPATCHER, FIRST_LISTS, SERVED_CHILD_KINDS
     settings.batching.batch_window = 0.02  # Kopf's wait for more events of one object (default 0.1 s): latency
     for group, version, plural in CHILD_KINDS.values():
         settings.watching.label_selectors[group, version, plural] = LABEL_OWNER_UID
@@ -371,12 +371,12 @@ def start(settings: kopf.OperatorSettings, **_: Any) -> None:
         error_backoff_s=max(1.0, 3 * SETTINGS.operator_interval),
         held=True,
     )
-    plurals = {info.plural for info in KIND_INFO.values()}
     try:
-        plurals |= {plural for group, version, plural in CHILD_KINDS.values() if kube.served(group, version, plural)}
+        SERVED_CHILD_KINDS = [kind for kind, gvp in CHILD_KINDS.items() if kube.served(*gvp)]
     except kubernetes.config.ConfigException as exc:  # retrying cannot help: stop, saying so (Kopf's login would)
         why = f"no Kubernetes credentials (no in-cluster service account, no kubeconfig): {exc}"
         raise kopf.PermanentError(why) from None
+    plurals = {info.plural for info in KIND_INFO.values()} | {CHILD_KINDS[k][2] for k in SERVED_CHILD_KINDS}
     FIRST_LISTS = FirstLists(plurals, DISPATCHER.release)
     streams.STREAMS.on_listed = on_listed
     streams.STREAMS.selects = _selected
