@@ -68,6 +68,7 @@ def worker_main(target: Callable[..., object], args: tuple, report: Connection, 
         os.sched_setaffinity(0, cpus)
     try:
         target(*args)
+        report.send(None)  # done: the pool stops counting this process as busy while it exits (`Pool.busy`)
         procs.work_done()
     except BaseException as exc:
         _end_worker(exc, report)
@@ -102,13 +103,19 @@ class Pool:
         """Whether a slot is free."""
         return len(self.running) < self.width
 
+    def busy(self) -> int:
+        """Processes still at work: not those that have reported their end (done, or their error line) and are
+        only exiting — the planner moves on as soon as a unit's result is in storage, often before its process
+        has gone (interpreter and torch shutdown), and the next unit must not take a CPU share for it."""
+        return sum(not reader.poll() for _, _, reader in self.running.values())
+
     def spawn(self, tag: Any, target: Callable[..., object], args: tuple, alone: bool = False) -> None:
         """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share. `alone`:
         nothing else runs or waits, so it gets every CPU rather than its slot's share (a lone pretraining or
         evaluation unit and its env servers would otherwise share one CPU of an idle machine)."""
         self.ended.extend(self._reap())  # before `start`, which would reap them unmeasured
         slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
-        cpus = self.shares[slot] if self.shares and not (alone and not self.running) else None
+        cpus = self.shares[slot] if self.shares and not (alone and not self.busy()) else None
         reader, report = self.ctx.Pipe(duplex=False)
         proc = self.ctx.Process(
             target=worker_main,

@@ -31,7 +31,7 @@ from rich.console import Console
 from ldm_core import layout
 from ldm_core.pipeline import machine
 from ldm_core.pipeline.units import output_ref, store_of
-from ldm_core.pipeline.usage import Meter, UnitTime, by_kind, load_average
+from ldm_core.pipeline.usage import Meter, UnitTime, by_kind, load_average, own_cpu_s
 from ldm_core.specs import CandidateSweep, EnvLibrary, EvaluationSpec, PretrainJob, Resource, SpecError, load_documents
 from ldm_core.specs.common import Metadata, StorageRef
 from ldm_core.specs.pretrain import PretrainJobSpec
@@ -221,8 +221,9 @@ def dataset_name(job: PretrainJob) -> str:
 
 
 class _StageClock:
-    """Names the stage the planner's steps are in, prints a header when one begins and times each stage (wall and
-    CPU seconds, `ldm_core.pipeline.usage`).
+    """Names the stage the planner's steps are in, prints a header when one begins and times each stage: wall
+    seconds, and this process's own CPU seconds (a unit's CPU counts in its own stage, `time_summary`: a worker
+    is reaped after the planner has moved on, so the CPU reaped during a stage is partly the stage before's).
 
     The stage is read off the steps: a sweep not finished → sweeps; then the PretrainJob's progress (curation →
     dataset, pretrain, evaluation). A stage found done in storage is passed through in ~0 s."""
@@ -232,7 +233,7 @@ class _StageClock:
         self.timings: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
         self.current = -1
-        self.meter = Meter()
+        self.meter = Meter(own_cpu_s)
 
     def enter(self, index: int) -> None:
         """Close every stage before `index` (now) and start stage `index` (a header)."""
@@ -241,7 +242,7 @@ class _StageClock:
             if self.current >= 0:
                 name = STAGES[self.current]
                 self.timings[name], self.cpu[name] = round(wall, 1), round(cpu, 1)
-                console.print(f"[green]✓[/] {name} ({wall:.0f} s, CPU {cpu:.0f} s)", highlight=False)
+                console.print(f"[green]✓[/] {name} ({wall:.0f} s)", highlight=False)
             self.current += 1
             if self.current < len(STAGES):
                 console.rule(f"[bold]{self.current + 1}/{len(STAGES)} {STAGES[self.current]}")
@@ -294,19 +295,24 @@ def stage_of(unit: UnitTime) -> str:
 
 
 def time_summary(clock: _StageClock, units: Sequence[UnitTime], load: Sequence[float]) -> dict[str, Any]:
-    """Per stage: wall and CPU seconds (`cpu_s`: every process of the stage, the main one included), the units'
-    CPU by kind, every unit's record, and the load average at the start and the end (`timings.json`)."""
+    """Per stage: wall and CPU seconds (`cpu_s`: the stage's units and their descendants plus the main process
+    during the stage), the units' CPU by kind, every unit's record, and the load average at the start and the end
+    (`timings.json`)."""
+    cpu = {
+        name: round(clock.cpu.get(name, 0.0) + sum(u.cpu_s or 0.0 for u in units if stage_of(u) == name), 1)
+        for name in STAGES
+    }
     stages = {
         name: {
             "wall_s": clock.timings.get(name, 0.0),
-            "cpu_s": clock.cpu.get(name, 0.0),
+            "cpu_s": cpu[name],
             "units": by_kind(u for u in units if stage_of(u) == name),
         }
         for name in STAGES
     }
     return {
         "wall_s": {**clock.timings, "total": round(sum(clock.timings.values()), 1)},
-        "cpu_s": {**clock.cpu, "total": round(sum(clock.cpu.values()), 1)},
+        "cpu_s": {**cpu, "total": round(sum(cpu.values()), 1)},
         "stages": stages,
         "units": [u.to_json() for u in units],
         "load_average": {"start": list(load), "end": load_average()},

@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import resource
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -23,10 +23,15 @@ def children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def own_cpu_s() -> float:
+    """User + system CPU seconds of this process alone so far."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def total_cpu_s() -> float:
     """User + system CPU seconds of this process and its reaped descendants so far."""
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime + children_cpu_s()
+    return own_cpu_s() + children_cpu_s()
 
 
 def load_average() -> list[float]:
@@ -56,14 +61,16 @@ class UnitTime:
 
 
 class Meter:
-    """Wall and CPU seconds since it was started (or last `lap`ped)."""
+    """Wall and CPU seconds since it was started (or last `lap`ped); CPU by `cpu_s` (default: this process and
+    its reaped descendants)."""
 
-    def __init__(self) -> None:
-        self.wall0, self.cpu0 = time.perf_counter(), total_cpu_s()
+    def __init__(self, cpu_s: Callable[[], float] = total_cpu_s) -> None:
+        self.cpu_s = cpu_s
+        self.wall0, self.cpu0 = time.perf_counter(), cpu_s()
 
     def lap(self) -> tuple[float, float]:
         """(wall, CPU) seconds since the start or the last lap; starts the next lap."""
-        wall, cpu = time.perf_counter(), total_cpu_s()
+        wall, cpu = time.perf_counter(), self.cpu_s()
         out = (wall - self.wall0, cpu - self.cpu0)
         self.wall0, self.cpu0 = wall, cpu
         return out

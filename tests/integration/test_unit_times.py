@@ -3,6 +3,7 @@ unit that starts alone gets every CPU while one started beside others gets its s
 
 from __future__ import annotations
 
+import atexit
 import os
 import subprocess
 import sys
@@ -24,6 +25,11 @@ def burn(seconds: float, child_seconds: float, out: str) -> None:
     t = time.process_time()
     while time.process_time() - t < seconds:
         pass
+
+
+def linger(seconds: float) -> None:
+    """`Pool.spawn`'s target: done at once, then its process takes `seconds` to exit (as torch's shutdown does)."""
+    atexit.register(time.sleep, seconds)
 
 
 def _wait(pool: Pool) -> None:
@@ -60,3 +66,17 @@ def test_a_unit_started_alone_gets_every_cpu(tmp_path):
     every = ",".join(map(str, sorted(os.sched_getaffinity(0))))
     assert (tmp_path / "alone").read_text() == every
     assert (tmp_path / "first").read_text() != every and (tmp_path / "second").read_text() != every
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_unit_whose_predecessor_is_only_exiting_gets_every_cpu(tmp_path):
+    pool = Pool(2)
+    pool.spawn("exiting", linger, (3.0,), alone=True)
+    deadline = time.monotonic() + 60
+    while pool.busy():  # its work is done (reported) but its process is still there
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    assert pool.running and not pool.finished()
+    pool.spawn("next", burn, (0.0, 0.0, str(tmp_path / "next")), alone=True)
+    _wait(pool)
+    assert (tmp_path / "next").read_text() == ",".join(map(str, sorted(os.sched_getaffinity(0))))
