@@ -19,6 +19,7 @@ dims (a policy stuck on one action).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -244,29 +245,40 @@ def evaluate_with_teachers(
     traces = traces or {}
     models = {k: t.model for k, t in teachers.items()}
     wrappers = {k: run_learner_wrappers(t.manifest) for k, t in teachers.items()}
-    model_pass = ShadowPolicy(policy, TeacherPolicy(models, wrappers), model_drives=True)
-    returns = run_rollouts(
-        model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind, **rollout_kw
-    )
     with_teacher = [e for e in envs if f"{e[0]}/{e[1]}" in teachers]
     replayed = [e for e in with_teacher if f"{e[0]}/{e[1]}" in traces]
     rerun = [e for e in with_teacher if e not in replayed]
-    teacher_pass = ShadowPolicy(TeacherPolicy(models, wrappers), policy, model_drives=False)
-    teacher_returns = (
-        {
-            f"{r.library}/{r.env_id}": r
-            for r in run_rollouts(
-                teacher_pass, rerun, rollouts, episodes, seed, max_steps, on_slots=teacher_pass.bind, **rollout_kw
+    slots = [tr for lib, env in replayed for tr in traces[f"{lib}/{env}"]]
+    specs = [_spaces(teachers[tr.key].manifest) for tr in slots]
+    # the replay needs no env and nothing of the model's rollouts: it runs in a thread beside them, on a
+    # deployment state of its own over the same weights (`Policy.fork`), and gives the same numbers
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="teacher-replay") as background:
+        replaying = (
+            background.submit(
+                replay, lambda driver: ShadowPolicy(driver, policy.fork(), model_drives=False), slots, specs
             )
-        }
-        if rerun
-        else {}
-    )
+            if slots
+            else None
+        )
+        model_pass = ShadowPolicy(policy, TeacherPolicy(models, wrappers), model_drives=True)
+        returns = run_rollouts(
+            model_pass, envs, rollouts, episodes, seed, max_steps, on_slots=model_pass.bind, **rollout_kw
+        )
+        teacher_pass = ShadowPolicy(TeacherPolicy(models, wrappers), policy, model_drives=False)
+        teacher_returns = (
+            {
+                f"{r.library}/{r.env_id}": r
+                for r in run_rollouts(
+                    teacher_pass, rerun, rollouts, episodes, seed, max_steps, on_slots=teacher_pass.bind, **rollout_kw
+                )
+            }
+            if rerun
+            else {}
+        )
+        replayed_pass = replaying.result() if replaying is not None else None
     tallies = dict(teacher_pass.tallies)
-    if replayed:
-        slots = [tr for lib, env in replayed for tr in traces[f"{lib}/{env}"]]
-        specs = [_spaces(teachers[tr.key].manifest) for tr in slots]
-        tallies.update(replay(lambda driver: ShadowPolicy(driver, policy, model_drives=False), slots, specs).tallies)
+    if replayed_pass is not None:
+        tallies.update(replayed_pass.tallies)
         on_episode = rollout_kw.get("on_episode")
         for lib, env in replayed:  # the progress bar counts the replayed episodes too
             final = teachers[f"{lib}/{env}"].manifest.final_policy

@@ -4,7 +4,8 @@
 (`scores.choose_anchors` over the env's *included* runs), run the protocol (`rollout.run_rollouts`, every env
 and rollout in one batch) with the anchor run's saved teacher beside the model (`diagnosis`: the teacher's own
 return under the same protocol and the model's agreement with it; the teacher's steps are replayed from its run's
-final-policy evaluation where that ran this protocol, `diagnosis.load_traces`, else re-run), and write
+final-policy evaluation where that ran this protocol, `diagnosis.load_traces`, else re-run) and a random
+policy's rollouts in a thread beside them (`random_baseline`: the threshold score's anchor), and write
 `eval/<name>/evaluation.json` then the report beside it, in the store of the PretrainJob's output. A finished
 evaluation (its record exists) is reused, not re-run, unless `force`.
 """
@@ -15,6 +16,7 @@ import posixpath
 import time
 from collections import defaultdict
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from typing import Any
@@ -113,20 +115,24 @@ def evaluate_model(
             bar.update(task, advance=1, description=f"{env_key} r{rollout} ep{episode}: {ret:.4g}")
 
         extra = {"make_env": make_env} if make_env is not None else {}
-        # the LDM's rollouts with the teacher queried on its states, then the teacher's own (diagnosis)
-        returns, diagnoses = evaluate_with_teachers(
-            policy,
-            envs,
-            teachers,
-            spec.rollouts,
-            spec.episodes,
-            spec.seed,
-            spec.maxStepsPerEpisode,
-            traces=traces,
-            on_episode=on_episode,
-            **extra,
-        )
-        thresholds, random_returns = random_baseline(envs, spec, make_env)
+        # the random policy's rollouts (the threshold score's anchor) in a thread beside the model's: they wait
+        # on their env servers almost all the time, and the step the model's rollouts wait for is the last
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="random-baseline") as background:
+            baseline = background.submit(random_baseline, envs, spec, make_env)
+            # the LDM's rollouts with the teacher queried on its states, then the teacher's own (diagnosis)
+            returns, diagnoses = evaluate_with_teachers(
+                policy,
+                envs,
+                teachers,
+                spec.rollouts,
+                spec.episodes,
+                spec.seed,
+                spec.maxStepsPerEpisode,
+                traces=traces,
+                on_episode=on_episode,
+                **extra,
+            )
+            thresholds, random_returns = baseline.result()
     env_results = []
     for r in returns:
         env_key = f"{r.library}/{r.env_id}"  # not `key`: that is the record's key, written below

@@ -58,6 +58,11 @@ class Policy:
         self.specs: list[tuple[spaces.Space, spaces.Space]] = []
         self.last_logits: torch.Tensor | None = None
 
+    def fork(self) -> Policy:
+        """Another deployment over the same model (its own contexts and caches): a second pass can run beside
+        this one, e.g. in another thread."""
+        return Policy(self.model, self.device, self.slide)
+
     # ---------------------------------------------------------------------------------------------- state
     def reset(self, env_specs: Sequence[tuple[spaces.Space, spaces.Space]]) -> None:
         """Start over with one empty context per (observation_space, action_space)."""

@@ -100,11 +100,22 @@ def iqm(values: Sequence[float] | np.ndarray) -> float:
     return float(trim_mean(x, 0.25))
 
 
+def iqm_along(values: np.ndarray, axis: int = -1) -> np.ndarray:
+    """`iqm` of every slice along `axis` at once (the bootstrap's vectorised statistic: one call for all
+    resamples instead of one Python call per resample)."""
+    return np.asarray(trim_mean(values, 0.25, axis=axis))
+
+
 def bootstrap_ci(
-    values: Sequence[float] | np.ndarray, stat=iqm, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+    values: Sequence[float] | np.ndarray,
+    stat=iqm_along,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
 ) -> tuple[float, float]:
     """Percentile bootstrap CI of `stat` over envs (`scipy.stats.bootstrap`, resampling envs with replacement),
-    seeded for reproducibility. A single env gives the degenerate interval (x, x)."""
+    seeded for reproducibility; `stat(x, axis)` is vectorised (scipy draws the same resamples either way). A
+    single env gives the degenerate interval (x, x)."""
     x = np.asarray(values, dtype=np.float64)
     if x.size == 0:
         raise ValueError("bootstrap of no values")
@@ -116,7 +127,7 @@ def bootstrap_ci(
         n_resamples=n_boot,
         confidence_level=level,
         method="percentile",
-        vectorized=False,
+        vectorized=True,
         rng=np.random.default_rng(seed),
     )
     return float(res.confidence_interval.low), float(res.confidence_interval.high)

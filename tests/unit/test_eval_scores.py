@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.stats import bootstrap
 
 from ldm_core.evaluate import scores as sc
 
@@ -78,6 +79,19 @@ def test_bootstrap_ci_is_seeded_and_brackets_the_iqm():
     assert lo < sc.iqm(x) < hi
     assert hi - lo < 0.4
     assert sc.bootstrap_ci([0.5] * 5) == (0.5, 0.5)
+
+
+def test_the_vectorised_bootstrap_gives_the_per_resample_ci():
+    """One call over all resamples draws the same resamples as one call per resample: the same interval."""
+    x = np.random.default_rng(3).normal(1.0, 0.5, 13)
+
+    def per_resample(v):
+        return sc.iqm(v)
+
+    res = bootstrap(
+        (x,), per_resample, n_resamples=500, method="percentile", vectorized=False, rng=np.random.default_rng(7)
+    )
+    assert sc.bootstrap_ci(x, n_boot=500, seed=7) == (res.confidence_interval.low, res.confidence_interval.high)
 
 
 def test_summarize():
