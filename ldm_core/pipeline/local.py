@@ -33,7 +33,7 @@ from ldm_core import layout, procs
 from ldm_core.errors import EXIT_PERMANENT, exit_code
 from ldm_core.leases import clear_dead
 from ldm_core.pipeline import machine
-from ldm_core.pipeline.units import Unit, store_of
+from ldm_core.pipeline.units import Unit, is_done, store_of
 from ldm_core.pipeline.usage import UnitTime, children_cpu_s
 from ldm_core.pipeline.worker import run_unit
 from ldm_core.settings import runtime
@@ -103,19 +103,31 @@ class Pool:
         """Whether a slot is free."""
         return len(self.running) < self.width
 
-    def busy(self) -> int:
+    def busy(self, finishing: Callable[[Any], bool] | None = None) -> int:
         """Processes still at work: not those that have reported their end (done, or their error line) and are
-        only exiting — the planner moves on as soon as a unit's result is in storage, often before its process
-        has gone (interpreter and torch shutdown), and the next unit must not take a CPU share for it."""
-        return sum(not reader.poll() for _, _, reader in self.running.values())
+        only exiting, nor those whose tag `finishing` says is finishing (its result already recorded). The planner
+        moves on as soon as a unit's result is in storage, before its process has gone (lease release, torch's
+        shutdown), and the next unit must not take a CPU share for it."""
+        return sum(
+            not reader.poll() and not (finishing is not None and finishing(tag))
+            for tag, _, reader in self.running.values()
+        )
 
-    def spawn(self, tag: Any, target: Callable[..., object], args: tuple, alone: bool = False) -> None:
+    def spawn(
+        self,
+        tag: Any,
+        target: Callable[..., object],
+        args: tuple,
+        alone: bool = False,
+        finishing: Callable[[Any], bool] | None = None,
+    ) -> None:
         """Start `target(*args)` in a new worker process (`worker_main`) on a free slot and its CPU share. `alone`:
-        nothing else runs or waits, so it gets every CPU rather than its slot's share (a lone pretraining or
-        evaluation unit and its env servers would otherwise share one CPU of an idle machine)."""
+        nothing else waits, so when nothing else is at work either (`busy`, with `finishing`) it gets every CPU
+        rather than its slot's share (a lone pretraining or evaluation unit and its env servers would otherwise
+        share one CPU of an idle machine)."""
         self.ended.extend(self._reap())  # before `start`, which would reap them unmeasured
         slot = min(set(range(self.width)) - {s for _, s, _ in self.running.values()})
-        cpus = self.shares[slot] if self.shares and not (alone and not self.busy()) else None
+        cpus = self.shares[slot] if self.shares and not (alone and not self.busy(finishing)) else None
         reader, report = self.ctx.Pipe(duplex=False)
         proc = self.ctx.Process(
             target=worker_main,
@@ -244,6 +256,11 @@ class LocalExecutor:
             self._stores[ref.uri] = store_of(ref)
         return self._stores[ref.uri]
 
+    def _recorded(self, tag: tuple[tuple[str, str], Unit]) -> bool:
+        """Whether a running unit's result is already in storage (its process is only finishing)."""
+        unit = tag[1]
+        return is_done(unit, self.open_store(unit.storage))
+
     def observed(self, owner: tuple[str, str]) -> machine.Observed:
         """What the planner sees for `owner`: storage, its units in flight or exhausted, every phase."""
         states: dict[str, machine.UnitState] = {}
@@ -342,7 +359,9 @@ class LocalExecutor:
                     self.on_pass(self.steps)
                 while self.queue and self.pool.free():
                     owner, unit = self.queue.pop(0)
-                    self.pool.spawn((owner, unit), run_unit, (unit.to_json(),), alone=not self.queue)
+                    self.pool.spawn(
+                        (owner, unit), run_unit, (unit.to_json(),), alone=not self.queue, finishing=self._recorded
+                    )
                 for (owner, unit), code, reported in self.pool.finished():
                     self._finish(owner, unit, code, reported)
                     moved = True

@@ -80,3 +80,14 @@ def test_a_unit_whose_predecessor_is_only_exiting_gets_every_cpu(tmp_path):
     pool.spawn("next", burn, (0.0, 0.0, str(tmp_path / "next")), alone=True)
     _wait(pool)
     assert (tmp_path / "next").read_text() == ",".join(map(str, sorted(os.sched_getaffinity(0))))
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
+def test_a_unit_whose_predecessor_has_recorded_its_result_gets_every_cpu(tmp_path):
+    """The executor knows from storage that a running unit is finishing (`finishing`): it does not count."""
+    pool = Pool(2)
+    pool.spawn("recorded", burn, (1.0, 0.0, str(tmp_path / "recorded")), alone=True)
+    pool.spawn("next", burn, (0.0, 0.0, str(tmp_path / "next")), alone=True, finishing=lambda tag: tag == "recorded")
+    _wait(pool)
+    every = ",".join(map(str, sorted(os.sched_getaffinity(0))))
+    assert (tmp_path / "next").read_text() == every
