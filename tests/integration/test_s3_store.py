@@ -11,6 +11,7 @@ from helpers.tcp_proxy import TcpProxy
 
 from ldm_core.data.schema import shard_schema
 from ldm_core.data.shards import ShardError, StreamArrays, read_stream, to_arrays, write_stream
+from ldm_core.settings import runtime
 from ldm_core.storage import ObjectNotFound, StorageError, open_store
 from ldm_core.storage_s3 import MIN_PART_SIZE, S3Store
 from ldm_core.train.distributed import free_port
@@ -130,7 +131,7 @@ def test_shards_on_s3_and_corruption_detected(moto):
         read_stream(store, info)
 
 
-def test_refpolicy_run_to_s3_through_outages(moto):
+def test_refpolicy_run_to_s3_through_outages(moto, monkeypatch):
     """A real (tiny) RefPolicyRun writes its shards and manifest to S3 through a proxy that drops the first
     connections; with a lasting outage the run fails with a clear error and leaves nothing."""
     from ldm_core.data.shards import load_manifest
@@ -157,8 +158,6 @@ def test_refpolicy_run_to_s3_through_outages(moto):
             }
         )
 
-    import os
-
     try:
         summary = run_refpolicy(resource("t7", proxy.endpoint))
         assert proxy.failed == 2
@@ -170,14 +169,16 @@ def test_refpolicy_run_to_s3_through_outages(moto):
         assert table.num_rows == m.streams[0].transitions
 
         dead = TcpProxy(target, fail=-1)
-        os.environ.update(LDM_S3_RETRY_WINDOW="0", LDM_S3_MAX_ATTEMPTS="2")
+        monkeypatch.setenv("LDM_S3_RETRY_WINDOW", "0")
+        monkeypatch.setenv("LDM_S3_MAX_ATTEMPTS", "2")
+        runtime.cache_clear()  # the process read its settings during the first run: it reads them again
+        t0 = time.monotonic()
         with pytest.raises(StorageError, match="s3://ldm-test/t8/runs/.*manifest.json"):
             run_refpolicy(resource("t8", dead.endpoint))
+        assert time.monotonic() - t0 < 60, "the lasting outage failed within the retry window it was given"
         assert not any(k.startswith("t8/") for k in raw_keys(endpoint))
         dead.close()
     finally:
-        for name in ("LDM_S3_RETRY_WINDOW", "LDM_S3_MAX_ATTEMPTS"):
-            os.environ.pop(name, None)
         proxy.close()
 
 
