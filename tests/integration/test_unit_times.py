@@ -71,7 +71,7 @@ def test_a_unit_started_alone_gets_every_cpu(tmp_path):
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 def test_a_unit_whose_predecessor_is_only_exiting_gets_every_cpu(tmp_path):
     pool = Pool(2)
-    pool.spawn("exiting", linger, (3.0,), alone=True)
+    pool.spawn("exiting", linger, (1.5,), alone=True)
     deadline = time.monotonic() + 60
     while pool.busy():  # its work is done (reported) but its process is still there
         assert time.monotonic() < deadline
