@@ -298,16 +298,12 @@ def time_summary(clock: _StageClock, units: Sequence[UnitTime], load: Sequence[f
     """Per stage: wall and CPU seconds (`cpu_s`: the stage's units and their descendants plus the main process
     during the stage), the units' CPU by kind, every unit's record, and the load average at the start and the end
     (`timings.json`)."""
-    cpu = {
-        name: round(clock.cpu.get(name, 0.0) + sum(u.cpu_s or 0.0 for u in units if stage_of(u) == name), 1)
-        for name in STAGES
-    }
+    of_stage: dict[str, list[UnitTime]] = {name: [] for name in STAGES}
+    for u in units:
+        of_stage[stage_of(u)].append(u)
+    cpu = {name: round(clock.cpu.get(name, 0.0) + sum(u.cpu_s or 0.0 for u in of_stage[name]), 1) for name in STAGES}
     stages = {
-        name: {
-            "wall_s": clock.timings.get(name, 0.0),
-            "cpu_s": cpu[name],
-            "units": by_kind(u for u in units if stage_of(u) == name),
-        }
+        name: {"wall_s": clock.timings.get(name, 0.0), "cpu_s": cpu[name], "units": by_kind(of_stage[name])}
         for name in STAGES
     }
     return {
